@@ -1,0 +1,59 @@
+# lidar_sweep: set-up, build, demo, tests and benchmarks on Debian 12 (run as root on a fresh machine).
+# Each target installs what it is missing and is quick when nothing is.
+SHELL := /bin/bash
+ROOT := $(CURDIR)
+VENV := $(ROOT)/.venv
+WS := $(ROOT)/.ws
+PY := $(VENV)/bin/python3
+DEMO_DIR ?= $(ROOT)/demo_out
+
+APT_PACKAGES := $(shell grep -v '^\#' $(ROOT)/apt-packages.txt)
+
+# Every command that needs ROS runs in the workspace's environment with the venv's python first on PATH
+# (the python3 first on PATH here may be one that cannot see Debian's ROS packages).
+ROSENV := source $(WS)/devel/setup.bash && export PATH=$(VENV)/bin:$$PATH &&
+
+.PHONY: all setup apt venv build demo test lint bench clean
+all: build
+
+setup: apt venv build
+
+apt:
+	@missing=$$(dpkg-query -W -f='$${Package} $${Status}\n' $(APT_PACKAGES) 2>/dev/null \
+	    | awk '$$NF=="installed"{print $$1}' | sort | comm -13 - <(tr ' ' '\n' <<<"$(APT_PACKAGES)" | grep . | sort)); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:" $$missing; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
+
+venv: apt $(VENV)/.installed
+$(VENV)/.installed: requirements-venv.txt
+	@[ -x $(PY) ] || /usr/bin/python3 -m venv --system-site-packages $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements-venv.txt
+	@touch $@
+
+build: venv
+	@# The workspace's package folder links each top-level entry of the repository, not the repository itself:
+	@# a link to the root would make the tree contain itself (.ws inside it), which rosrun's find trips over.
+	@[ ! -L $(WS)/src/lidar_sweep ] || rm $(WS)/src/lidar_sweep
+	@mkdir -p $(WS)/src/lidar_sweep && for f in $(ROOT)/*; do ln -sfn $$f $(WS)/src/lidar_sweep/; done
+	@cd $(WS) && \
+	  catkin_make -DPYTHON_EXECUTABLE=$(PY) -DCATKIN_ENABLE_TESTING=OFF > $(WS)/build.log 2>&1 \
+	  || { tail -40 $(WS)/build.log; echo "catkin_make failed: see $(WS)/build.log"; exit 1; }
+	@echo "built: source $(WS)/devel/setup.bash"
+
+demo: build
+	$(ROSENV) $(PY) -m lidar_sweep.tools.demo --out $(DEMO_DIR)
+
+lint: venv
+	$(VENV)/bin/vermin --target=3.8- --no-tips --violations --eval-annotations src scripts
+	$(VENV)/bin/ruff check --target-version py38 src scripts test bench
+
+test: build lint
+	$(ROSENV) $(PY) -m pytest -q test
+
+bench: build
+	@set -e; for b in bench/bench_*.py; do echo "== $$b"; $(ROSENV) $(PY) $$b; done
+
+clean:
+	rm -rf $(WS) $(DEMO_DIR) .pytest_cache

@@ -1,0 +1,6 @@
+# Called by catkin_python_setup(); do not run directly.
+from setuptools import setup
+from catkin_pkg.python_setup import generate_distutils_setup
+
+setup(**generate_distutils_setup(packages=["lidar_sweep", "lidar_sweep.tools", "lidar_sweep.nodes"],
+                                 package_dir={"": "src"}))
