@@ -1,0 +1,236 @@
+"""The sweep assembler: scans and servo angles in, one cloud per sweep pass out.
+
+This is the single implementation of pairing, timing and projection. bag_to_cloud feeds it a recording
+chunk by chunk; the sweep_assembler node feeds it messages as they arrive. It holds each scan until the
+angle samples cover its last beam and the reversals before it are known (or until it can never be covered),
+then projects all ready scans at once, beam by beam, vectorised.
+"""
+import math
+from typing import NamedTuple, Optional
+
+import numpy as np
+
+from lidar_sweep import filters, timing
+from lidar_sweep.cloud import Cloud
+from lidar_sweep.geometry import mount_from_config
+from lidar_sweep.sweeps import ReversalDetector, pass_index
+
+
+class SweepPass(NamedTuple):
+    """One sweep pass: ``index`` counts passes from the first data, ``start``/``end`` are the reversal times
+    around it (None where the data began or ended instead), ``cloud`` its points."""
+    index: int
+    start: Optional[float]
+    end: Optional[float]
+    cloud: Cloud
+
+    @property
+    def complete(self):
+        return self.start is not None and self.end is not None
+
+
+class Counts(dict):
+    """Counters with a default of 0."""
+
+    def add(self, key, amount=1):
+        self[key] = self.get(key, 0) + int(amount)
+
+
+# Reasons a whole scan makes no point, as the summary prints them.
+NO_VALID_RANGE = "no valid range"
+NO_ANGLE = "no servo angle around it"
+TOO_LATE = "arrived after its sweep pass was published"
+
+
+class SweepAssembler:
+    """Incremental assembler for one configuration (see lidar_sweep.config.validate).
+
+    ``hold_time``: a scan whose angles have not arrived this long (in data time) after newer scans is
+    processed anyway, its uncovered beams dropped. ``angle_history``: seconds of angle samples kept behind
+    the newest one, so scans that arrive late still find their angles. ``reorder_window``: how far (s) a
+    scan may arrive out of order; a pass is published once scans this much newer than its end have come.
+    """
+
+    def __init__(self, config, hold_time=1.0, angle_history=30.0, reorder_window=0.0):
+        self.config = config
+        self.mount = mount_from_config(config)
+        self.lag = config["servo_lag"]
+        self.hold_time = hold_time
+        self.angle_history = angle_history
+        self.reorder_window = reorder_window
+        self.scans = Counts()      # read, used, and a key per drop reason
+        self.beams = Counts()      # total, used, invalid range, outside bearing windows, no servo angle
+        self.reset()
+
+    def reset(self):
+        """Forget all state (the live node calls this when time jumps backwards); counters are kept."""
+        self.detector = ReversalDetector(math.radians(self.config["reversal_hysteresis"]))
+        self._angle_times = np.zeros(0)
+        self._angle_values = np.zeros(0)
+        self._pending = []         # (batch, first beam times, last beam times) waiting for angles
+        self._pieces = {}          # pass index -> [Cloud, ...] not yet emitted
+        self._next_pass = 0        # passes below this were emitted
+        self._newest_scan_end = -math.inf
+        self._newest_scan_start = -math.inf
+
+    # --- input -------------------------------------------------------------------------------------------
+    def add_angles(self, times, angles):
+        """Servo angle samples: times (s) and angles (rad, as reported), in any order."""
+        times = np.asarray(times, dtype=np.float64)
+        angles = np.asarray(angles, dtype=np.float64)
+        finite = np.isfinite(times) & np.isfinite(angles)
+        times, angles = times[finite], angles[finite]
+        if not times.size:
+            return
+        if times.size > 1 and np.any(np.diff(times) < 0):
+            order = np.argsort(times, kind="stable")
+            times, angles = times[order], angles[order]
+        if self._angle_times.size and times[0] < self._angle_times[-1]:
+            merged_t = np.concatenate([self._angle_times, times])
+            order = np.argsort(merged_t, kind="stable")
+            self._angle_times, self._angle_values = merged_t[order], np.concatenate(
+                [self._angle_values, angles])[order]
+        else:
+            self._angle_times = np.concatenate([self._angle_times, times])
+            self._angle_values = np.concatenate([self._angle_values, angles])
+        # Samples older than what the detector has seen do not move reversals already found.
+        self.detector.feed(times, angles)
+        self._trim_angles()
+
+    def add_scans(self, batch):
+        """A ScanBatch of scans (any number, in any order)."""
+        if not batch.size:
+            return
+        self.scans.add("read", batch.size)
+        first = timing.first_beam_times(batch, self.config["scan_stamp"])
+        last = timing.last_beam_times(batch, self.config["scan_stamp"])
+        self._pending.append((batch, first, last))
+        self._newest_scan_end = max(self._newest_scan_end, float(last.max()))
+        self._newest_scan_start = max(self._newest_scan_start, float(first.max()))
+
+    def count_dropped(self, reason, amount=1):
+        """Count scans a front end dropped before they reached the assembler (undecodable ones, say)."""
+        if amount:
+            self.scans.add("read", amount)
+            self.scans.add(reason, amount)
+
+    # --- output ------------------------------------------------------------------------------------------
+    @property
+    def reversals(self):
+        return self.detector.reversals
+
+    def process(self, final=False):
+        """Project every scan that is ready and return the sweep passes completed since the last call.
+        ``final``: the input has ended, so process and emit everything left."""
+        self._project_ready(final)
+        return self._emit(final)
+
+    def angle_at(self, time):
+        """Interpolated servo angle (rad, as reported) at ``time`` − lag, or None where there is none."""
+        angles, ok = timing.interpolate_angles(self._angle_times, self._angle_values,
+                                               np.array([time - self.lag]), self.config["max_angle_gap"])
+        return float(angles[0]) if ok[0] else None
+
+    @property
+    def pending_scans(self):
+        return sum(b.size for b, _, _ in self._pending)
+
+    # --- internals ---------------------------------------------------------------------------------------
+    def _trim_angles(self):
+        keep_from = self._angle_times[-1] - self.angle_history
+        if self._angle_times[0] < keep_from and self._angle_times.size > 4096:
+            start = int(np.searchsorted(self._angle_times, keep_from))
+            self._angle_times = self._angle_times[start:]
+            self._angle_values = self._angle_values[start:]
+
+    def _project_ready(self, final):
+        if not self._pending:
+            return
+        covered = self._angle_times[-1] if self._angle_times.size else -math.inf
+        settled = self.detector.settled_until
+        ready, waiting = [], []
+        for batch, first, last in self._pending:
+            lagged_end = last - self.lag
+            if final:
+                is_ready = np.ones(batch.size, dtype=bool)
+            else:
+                is_ready = ((lagged_end <= covered) & (lagged_end < settled)) | (
+                    last < self._newest_scan_end - self.hold_time)
+            if is_ready.all():
+                ready.append(batch)
+            elif is_ready.any():
+                ready.append(batch.select(is_ready))
+                waiting.append((batch.select(~is_ready), first[~is_ready], last[~is_ready]))
+            else:
+                waiting.append((batch, first, last))
+        self._pending = waiting
+        if ready:
+            self._project(timing.ScanBatch.concatenate(ready))
+
+    def _project(self, batch):
+        config = self.config
+        times = timing.beam_times(batch, config["scan_stamp"])
+        bearings = batch.bearings()
+        scan_of_beam = batch.scan_of_beam()
+        in_range = filters.valid_ranges(batch.ranges, config["range_min"], config["range_max"])
+        candidate = in_range & filters.bearing_mask(bearings, config["keep_bearings"])
+        lagged = times[candidate] - self.lag
+        angles, has_angle = timing.interpolate_angles(self._angle_times, self._angle_values, lagged,
+                                                      config["max_angle_gap"])
+        passes = pass_index(self.reversals, lagged[has_angle])
+        late = passes < self._next_pass
+        use = np.flatnonzero(candidate)[has_angle][~late]
+
+        self.beams.add("total", times.size)
+        self.beams.add("invalid range", times.size - int(in_range.sum()))
+        self.beams.add("outside bearing windows", int(in_range.sum()) - int(candidate.sum()))
+        self.beams.add("no servo angle", int(candidate.sum()) - int(has_angle.sum()))
+        self.beams.add("late", int(late.sum()))
+        self.beams.add("used", use.size)
+
+        per_scan = np.bincount(scan_of_beam[use], minlength=batch.size)
+        with_candidates = np.bincount(scan_of_beam[candidate], minlength=batch.size)
+        with_angle = np.bincount(scan_of_beam[np.flatnonzero(candidate)[has_angle]], minlength=batch.size)
+        self.scans.add("used", int(np.count_nonzero(per_scan)))
+        self.scans.add(NO_VALID_RANGE, int(np.count_nonzero(with_candidates == 0)))
+        self.scans.add(NO_ANGLE, int(np.count_nonzero((with_candidates > 0) & (with_angle == 0))))
+        self.scans.add(TOO_LATE, int(np.count_nonzero((with_angle > 0) & (per_scan == 0))))
+        if not use.size:
+            return
+
+        points = self.mount.project(batch.ranges[use], bearings[use], angles[has_angle][~late])
+        passes = passes[~late]
+        intensity = batch.intensities[use]
+        beam_times = times[use]
+        order = np.argsort(passes, kind="stable")
+        bounds = np.flatnonzero(np.diff(passes[order])) + 1
+        for group in np.split(order, bounds):
+            piece = Cloud(points[group], intensity[group], beam_times[group], config["frame_id"])
+            self._pieces.setdefault(int(passes[group[0]]), []).append(piece)
+
+    def _emit(self, final):
+        reversals = self.reversals
+        # Scan time up to which every scan has arrived (the scans' own clock: a recording's chunks need not
+        # interleave angles and scans), less any that still wait for their angles.
+        arrived_until = self._newest_scan_start - self.reorder_window
+        arrived_until = min([arrived_until] + [float(first.min()) for _, first, _ in self._pending])
+        emitted = []
+        while True:
+            index = self._next_pass
+            if index < len(reversals):
+                if not final and arrived_until - self.lag < reversals[index]:
+                    break   # a scan that may still add points to this pass has not been projected
+            elif not final or not self._pieces:
+                break
+            self._next_pass += 1
+            pieces = self._pieces.pop(index, [])
+            if not pieces:
+                continue
+            cloud = Cloud.concatenate(pieces)
+            if self.config["voxel_size"] > 0:
+                cloud = Cloud(*filters.voxel_downsample(cloud.points, self.config["voxel_size"],
+                                                        cloud.intensity, cloud.times), cloud.frame_id)
+            start = reversals[index - 1] if 0 < index <= len(reversals) else None
+            end = reversals[index] if index < len(reversals) else None
+            emitted.append(SweepPass(index, start, end, cloud))
+        return emitted

@@ -1,0 +1,302 @@
+"""A fast, ROS-free reader of rosbag v2 files for the topics this package converts.
+
+Why not rosbag's Python API: iterating its messages costs tens of microseconds each even with raw=True,
+more than everything else bag_to_cloud does with a scan. This reader walks a bag's chunks in file order,
+decompresses each once, and decodes LaserScans and servo angles straight into NumPy arrays, one chunk at a
+time, so memory stays bounded by a chunk. Tests check it against rosbag on the same files.
+
+Format: http://wiki.ros.org/Bags/Format/2.0 (records of a length-prefixed header of name=value fields and a
+length-prefixed data block; messages live in chunks, optionally bz2 or lz4 compressed; the index section at
+the end lists connections and chunks).
+"""
+import bz2
+import os
+import struct
+from typing import NamedTuple
+
+import numpy as np
+
+from lidar_sweep.timing import ScanBatch, empty_batch
+
+MAGIC = b"#ROSBAG V2.0\n"
+OP_MESSAGE, OP_BAG_HEADER, OP_INDEX, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION = 0x02, 0x03, 0x04, 0x05, 0x06, 0x07
+
+LASER_SCAN = ("sensor_msgs/LaserScan", "90c7ef2dc6895d81024acba2ac42f369")
+# Angle message types this package reads, with their md5sums and whether they carry a header stamp.
+ANGLE_TYPES = {
+    "lidar_sweep/ServoAngle": ("585a45d22eb0f9ad2f26cc1bd254f5a4", True),
+    "std_msgs/UInt16": ("1df79edf208b629fe6b81923a544552d", False),
+    "std_msgs/Float32": ("73fcbf46b49191e672908e50842a83d4", False),
+    "std_msgs/Float64": ("fdb28210bfa9d7c91146260178d9a584", False),
+}
+_UNSTAMPED_FORMAT = {"std_msgs/UInt16": "<H", "std_msgs/Float32": "<f", "std_msgs/Float64": "<d"}
+
+_U32 = struct.Struct("<I")
+_TIME = struct.Struct("<II")
+_HEADER_START = struct.Struct("<4I")       # seq, stamp.secs, stamp.nsecs, len(frame_id)
+_SCAN_FIELDS = struct.Struct("<7fI")       # angle_min … range_max, len(ranges)
+
+
+# Reasons a LaserScan cannot be used at all.
+NO_BEAMS = "no beams"
+LENGTH_MISMATCH = "ranges and intensities of different lengths"
+MALFORMED = "malformed message"
+
+
+class BagError(Exception):
+    """A file that cannot be read as a bag of the expected topics; the message says why."""
+
+
+class Connection(NamedTuple):
+    id: int
+    topic: str
+    type: str
+    md5sum: str
+
+
+class ScanChunk(NamedTuple):
+    """The LaserScans of one bag chunk: the decoded batch and the reasons for those that were dropped."""
+    batch: ScanBatch
+    receive_times: np.ndarray
+    dropped: dict
+
+
+def _fields(header):
+    """The name=value fields of a record header (bytes values)."""
+    fields = {}
+    offset, end = 0, len(header)
+    while offset + 4 <= end:
+        (length,) = _U32.unpack_from(header, offset)
+        offset += 4
+        if length > end - offset:
+            raise BagError("corrupt record header")
+        name, sep, value = bytes(header[offset:offset + length]).partition(b"=")
+        if not sep:
+            raise BagError("corrupt record header field")
+        fields[name.decode("latin-1")] = value
+        offset += length
+    return fields
+
+
+def _records(buffer, start=0, end=None):
+    """(header fields, data memoryview) of each record in buffer[start:end]."""
+    view = memoryview(buffer)
+    end = len(buffer) if end is None else end
+    offset = start
+    while offset < end:
+        if offset + 4 > end:
+            raise BagError("truncated record at byte %d" % offset)
+        (header_length,) = _U32.unpack_from(view, offset)
+        offset += 4
+        if header_length > end - offset - 4:
+            raise BagError("truncated record at byte %d" % offset)
+        header = view[offset:offset + header_length]
+        offset += header_length
+        (data_length,) = _U32.unpack_from(view, offset)
+        offset += 4
+        if data_length > end - offset:
+            raise BagError("truncated record data at byte %d" % offset)
+        yield header, view[offset:offset + data_length]
+        offset += data_length
+
+
+def _decompress(compression, data, size):
+    if compression == b"none":
+        return data
+    if compression == b"bz2":
+        return bz2.decompress(data)
+    if compression == b"lz4":
+        try:
+            import roslz4
+        except ImportError:
+            raise BagError("the bag is lz4-compressed and roslz4 is not installed (Debian: python3-roslz4)")
+        return roslz4.decompress(bytes(data))
+    raise BagError("unknown chunk compression %r" % compression.decode("latin-1"))
+
+
+class BagReader:
+    """Open a rosbag v2 file and read the index. Raises BagError with a clear reason (not a bag, truncated,
+    unindexed, corrupt)."""
+
+    def __init__(self, path):
+        self.path = path
+        try:
+            self._file = open(path, "rb")
+        except OSError as error:
+            raise BagError("%s: cannot open: %s" % (path, error.strerror or error))
+        try:
+            self._read_index()
+        except BagError as error:
+            self._file.close()
+            raise BagError("%s: %s" % (path, error))
+        except (struct.error, ValueError, OSError) as error:
+            self._file.close()
+            raise BagError("%s: corrupt bag (%s)" % (path, error))
+
+    def close(self):
+        self._file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def _read_index(self):
+        size = os.fstat(self._file.fileno()).st_size
+        self.size = size
+        magic = self._file.read(len(MAGIC))
+        if magic != MAGIC:
+            if magic.startswith(b"#ROSBAG V"):
+                raise BagError("unsupported bag version %r (only rosbag v2.0 is read)" % magic.strip().decode())
+            raise BagError("not a rosbag file (it does not start with %r)" % MAGIC.strip().decode())
+        head = self._file.read(4096 + 8)
+        header, _ = next(_records(head, 0, len(head)), (None, None))
+        if header is None:
+            raise BagError("truncated bag header")
+        fields = _fields(header)
+        if fields.get("op") != bytes([OP_BAG_HEADER]):
+            raise BagError("corrupt bag header")
+        index_pos = struct.unpack("<Q", fields["index_pos"])[0]
+        if index_pos == 0:
+            raise BagError("the bag is unindexed (its recording did not close cleanly); "
+                           "repair it with 'rosbag reindex'")
+        if index_pos > size:
+            raise BagError("the bag is truncated (%d bytes; its index should start at byte %d); "
+                           "repair what is left with 'rosbag reindex'" % (size, index_pos))
+        self._file.seek(index_pos)
+        tail = self._file.read()
+        self.connections = {}
+        self.chunks = []    # (position, start time, end time)
+        for header, data in _records(tail):
+            fields = _fields(header)
+            op = fields.get("op", b"\0")[0]
+            if op == OP_CONNECTION:
+                conn = _U32.unpack(fields["conn"])[0]
+                info = _fields(data)
+                self.connections[conn] = Connection(conn, fields["topic"].decode(), info["type"].decode(),
+                                                    info["md5sum"].decode())
+            elif op == OP_CHUNK_INFO:
+                position = struct.unpack("<Q", fields["chunk_pos"])[0]
+                start, end = (_TIME.unpack(fields[k]) for k in ("start_time", "end_time"))
+                self.chunks.append((position, start[0] + 1e-9 * start[1], end[0] + 1e-9 * end[1]))
+        self.chunks.sort()
+        if self.chunks and self.chunks[-1][0] >= index_pos:
+            raise BagError("corrupt index (a chunk lies past the index)")
+
+    def topics(self):
+        """{topic: type} of every connection."""
+        return {c.topic: c.type for c in self.connections.values()}
+
+    def time_span(self):
+        """(start, end) receive time of the bag's messages, (0, 0) when it has none."""
+        if not self.chunks:
+            return 0.0, 0.0
+        return min(c[1] for c in self.chunks), max(c[2] for c in self.chunks)
+
+    def connections_on(self, topic):
+        return [c for c in self.connections.values() if c.topic == topic]
+
+    def chunk_messages(self, connection_ids):
+        """For each chunk in file order: {connection id: [(receive time, data memoryview), …]} of the
+        wanted connections, and the chunk's size in bytes (for progress)."""
+        wanted = set(connection_ids)
+        for position, _, _ in self.chunks:
+            self._file.seek(position)
+            try:
+                chunk = self._read_chunk(position)
+            except (BagError, struct.error, KeyError, OSError, ValueError, EOFError) as error:
+                raise BagError("%s: corrupt chunk at byte %d (%s)" % (self.path, position, error))
+            messages = {conn: [] for conn in wanted}
+            for header, data in chunk:
+                fields = _fields(header)
+                if fields.get("op", b"\0")[0] != OP_MESSAGE:
+                    continue
+                conn = _U32.unpack(fields["conn"])[0]
+                if conn in wanted:
+                    secs, nsecs = _TIME.unpack(fields["time"])
+                    messages[conn].append((secs + 1e-9 * nsecs, data))
+            yield messages, position
+
+    def _read_chunk(self, position):
+        prefix = self._file.read(4)
+        if len(prefix) < 4:
+            raise BagError("chunk past the end of the file")
+        (header_length,) = _U32.unpack(prefix)
+        header = self._file.read(header_length)
+        fields = _fields(header)
+        if fields.get("op", b"\0")[0] != OP_CHUNK:
+            raise BagError("no chunk record where the index puts one")
+        (data_length,) = _U32.unpack(self._file.read(4))
+        data = self._file.read(data_length)
+        if len(data) < data_length:
+            raise BagError("chunk cut short")
+        raw = _decompress(fields["compression"], data, _U32.unpack(fields["size"])[0])
+        return list(_records(raw))
+
+
+def decode_scans(messages):
+    """Decode (receive time, LaserScan bytes) pairs into a ScanChunk. Scans with no beams, with ranges and
+    intensities of different lengths, or that do not decode are dropped and counted by reason."""
+    dropped = {}
+    stamps, counts, rows, ranges, intensities, receive = [], [], [], [], [], []
+    for received, data in messages:
+        try:
+            _, secs, nsecs, frame_length = _HEADER_START.unpack_from(data, 0)
+            offset = 16 + frame_length
+            fields = _SCAN_FIELDS.unpack_from(data, offset)
+            count = fields[7]
+            offset += _SCAN_FIELDS.size
+            scan_ranges = np.frombuffer(data, "<f4", count, offset)
+            offset += 4 * count
+            (intensity_count,) = _U32.unpack_from(data, offset)
+            scan_intensities = np.frombuffer(data, "<f4", intensity_count, offset + 4)
+        except (struct.error, ValueError):
+            dropped[MALFORMED] = dropped.get(MALFORMED, 0) + 1
+            continue
+        if count == 0:
+            dropped[NO_BEAMS] = dropped.get(NO_BEAMS, 0) + 1
+            continue
+        if intensity_count not in (0, count):
+            dropped[LENGTH_MISMATCH] = dropped.get(LENGTH_MISMATCH, 0) + 1
+            continue
+        stamps.append(secs + 1e-9 * nsecs)
+        counts.append(count)
+        rows.append((fields[0], fields[2], fields[3], fields[4]))
+        ranges.append(scan_ranges)
+        intensities.append(scan_intensities if intensity_count else np.zeros(count, dtype="<f4"))
+        receive.append(received)
+    if not stamps:
+        return ScanChunk(empty_batch(), np.zeros(0), dropped)
+    table = np.array(rows, dtype=np.float64)
+    batch = ScanBatch(np.array(stamps), np.array(counts, dtype=np.int64), table[:, 0], table[:, 1],
+                      table[:, 2], table[:, 3], np.concatenate(ranges), np.concatenate(intensities))
+    return ScanChunk(batch, np.array(receive), dropped)
+
+
+def decode_angles(messages, type_name):
+    """Decode (receive time, bytes) pairs of an angle type into (times, raw values) float64 arrays: the
+    header stamp for ServoAngle, the receive time for the unstamped std_msgs types. Undecodable ones are
+    skipped; returns (times, values, skipped)."""
+    times, values = [], []
+    skipped = 0
+    if ANGLE_TYPES[type_name][1]:
+        for _, data in messages:
+            try:
+                _, secs, nsecs, frame_length = _HEADER_START.unpack_from(data, 0)
+                values.append(struct.unpack_from("<f", data, 16 + frame_length)[0])
+            except struct.error:
+                skipped += 1
+                continue
+            times.append(secs + 1e-9 * nsecs)
+    else:
+        value_format = struct.Struct(_UNSTAMPED_FORMAT[type_name])
+        for received, data in messages:
+            try:
+                values.append(value_format.unpack_from(data, 0)[0])
+            except struct.error:
+                skipped += 1
+                continue
+            times.append(received)
+    return np.array(times, dtype=np.float64), np.array(values, dtype=np.float64), skipped

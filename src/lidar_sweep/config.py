@@ -1,0 +1,124 @@
+"""Configuration keys shared by the sweep_assembler node's private parameters, `--config` YAML files and
+bag_to_cloud's flags (DESIGN.md, Configuration keys). One validator for all of them, so a bad value gets the
+same clear message everywhere.
+"""
+import math
+
+from lidar_sweep.geometry import PRESETS
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used; the message names the key and the problem."""
+
+
+DEFAULTS = {
+    "mount": "perpendicular",
+    "servo_axis": None,          # [x, y, z]; None keeps the preset's axis
+    "frame_id": "sweep_base",
+    "servo_lag": 0.0,            # s, the shaft trails its reported angle by this much
+    "servo_zero": 0.0,           # deg, φ0
+    "servo_direction": 1,        # d
+    "mount_xyz": [0.0, 0.0, 0.0],  # m, t_m
+    "mount_rpy": [0.0, 0.0, 0.0],  # deg, applied after the preset's R_m
+    "scan_stamp": "start",       # start | end of the revolution
+    "max_angle_gap": 0.2,        # s, widest gap between angle samples a beam may be interpolated across
+    "range_min": 0.02,           # m
+    "range_max": 12.0,           # m
+    "keep_bearings": [],         # [[from_deg, to_deg], ...]; empty keeps every bearing
+    "voxel_size": 0.0,           # m, 0 = no downsampling
+    "reversal_hysteresis": 2.0,  # deg the servo must move back from an extreme before it counts as a reversal
+    "angle_units": None,         # deg | rad for unstamped angle recordings; None: by message type
+    "min_height": -0.1,          # m, obstacle scan height band (sweep base frame)
+    "max_height": 1.5,
+}
+
+
+def _number(key, value, low=-math.inf, high=math.inf, low_open=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError("%s must be a number, not %r" % (key, value))
+    value = float(value)
+    if not math.isfinite(value) or value < low or value > high or (low_open and value == low):
+        raise ConfigError("%s = %r is out of range (%s%s, %s]" % (key, value, "(" if low_open else "[", low, high))
+    return value
+
+
+def _vector3(key, value):
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        raise ConfigError("%s must be a list of three numbers [x, y, z], not %r" % (key, value))
+    return [_number(key, v) for v in value]
+
+
+def validate(overrides, base=None):
+    """A complete, checked configuration: ``base`` (default DEFAULTS) updated with ``overrides``.
+
+    Unknown keys are refused (a typo would otherwise be silently ignored). Raises ConfigError.
+    """
+    config = dict(DEFAULTS if base is None else base)
+    unknown = sorted(set(overrides) - set(DEFAULTS))
+    if unknown:
+        raise ConfigError("unknown configuration key%s: %s (known: %s)" % (
+            "s" if len(unknown) > 1 else "", ", ".join(unknown), ", ".join(sorted(DEFAULTS))))
+    config.update(overrides)
+    if config["mount"] not in PRESETS:
+        raise ConfigError("mount must be one of %s, not %r" % ("|".join(PRESETS), config["mount"]))
+    if config["servo_axis"] is not None:
+        axis = _vector3("servo_axis", config["servo_axis"])
+        if math.sqrt(sum(v * v for v in axis)) < 1e-9:
+            raise ConfigError("servo_axis must not be the zero vector")
+        config["servo_axis"] = axis
+    if not isinstance(config["frame_id"], str) or not config["frame_id"]:
+        raise ConfigError("frame_id must be a non-empty string, not %r" % (config["frame_id"],))
+    config["servo_lag"] = _number("servo_lag", config["servo_lag"], -1.0, 1.0)
+    config["servo_zero"] = _number("servo_zero", config["servo_zero"], -360.0, 360.0)
+    if config["servo_direction"] not in (1, -1) or isinstance(config["servo_direction"], bool):
+        raise ConfigError("servo_direction must be 1 or -1, not %r" % (config["servo_direction"],))
+    config["servo_direction"] = int(config["servo_direction"])
+    config["mount_xyz"] = _vector3("mount_xyz", config["mount_xyz"])
+    config["mount_rpy"] = _vector3("mount_rpy", config["mount_rpy"])
+    if config["scan_stamp"] not in ("start", "end"):
+        raise ConfigError("scan_stamp must be start or end, not %r" % (config["scan_stamp"],))
+    config["max_angle_gap"] = _number("max_angle_gap", config["max_angle_gap"], 0.0, 60.0, low_open=True)
+    config["range_min"] = _number("range_min", config["range_min"], 0.0)
+    config["range_max"] = _number("range_max", config["range_max"], 0.0, low_open=True)
+    if config["range_max"] <= config["range_min"]:
+        raise ConfigError("range_max (%g) must be greater than range_min (%g)"
+                          % (config["range_max"], config["range_min"]))
+    windows = config["keep_bearings"]
+    if not isinstance(windows, (list, tuple)):
+        raise ConfigError("keep_bearings must be a list of [from_deg, to_deg] pairs, not %r" % (windows,))
+    checked = []
+    for window in windows:
+        if not isinstance(window, (list, tuple)) or len(window) != 2:
+            raise ConfigError("keep_bearings entries must be [from_deg, to_deg] pairs, not %r" % (window,))
+        low, high = (_number("keep_bearings", v, -720.0, 720.0) for v in window)
+        if high <= low:
+            raise ConfigError("keep_bearings window %r is empty: to_deg must exceed from_deg" % (window,))
+        checked.append([low, high])
+    config["keep_bearings"] = checked
+    config["voxel_size"] = _number("voxel_size", config["voxel_size"], 0.0, 100.0)
+    config["reversal_hysteresis"] = _number("reversal_hysteresis", config["reversal_hysteresis"], 0.0, 90.0,
+                                            low_open=True)
+    if config["angle_units"] not in (None, "deg", "rad"):
+        raise ConfigError("angle_units must be deg or rad, not %r" % (config["angle_units"],))
+    config["min_height"] = _number("min_height", config["min_height"])
+    config["max_height"] = _number("max_height", config["max_height"])
+    if config["max_height"] <= config["min_height"]:
+        raise ConfigError("max_height must be greater than min_height")
+    return config
+
+
+def load_yaml(path):
+    """The mapping in a YAML configuration file (unchecked; pass it to validate). Raises ConfigError."""
+    import yaml
+    try:
+        with open(path) as stream:
+            data = yaml.safe_load(stream)
+    except OSError as error:
+        raise ConfigError("cannot read config %s: %s" % (path, error.strerror or error))
+    except yaml.YAMLError as error:
+        raise ConfigError("config %s is not valid YAML: %s" % (path, error))
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError("config %s must hold a mapping of keys, not %s" % (path, type(data).__name__))
+    return data

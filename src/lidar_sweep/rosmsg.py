@@ -1,0 +1,67 @@
+"""Conversions between the core's arrays and ROS messages (the only core-side module that imports ROS
+message classes). PointCloud2 is built straight from the structured NumPy array: no per-point packing."""
+import numpy as np
+from sensor_msgs.msg import PointCloud2, PointField
+
+from lidar_sweep.bagread import LENGTH_MISMATCH, NO_BEAMS
+from lidar_sweep.cloud import FIELDS, POINT_DTYPE, Cloud
+from lidar_sweep.timing import ScanBatch
+
+_POINT_FIELDS = [PointField(name=name, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+                 for i, name in enumerate(FIELDS)]
+
+
+def to_ros_time(seconds):
+    """rospy.Time of a float seconds value, rounded to the nanosecond."""
+    import rospy
+    nanoseconds = int(round(seconds * 1e9))
+    return rospy.Time(nanoseconds // 1000000000, nanoseconds % 1000000000)
+
+
+def cloud_to_msg(cloud, seq=0):
+    """PointCloud2 (fields x, y, z, intensity, t as float32; stamp = the first point's time)."""
+    msg = PointCloud2()
+    msg.header.seq = seq
+    msg.header.stamp = to_ros_time(cloud.stamp)
+    msg.header.frame_id = cloud.frame_id
+    msg.height = 1
+    msg.width = cloud.size
+    msg.fields = _POINT_FIELDS
+    msg.is_bigendian = False
+    msg.point_step = POINT_DTYPE.itemsize
+    msg.row_step = POINT_DTYPE.itemsize * cloud.size
+    msg.is_dense = True
+    msg.data = cloud.structured().tobytes()
+    return msg
+
+
+def msg_to_cloud(msg):
+    """A Cloud from a PointCloud2 with float32 fields x, y, z, intensity, t (as cloud_to_msg writes)."""
+    names = [f.name for f in msg.fields]
+    if any(n not in names for n in FIELDS):
+        raise ValueError("PointCloud2 lacks fields %s" % [n for n in FIELDS if n not in names])
+    dtype = np.dtype({"names": [f.name for f in msg.fields if f.name in FIELDS],
+                      "formats": ["<f4"] * len(FIELDS),
+                      "offsets": [f.offset for f in msg.fields if f.name in FIELDS],
+                      "itemsize": msg.point_step})
+    rows = np.frombuffer(msg.data, dtype=dtype, count=msg.width * msg.height)
+    points = np.stack([rows["x"], rows["y"], rows["z"]], axis=1).astype(np.float64)
+    return Cloud(points, rows["intensity"].copy(), msg.header.stamp.to_sec() + rows["t"].astype(np.float64),
+                 msg.header.frame_id)
+
+
+def batch_from_scan(scan):
+    """A one-scan ScanBatch straight from a LaserScan's fields (the live node's path), or a reason string
+    when the scan cannot be used."""
+    count = len(scan.ranges)
+    if count == 0:
+        return NO_BEAMS
+    if len(scan.intensities) not in (0, count):
+        return LENGTH_MISMATCH
+    ranges = np.asarray(scan.ranges, dtype=np.float32)
+    intensities = (np.asarray(scan.intensities, dtype=np.float32) if len(scan.intensities)
+                   else np.zeros(count, dtype=np.float32))
+    row = lambda v: np.array([v], dtype=np.float64)  # noqa: E731
+    return ScanBatch(row(scan.header.stamp.to_sec()), np.array([count], dtype=np.int64), row(scan.angle_min),
+                     row(scan.angle_increment), row(scan.time_increment), row(scan.scan_time), ranges,
+                     intensities)

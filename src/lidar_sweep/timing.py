@@ -1,0 +1,113 @@
+"""Per-beam timing and servo-angle interpolation (DESIGN.md, Timing), vectorised over many scans at once.
+
+A batch of scans is held as concatenated beams plus one row per scan (see ScanBatch): the LD19's beam count
+changes every revolution, so every per-beam quantity is derived from each scan's own header fields.
+"""
+from typing import NamedTuple
+
+import numpy as np
+
+
+class ScanBatch(NamedTuple):
+    """Several LaserScans, their beams concatenated. Per scan: ``stamp`` (s), ``counts`` (beams),
+    ``angle_min``, ``angle_increment``, ``time_increment``, ``scan_time``; per beam: ``ranges``,
+    ``intensities`` (float32, zeros where a scan had none)."""
+    stamp: np.ndarray
+    counts: np.ndarray
+    angle_min: np.ndarray
+    angle_increment: np.ndarray
+    time_increment: np.ndarray
+    scan_time: np.ndarray
+    ranges: np.ndarray
+    intensities: np.ndarray
+
+    @property
+    def size(self):
+        return int(self.stamp.size)
+
+    def scan_of_beam(self):
+        """Index of the scan each beam belongs to."""
+        return np.repeat(np.arange(self.size), self.counts)
+
+    def beam_index(self):
+        """Index of each beam within its own scan (0 … count−1)."""
+        starts = np.cumsum(self.counts) - self.counts
+        return np.arange(int(self.counts.sum())) - np.repeat(starts, self.counts)
+
+    def bearings(self):
+        """a_i = angle_min + i·angle_increment, per beam."""
+        return (np.repeat(self.angle_min, self.counts)
+                + self.beam_index() * np.repeat(self.angle_increment, self.counts))
+
+    def select(self, scan_mask):
+        """The batch of the scans where ``scan_mask`` is true."""
+        beam_mask = np.repeat(scan_mask, self.counts)
+        return ScanBatch(self.stamp[scan_mask], self.counts[scan_mask], self.angle_min[scan_mask],
+                         self.angle_increment[scan_mask], self.time_increment[scan_mask],
+                         self.scan_time[scan_mask], self.ranges[beam_mask], self.intensities[beam_mask])
+
+    @classmethod
+    def concatenate(cls, batches):
+        batches = [b for b in batches if b.size]
+        if not batches:
+            return empty_batch()
+        return cls(*(np.concatenate([b[i] for b in batches]) for i in range(len(cls._fields))))
+
+
+def empty_batch():
+    f8 = np.zeros(0)
+    f4 = np.zeros(0, dtype=np.float32)
+    return ScanBatch(f8, np.zeros(0, dtype=np.int64), f8, f8, f8, f8, f4, f4)
+
+
+def scan_duration(batch):
+    """Time from each scan's first beam to its last: scan_time when set, else (count − 1)·time_increment."""
+    from_increments = np.maximum(batch.counts - 1, 0) * batch.time_increment
+    return np.where(batch.scan_time > 0, batch.scan_time, from_increments)
+
+
+def first_beam_times(batch, scan_stamp):
+    """Time of each scan's first beam: the stamp itself (``start``) or stamp − scan_time (``end``)."""
+    if scan_stamp == "start":
+        return np.asarray(batch.stamp, dtype=np.float64)
+    if scan_stamp == "end":
+        return batch.stamp - scan_duration(batch)
+    raise ValueError("scan_stamp must be start or end, not %r" % (scan_stamp,))
+
+
+def last_beam_times(batch, scan_stamp):
+    """Time of each scan's last beam."""
+    return first_beam_times(batch, scan_stamp) + np.maximum(batch.counts - 1, 0) * batch.time_increment
+
+
+def beam_times(batch, scan_stamp):
+    """t_i = t_first + i·time_increment for every beam of the batch (float64 seconds)."""
+    return (np.repeat(first_beam_times(batch, scan_stamp), batch.counts)
+            + batch.beam_index() * np.repeat(batch.time_increment, batch.counts))
+
+
+def interpolate_angles(sample_times, sample_angles, query_times, max_gap):
+    """Servo angle at each query time by linear interpolation between the samples around it.
+
+    ``sample_times`` must be sorted. Returns (angles, ok): ok is false where a query lies before the first
+    sample, after the last, or between two samples more than ``max_gap`` seconds apart; angles are never
+    extrapolated (their value there is NaN).
+    """
+    query_times = np.asarray(query_times, dtype=np.float64)
+    angles = np.full(query_times.shape, np.nan)
+    if len(sample_times) == 0:
+        return angles, np.zeros(query_times.shape, dtype=bool)
+    right = np.searchsorted(sample_times, query_times, side="right")
+    exact_last = query_times == sample_times[-1]
+    right = np.where(exact_last, len(sample_times) - 1, right)
+    ok = (right > 0) & (right < len(sample_times))
+    left = np.clip(right - 1, 0, len(sample_times) - 1)
+    right = np.clip(right, 0, len(sample_times) - 1)
+    gap = sample_times[right] - sample_times[left]
+    ok &= gap <= max_gap
+    t0 = sample_times[left[ok]]
+    span = gap[ok]
+    weight = np.divide(query_times[ok] - t0, span, out=np.zeros(span.shape), where=span > 0)
+    a0 = sample_angles[left[ok]]
+    angles[ok] = a0 + weight * (sample_angles[right[ok]] - a0)
+    return angles, ok

@@ -1,0 +1,301 @@
+"""bag_to_cloud: a sweep recording (rosbag) in, a 3D point cloud out (DESIGN.md, bag_to_cloud).
+
+    rosrun lidar_sweep bag_to_cloud IN.bag -o OUT.ply [--per-sweep] [--bag-out OUT.bag] [--preview OUT.png]
+
+A thin front end: the bag is read by lidar_sweep.bagread, everything else is lidar_sweep.assembler.
+Exit status 0 on success, 2 on bad arguments or unreadable input, with one message on stderr.
+"""
+import argparse
+import math
+import os
+import sys
+import time
+
+from lidar_sweep import bagread, config as configuration
+from lidar_sweep.assembler import SweepAssembler
+from lidar_sweep.cloud import Cloud
+from lidar_sweep.cloud_io import CLOUD_SUFFIXES, AtomicPath, OutputError, check_output_path, render_preview, \
+    write_cloud
+from lidar_sweep.filters import voxel_downsample
+from lidar_sweep.progress import Progress
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class InputError(Exception):
+    """Bad arguments or unusable input: printed as one line, exit status 2."""
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="bag_to_cloud",
+        description="Turn a recording of a servo-swept 2D LiDAR (LaserScan + servo angle) into a 3D point "
+                    "cloud: one merged PLY/PCD file, or one file per sweep pass.",
+        epilog="Student-project recordings (servo angle as std_msgs/UInt16 degrees 0-180 with 90 at the "
+               "centre, scans stamped at the end of each revolution by the manufacturer's driver): "
+               "--angle-units deg --scan-stamp end --servo-zero -90. Exit status: 0 success, 2 bad arguments "
+               "or unreadable input.")
+    parser.add_argument("bag", metavar="IN.bag", help="rosbag v2 recording")
+    parser.add_argument("-o", "--output", metavar="OUT.ply|OUT.pcd", required=True,
+                        help="cloud file to write (format by suffix); with --per-sweep the files are numbered "
+                             "OUT_000.ply, OUT_001.ply, ...")
+    parser.add_argument("--mount", choices=("perpendicular", "parallel"), help="mount preset (default: "
+                        "from --config, else perpendicular)")
+    parser.add_argument("--config", metavar="FILE.yaml", help="configuration keys as the sweep_assembler "
+                        "node's private parameters (mount, servo_lag, mount_xyz, ...); flags override it")
+    parser.add_argument("--scan-topic", default="/scan", help="LaserScan topic (default %(default)s)")
+    parser.add_argument("--angle-topic", default="/servo/angle", help="servo angle topic (default "
+                        "%(default)s): lidar_sweep/ServoAngle, or std_msgs/UInt16|Float32|Float64")
+    parser.add_argument("--angle-units", choices=("deg", "rad"), help="units of the angle values (default: "
+                        "rad for ServoAngle, deg for the unstamped std_msgs types)")
+    parser.add_argument("--servo-lag", type=float, metavar="SECONDS", help="time by which the shaft trails "
+                        "its reported angle")
+    parser.add_argument("--servo-zero", type=float, metavar="DEG", help="servo zero offset φ0 in degrees")
+    parser.add_argument("--scan-stamp", choices=("start", "end"), help="what a scan's header.stamp marks: "
+                        "its first beam (start, as ld19_driver stamps) or the end of the revolution (end, as "
+                        "the manufacturer's driver stamps)")
+    parser.add_argument("--voxel", type=float, metavar="METRES", help="voxel downsampling edge (0 = off)")
+    parser.add_argument("--per-sweep", action="store_true", help="one file per sweep pass, numbered")
+    parser.add_argument("--bag-out", metavar="OUT.bag", help="also write the clouds as PointCloud2 on "
+                        "/sweep/cloud to this bag")
+    parser.add_argument("--preview", metavar="OUT.png", help="also render a picture of the merged cloud")
+    parser.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
+                        help="progress bar on stderr (auto: when stderr is a terminal)")
+    parser.add_argument("--quiet", action="store_true", help="print no summary")
+    return parser
+
+
+def load_configuration(args):
+    overrides = {}
+    if args.config:
+        overrides.update(configuration.load_yaml(args.config))
+    for key, value in (("mount", args.mount), ("servo_lag", args.servo_lag), ("servo_zero", args.servo_zero),
+                       ("scan_stamp", args.scan_stamp), ("voxel_size", args.voxel),
+                       ("angle_units", args.angle_units)):
+        if value is not None:
+            overrides[key] = value
+    return configuration.validate(overrides)
+
+
+def per_sweep_path(output, index):
+    stem, suffix = os.path.splitext(output)
+    return "%s_%03d%s" % (stem, index, suffix)
+
+
+def check_topics(reader, args):
+    """(scan connection ids, angle connection ids, angle type) or InputError naming what is wrong."""
+    topics = reader.topics()
+    listing = ", ".join("%s (%s)" % item for item in sorted(topics.items())) or "none"
+    scans = reader.connections_on(args.scan_topic)
+    if not scans:
+        raise InputError("%s: no topic %s in the bag (its topics: %s); name the scan topic with --scan-topic"
+                         % (args.bag, args.scan_topic, listing))
+    for conn in scans:
+        if (conn.type, conn.md5sum) != bagread.LASER_SCAN:
+            raise InputError("%s: topic %s has type %s, not sensor_msgs/LaserScan"
+                             % (args.bag, args.scan_topic, conn.type))
+    angles = reader.connections_on(args.angle_topic)
+    if not angles:
+        raise InputError("%s: no topic %s in the bag (its topics: %s); name the angle topic with "
+                         "--angle-topic" % (args.bag, args.angle_topic, listing))
+    types = {c.type for c in angles}
+    if len(types) > 1:
+        raise InputError("%s: topic %s carries several types (%s)" % (args.bag, args.angle_topic,
+                                                                     ", ".join(sorted(types))))
+    angle_type = types.pop()
+    if angle_type not in bagread.ANGLE_TYPES:
+        raise InputError("%s: angle topic %s has type %s; expected one of %s" % (
+            args.bag, args.angle_topic, angle_type, ", ".join(sorted(bagread.ANGLE_TYPES))))
+    for conn in angles:
+        if conn.md5sum != bagread.ANGLE_TYPES[angle_type][0]:
+            raise InputError("%s: topic %s has a %s of another definition (md5 %s)"
+                             % (args.bag, args.angle_topic, angle_type, conn.md5sum))
+    return [c.id for c in scans], [c.id for c in angles], angle_type
+
+
+class Outputs:
+    """Everything bag_to_cloud writes, staged under temporary names and committed together at the end, so
+    a failure leaves no file half-written (and no partial set of per-sweep files)."""
+
+    def __init__(self, args):
+        self.args = args
+        self.staged = []       # AtomicPath objects to commit
+        self.merged = []       # clouds for the merged output / preview
+        self.bag = None
+        self.bag_path = None
+        self.files = []
+        self.messages = 0
+
+    def open(self):
+        if self.args.bag_out:
+            import rosbag
+            self.bag_path = AtomicPath(self.args.bag_out)
+            self.staged.append(self.bag_path)
+            self.bag = rosbag.Bag(self.bag_path.temp, "w")
+
+    def add(self, sweep_pass):
+        cloud = sweep_pass.cloud
+        if self.args.per_sweep:
+            path = per_sweep_path(self.args.output, sweep_pass.index)
+            staged = AtomicPath(path)
+            self.staged.append(staged)
+            write_cloud(staged.temp, cloud)
+            self.files.append(path)
+        if self.bag is not None:
+            from lidar_sweep.rosmsg import cloud_to_msg, to_ros_time
+            end = float(cloud.times.max())
+            self.bag.write("/sweep/cloud", cloud_to_msg(cloud, seq=self.messages), to_ros_time(end))
+            self.messages += 1
+        self.merged.append(cloud)
+
+    def finish(self, voxel_size):
+        merged = Cloud.concatenate(self.merged)
+        if voxel_size > 0 and merged.size:
+            merged = Cloud(*voxel_downsample(merged.points, voxel_size, merged.intensity, merged.times),
+                           merged.frame_id)
+        if not self.args.per_sweep:
+            staged = AtomicPath(self.args.output)
+            self.staged.append(staged)
+            write_cloud(staged.temp, merged)
+            self.files.append(self.args.output)
+        if self.args.preview:
+            staged = AtomicPath(self.args.preview)
+            self.staged.append(staged)
+            render_preview(staged.temp, merged)
+            self.files.append(self.args.preview)
+        if self.bag is not None:
+            self.bag.close()
+            self.bag = None
+            self.files.append(self.args.bag_out)
+        for staged in self.staged:
+            staged.commit()
+        self.staged = []
+        return merged
+
+    def abandon(self):
+        if self.bag is not None:
+            self.bag.close()
+        for staged in self.staged:
+            staged.__exit__(None, None, None)
+
+
+def convert(args, config, progress):
+    """Read, assemble and write. Returns the summary lines."""
+    started = time.perf_counter()
+    reader = bagread.BagReader(args.bag)
+    try:
+        scan_ids, angle_ids, angle_type = check_topics(reader, args)
+        units = config["angle_units"] or ("rad" if bagread.ANGLE_TYPES[angle_type][1] else "deg")
+        to_radians = math.pi / 180.0 if units == "deg" else 1.0
+        assembler = SweepAssembler(config)
+        outputs = Outputs(args)
+        angle_count = skipped_angles = 0
+        passes = []
+        try:
+            outputs.open()
+            progress.start(reader.size)
+            for messages, position in reader.chunk_messages(scan_ids + angle_ids):
+                for conn in angle_ids:
+                    times, values, skipped = bagread.decode_angles(messages[conn], angle_type)
+                    assembler.add_angles(times, values * to_radians)
+                    angle_count += times.size
+                    skipped_angles += skipped
+                for conn in scan_ids:
+                    chunk = bagread.decode_scans(messages[conn])
+                    for reason, count in chunk.dropped.items():
+                        assembler.count_dropped(reason, count)
+                    assembler.add_scans(chunk.batch)
+                for sweep_pass in assembler.process():
+                    outputs.add(sweep_pass)
+                    passes.append(sweep_pass)
+                progress.update(position)
+            for sweep_pass in assembler.process(final=True):
+                outputs.add(sweep_pass)
+                passes.append(sweep_pass)
+            progress.done()
+            if not passes:
+                raise InputError(no_points_reason(args, assembler, angle_count))
+            merged = outputs.finish(config["voxel_size"])
+        except BaseException:
+            progress.done()
+            outputs.abandon()
+            raise
+    finally:
+        reader.close()
+    elapsed = time.perf_counter() - started
+    return summary(args, config, assembler, passes, merged, outputs.files, angle_type, units, angle_count,
+                   skipped_angles, elapsed)
+
+
+def no_points_reason(args, assembler, angle_count):
+    scans = assembler.scans
+    if not scans.get("read"):
+        return "%s: no LaserScan on %s" % (args.bag, args.scan_topic)
+    if not angle_count:
+        return "%s: no servo angle message on %s, so no scan can be placed" % (args.bag, args.angle_topic)
+    return "%s: no point could be made: all %d scans were dropped (%s)" % (
+        args.bag, scans["read"], format_reasons(scans, exclude=("read", "used")))
+
+
+def format_reasons(counts, exclude):
+    items = [(k, v) for k, v in sorted(counts.items()) if k not in exclude and v]
+    return ", ".join("%s: %d" % item for item in items) or "none"
+
+
+def summary(args, config, assembler, passes, merged, files, angle_type, units, angle_count, skipped_angles,
+            elapsed):
+    scans, beams = assembler.scans, assembler.beams
+    read = scans.get("read", 0)
+    used = scans.get("used", 0)
+    complete = sum(1 for p in passes if p.complete)
+    first = min(float(p.cloud.times.min()) for p in passes)
+    last = max(float(p.cloud.times.max()) for p in passes)
+    lines = [
+        "bag_to_cloud: %s -> %s" % (args.bag, ", ".join(files) if len(files) < 6 else
+                                    "%s ... (%d files)" % (files[0], len(files))),
+        "  mount: %s, servo lag %.4f s, scan stamp %s, angles %s in %s on %s" % (
+            config["mount"], config["servo_lag"], config["scan_stamp"], angle_type, units, args.angle_topic),
+        "  scans: %d read, %d used, %d dropped (%s)" % (read, used, read - used,
+                                                          format_reasons(scans, ("read", "used"))),
+        "  beams: %d, %d made points; without a point: %s" % (
+            beams.get("total", 0), beams.get("used", 0), format_reasons(beams, ("total", "used"))),
+        "  angle samples: %d%s" % (angle_count, " (%d undecodable, skipped)" % skipped_angles
+                                   if skipped_angles else ""),
+        "  sweeps: %d passes (%d complete between two reversals), %d reversals" % (
+            len(passes), complete, len(assembler.reversals)),
+        "  points: %d%s" % (merged.size, " after %.3f m voxels" % config["voxel_size"]
+                            if config["voxel_size"] > 0 else ""),
+        "  time span: %.3f s (%.3f to %.3f)" % (last - first, first, last),
+        "  took %.2f s (%.0f scans/s)" % (elapsed, read / elapsed if elapsed > 0 else float("nan")),
+    ]
+    return lines
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = load_configuration(args)
+        if not os.path.exists(args.bag):
+            raise InputError("%s: no such file" % args.bag)
+        check_output_path(args.output, CLOUD_SUFFIXES)
+        if args.bag_out:
+            check_output_path(args.bag_out, (".bag",))
+        if args.preview:
+            check_output_path(args.preview, (".png",))
+        progress = Progress(enabled={"always": True, "never": False}.get(args.progress, sys.stderr.isatty()))
+        lines = convert(args, config, progress)
+    except (InputError, configuration.ConfigError, bagread.BagError, OutputError) as error:
+        print("bag_to_cloud: error: %s" % error, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("bag_to_cloud: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    if not args.quiet:
+        print("\n".join(lines))
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
