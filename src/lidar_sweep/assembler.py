@@ -169,28 +169,34 @@ class SweepAssembler:
 
     def _project(self, batch):
         config = self.config
-        times = timing.beam_times(batch, config["scan_stamp"])
-        bearings = batch.bearings()
-        scan_of_beam = batch.scan_of_beam()
         in_range = filters.valid_ranges(batch.ranges, config["range_min"], config["range_max"])
-        candidate = in_range & filters.bearing_mask(bearings, config["keep_bearings"])
-        lagged = times[candidate] - self.lag
-        angles, has_angle = timing.interpolate_angles(self._angle_times, self._angle_values, lagged,
+        # Per-beam time and bearing only for the beams that can make a point.
+        beams = np.flatnonzero(in_range)
+        scan_of_beam = np.repeat(np.arange(batch.size), batch.counts)[beams]
+        index_in_scan = beams - (np.cumsum(batch.counts) - batch.counts)[scan_of_beam]
+        first = timing.first_beam_times(batch, config["scan_stamp"])
+        times = first[scan_of_beam] + index_in_scan * batch.time_increment[scan_of_beam]
+        bearings = batch.angle_min[scan_of_beam] + index_in_scan * batch.angle_increment[scan_of_beam]
+        if config["keep_bearings"]:
+            kept = filters.bearing_mask(bearings, config["keep_bearings"])
+            beams, scan_of_beam, times, bearings = beams[kept], scan_of_beam[kept], times[kept], bearings[kept]
+        angles, has_angle = timing.interpolate_angles(self._angle_times, self._angle_values, times - self.lag,
                                                       config["max_angle_gap"])
-        passes = pass_index(self.reversals, lagged[has_angle])
+        passes = pass_index(self.reversals, times[has_angle] - self.lag)
         late = passes < self._next_pass
-        use = np.flatnonzero(candidate)[has_angle][~late]
+        use = np.flatnonzero(has_angle)[~late]     # indices into the candidate beams
 
-        self.beams.add("total", times.size)
-        self.beams.add("invalid range", times.size - int(in_range.sum()))
-        self.beams.add("outside bearing windows", int(in_range.sum()) - int(candidate.sum()))
-        self.beams.add("no servo angle", int(candidate.sum()) - int(has_angle.sum()))
+        total, valid = int(batch.ranges.size), int(in_range.sum())
+        self.beams.add("total", total)
+        self.beams.add("invalid range", total - valid)
+        self.beams.add("outside bearing windows", valid - beams.size)
+        self.beams.add("no servo angle", beams.size - int(has_angle.sum()))
         self.beams.add("late", int(late.sum()))
         self.beams.add("used", use.size)
 
         per_scan = np.bincount(scan_of_beam[use], minlength=batch.size)
-        with_candidates = np.bincount(scan_of_beam[candidate], minlength=batch.size)
-        with_angle = np.bincount(scan_of_beam[np.flatnonzero(candidate)[has_angle]], minlength=batch.size)
+        with_candidates = np.bincount(scan_of_beam, minlength=batch.size)
+        with_angle = np.bincount(scan_of_beam[has_angle], minlength=batch.size)
         self.scans.add("used", int(np.count_nonzero(per_scan)))
         self.scans.add(NO_VALID_RANGE, int(np.count_nonzero(with_candidates == 0)))
         self.scans.add(NO_ANGLE, int(np.count_nonzero((with_candidates > 0) & (with_angle == 0))))
@@ -198,9 +204,9 @@ class SweepAssembler:
         if not use.size:
             return
 
-        points = self.mount.project(batch.ranges[use], bearings[use], angles[has_angle][~late])
+        points = self.mount.project(batch.ranges[beams[use]], bearings[use], angles[use])
         passes = passes[~late]
-        intensity = batch.intensities[use]
+        intensity = batch.intensities[beams[use]]
         beam_times = times[use]
         order = np.argsort(passes, kind="stable")
         bounds = np.flatnonzero(np.diff(passes[order])) + 1

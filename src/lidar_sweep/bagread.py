@@ -199,33 +199,25 @@ class BagReader:
         return [c for c in self.connections.values() if c.topic == topic]
 
     def chunk_messages(self, connection_ids):
-        """For each chunk in file order: {connection id: [(receive time, data memoryview), …]} of the
-        wanted connections, and the chunk's size in bytes (for progress)."""
+        """For each chunk in file order: ({connection id: [(receive time, data), …]} of the wanted
+        connections, the chunk's position in the file, for progress)."""
         wanted = set(connection_ids)
         for position, _, _ in self.chunks:
-            self._file.seek(position)
             try:
-                chunk = self._read_chunk(position)
+                raw = self._read_chunk(position)
+                messages = _chunk_messages(raw, wanted)
             except (BagError, struct.error, KeyError, OSError, ValueError, EOFError) as error:
                 raise BagError("%s: corrupt chunk at byte %d (%s)" % (self.path, position, error))
-            messages = {conn: [] for conn in wanted}
-            for header, data in chunk:
-                fields = _fields(header)
-                if fields.get("op", b"\0")[0] != OP_MESSAGE:
-                    continue
-                conn = _U32.unpack(fields["conn"])[0]
-                if conn in wanted:
-                    secs, nsecs = _TIME.unpack(fields["time"])
-                    messages[conn].append((secs + 1e-9 * nsecs, data))
             yield messages, position
 
     def _read_chunk(self, position):
+        """The decompressed records of the chunk at ``position``."""
+        self._file.seek(position)
         prefix = self._file.read(4)
         if len(prefix) < 4:
             raise BagError("chunk past the end of the file")
         (header_length,) = _U32.unpack(prefix)
-        header = self._file.read(header_length)
-        fields = _fields(header)
+        fields = _fields(self._file.read(header_length))
         if fields.get("op", b"\0")[0] != OP_CHUNK:
             raise BagError("no chunk record where the index puts one")
         (data_length,) = _U32.unpack(self._file.read(4))
@@ -233,7 +225,48 @@ class BagReader:
         if len(data) < data_length:
             raise BagError("chunk cut short")
         raw = _decompress(fields["compression"], data, _U32.unpack(fields["size"])[0])
-        return list(_records(raw))
+        if len(raw) != _U32.unpack(fields["size"])[0]:
+            raise BagError("chunk decompresses to %d bytes, not the %d its header says"
+                           % (len(raw), _U32.unpack(fields["size"])[0]))
+        return bytes(raw)
+
+
+def _chunk_messages(raw, wanted):
+    """{connection: [(receive time, data bytes), …]} of the message records in a decompressed chunk.
+
+    The hot loop of reading a bag: it parses a record header's fields only as far as a message needs
+    (op, conn, time) without building a dict per record.
+    """
+    messages = {conn: [] for conn in wanted}
+    unpack_u32 = _U32.unpack_from
+    unpack_time = _TIME.unpack_from
+    offset, end = 0, len(raw)
+    while offset < end:
+        (header_length,) = unpack_u32(raw, offset)
+        header_end = offset + 4 + header_length
+        (data_length,) = unpack_u32(raw, header_end)
+        data_start = header_end + 4
+        data_end = data_start + data_length
+        if data_end > end:
+            raise BagError("record overruns its chunk")
+        op = conn = stamp = None
+        field = offset + 4
+        while field < header_end:
+            (length,) = unpack_u32(raw, field)
+            field += 4
+            if raw.startswith(b"op=", field):
+                op = raw[field + 3]
+            elif raw.startswith(b"conn=", field):
+                (conn,) = unpack_u32(raw, field + 5)
+            elif raw.startswith(b"time=", field):
+                stamp = unpack_time(raw, field + 5)
+            field += length
+        if op == OP_MESSAGE and conn in wanted:
+            if stamp is None:
+                raise BagError("message record without a time")
+            messages[conn].append((stamp[0] + 1e-9 * stamp[1], raw[data_start:data_end]))
+        offset = data_end
+    return messages
 
 
 def decode_scans(messages):

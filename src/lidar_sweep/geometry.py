@@ -11,6 +11,8 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 PRESETS = ("perpendicular", "parallel")
+# The rows of Mount._projection_matrix: (laser-plane factor, angular factor) of each product.
+_BASIS = tuple((f, g) for f in ("x", "y", "1") for g in ("1", "sin", "1-cos"))
 
 
 def rotation_about_axis(axis, angle):
@@ -89,11 +91,46 @@ class Mount(NamedTuple):
         """
         ranges = np.asarray(ranges, dtype=np.float64)
         bearings = np.asarray(bearings, dtype=np.float64)
-        in_laser = np.empty((ranges.size, 3))
-        in_laser[:, 0] = ranges * np.cos(bearings)
-        in_laser[:, 1] = ranges * np.sin(bearings)
-        in_laser[:, 2] = 0.0
-        return self._sweep(in_laser @ self.rotation.T + self.offset, servo_angles)
+        theta = self.direction * np.asarray(servo_angles, dtype=np.float64) + self.zero
+        # R(u, θ) = I + sin θ·K + (1 − cos θ)·K², so each coordinate of p is a fixed combination of the nine
+        # products of (x, y, 1) with (1, sin θ, 1 − cos θ), x and y being the beam in the laser plane. Only
+        # the products with a non-zero coefficient are formed (a preset needs four), and the trigonometry is
+        # done in float32, whose error (< 1 µm at 12 m) is far below the sensor's millimetre.
+        bearings32 = bearings.astype(np.float32)
+        theta32 = theta.astype(np.float32)
+        factors = {"x": ranges * np.cos(bearings32), "y": ranges * np.sin(bearings32)}
+        sin_theta = np.sin(theta32).astype(np.float64)
+        one_minus_cos = 1.0 - np.cos(theta32).astype(np.float64)
+        coefficients = self._projection_matrix()
+        columns = np.zeros((3, ranges.size))   # coordinate-major: each row is contiguous
+        for row, (factor, angular) in enumerate(_BASIS):
+            used = np.abs(coefficients[row]) > 1e-12
+            if not used.any():
+                continue
+            term = factors.get(factor)
+            if angular == "sin":
+                term = sin_theta if term is None else term * sin_theta
+            elif angular == "1-cos":
+                term = one_minus_cos if term is None else term * one_minus_cos
+            for column in np.flatnonzero(used):
+                coefficient = coefficients[row, column]
+                if term is None:
+                    columns[column] += coefficient
+                elif coefficient == 1.0:
+                    columns[column] += term
+                else:
+                    columns[column] += coefficient * term
+        return columns.T
+
+    def _projection_matrix(self):
+        """9×3 coefficients of project's basis: for each of R_m's x column, y column and t_m, the vector
+        itself, K times it and K² times it (K the cross-product matrix of the axis)."""
+        u = self.axis
+        k = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+        rows = []
+        for vector in (self.rotation[:, 0], self.rotation[:, 1], self.offset):
+            rows += [vector, k @ vector, k @ (k @ vector)]
+        return np.array(rows)
 
     def _sweep(self, q, servo_angles):
         """Rotate each row of q about the servo axis by d·φ + φ0 (Rodrigues' formula, vectorised)."""

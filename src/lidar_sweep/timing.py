@@ -90,24 +90,22 @@ def interpolate_angles(sample_times, sample_angles, query_times, max_gap):
     """Servo angle at each query time by linear interpolation between the samples around it.
 
     ``sample_times`` must be sorted. Returns (angles, ok): ok is false where a query lies before the first
-    sample, after the last, or between two samples more than ``max_gap`` seconds apart; angles are never
-    extrapolated (their value there is NaN).
+    sample, after the last, or strictly between two samples more than ``max_gap`` seconds apart; angles are
+    never extrapolated (their value there is NaN).
     """
+    sample_times = np.asarray(sample_times, dtype=np.float64)
     query_times = np.asarray(query_times, dtype=np.float64)
-    angles = np.full(query_times.shape, np.nan)
-    if len(sample_times) == 0:
-        return angles, np.zeros(query_times.shape, dtype=bool)
-    right = np.searchsorted(sample_times, query_times, side="right")
-    exact_last = query_times == sample_times[-1]
-    right = np.where(exact_last, len(sample_times) - 1, right)
-    ok = (right > 0) & (right < len(sample_times))
-    left = np.clip(right - 1, 0, len(sample_times) - 1)
-    right = np.clip(right, 0, len(sample_times) - 1)
-    gap = sample_times[right] - sample_times[left]
-    ok &= gap <= max_gap
-    t0 = sample_times[left[ok]]
-    span = gap[ok]
-    weight = np.divide(query_times[ok] - t0, span, out=np.zeros(span.shape), where=span > 0)
-    a0 = sample_angles[left[ok]]
-    angles[ok] = a0 + weight * (sample_angles[right[ok]] - a0)
+    if sample_times.size == 0:
+        return np.full(query_times.shape, np.nan), np.zeros(query_times.shape, dtype=bool)
+    ok = (query_times >= sample_times[0]) & (query_times <= sample_times[-1])
+    wide = np.flatnonzero(np.diff(sample_times) > max_gap)
+    if wide.size:
+        # The wide gaps are few: mark the queries strictly inside one by their place among its ends.
+        ends = np.empty(2 * wide.size)
+        ends[0::2], ends[1::2] = sample_times[wide], sample_times[wide + 1]
+        inside = (np.searchsorted(ends, query_times, side="left") % 2 == 1) & (
+            np.searchsorted(ends, query_times, side="right") % 2 == 1)
+        ok &= ~inside
+    angles = np.interp(query_times, sample_times, sample_angles)
+    angles[~ok] = np.nan
     return angles, ok
