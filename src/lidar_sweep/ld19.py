@@ -1,0 +1,566 @@
+"""LDROBOT LD19 / LD06 protocol core, ROS-free: packet parser, sensor clock, revolutions, LaserScan geometry.
+
+The pipeline, each stage a small class that can be tested on its own:
+
+    bytes --Ld19Parser--> PacketBatch --Ld19Driver (SensorClock, RevolutionAssembler)--> Revolution
+          --revolution_to_scan--> ScanData (the fields of a sensor_msgs/LaserScan, as plain numbers and arrays)
+
+Packet (47 bytes, little-endian): 0x54 0x2C, u16 speed (deg/s), u16 start angle (0.01 deg), 12 x (u16 distance mm,
+u8 intensity), u16 end angle (0.01 deg), u16 timestamp (ms, wraps at 30000), u8 CRC8 (poly 0x4D) of bytes 0..45.
+Sensor angles increase clockwise (seen from above); ROS angles (REP-103) increase counter-clockwise, so a ROS
+bearing is a = 360 deg - sensor angle.
+
+Timing model (documented in docs/ld19_driver.md): the sensor starts sending a packet when its last point is
+measured. The host knows only when bytes arrived, late by an unknown and jittery delay that is never negative;
+the sensor's millisecond timestamps are a clean clock. The offset between the two clocks is the lower envelope of
+(host arrival - transmit time - sensor time) over a sliding window, which rejects scheduling jitter.
+"""
+import math
+
+import numpy as np
+
+BAUD = 230400
+BYTE_TIME = 10.0 / BAUD  # 8N1: ten bit times a byte
+PACKET_LEN = 47
+POINTS_PER_PACKET = 12
+HEADER = 0x54
+VER_LEN = 0x2C
+TIMESTAMP_WRAP_MS = 30000
+PACKET_TX_TIME = PACKET_LEN * BYTE_TIME
+
+
+def _crc_table():
+    table = np.zeros(256, dtype=np.uint8)
+    for i in range(256):
+        crc = i
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x4D) if crc & 0x80 else (crc << 1)
+            crc &= 0xFF
+        table[i] = crc
+    return table
+
+
+CRC_TABLE = _crc_table()
+_CRC_TABLE_LIST = CRC_TABLE.tolist()
+
+PACKET_DTYPE = np.dtype([
+    ("header", "u1"), ("ver_len", "u1"), ("speed", "<u2"), ("start_angle", "<u2"),
+    ("points", [("distance", "<u2"), ("intensity", "u1")], (POINTS_PER_PACKET,)),
+    ("end_angle", "<u2"), ("timestamp", "<u2"), ("crc", "u1"),
+])
+assert PACKET_DTYPE.itemsize == PACKET_LEN
+
+
+def crc8(data):
+    """CRC8 of the LD19 protocol (poly 0x4D, init 0, not reflected, no final xor) of a bytes-like object."""
+    crc = 0
+    for byte in bytes(data):
+        crc = _CRC_TABLE_LIST[crc ^ byte]
+    return crc
+
+
+def crc8_rows(rows):
+    """CRC8 of each row of a (K, L) uint8 array, vectorised over rows (one table lookup per column)."""
+    crc = np.zeros(rows.shape[0], dtype=np.uint8)
+    for col in range(rows.shape[1]):
+        crc = CRC_TABLE[crc ^ rows[:, col]]
+    return crc
+
+
+def encode_packets(speed, start_angle, distance, intensity, end_angle, timestamp):
+    """Encode K packets as bytes. Angles in 0.01 deg, distance in mm (K, 12), intensity (K, 12), timestamp in ms.
+
+    Scalars broadcast. Values are wrapped or clipped to their field's range as the sensor would send them."""
+    distance = np.asarray(distance)
+    k = distance.shape[0]
+    packets = np.zeros(k, dtype=PACKET_DTYPE)
+    packets["header"] = HEADER
+    packets["ver_len"] = VER_LEN
+    packets["speed"] = np.clip(np.rint(speed), 0, 65535)
+    packets["start_angle"] = np.mod(np.rint(start_angle).astype(np.int64), 36000)
+    packets["end_angle"] = np.mod(np.rint(end_angle).astype(np.int64), 36000)
+    packets["timestamp"] = np.mod(np.rint(timestamp).astype(np.int64), TIMESTAMP_WRAP_MS)
+    packets["points"]["distance"] = np.clip(np.rint(distance), 0, 65535)
+    packets["points"]["intensity"] = np.clip(np.rint(intensity), 0, 255)
+    rows = packets.view(np.uint8).reshape(k, PACKET_LEN)
+    rows[:, PACKET_LEN - 1] = crc8_rows(rows[:, :PACKET_LEN - 1])
+    return rows.tobytes()
+
+
+class PacketBatch:
+    """Packets decoded from one chunk of bytes, as arrays (K rows).
+
+    start_angle, end_angle: sensor degrees (clockwise); speed: deg/s; distance: mm (K, 12); intensity (K, 12);
+    timestamp: sensor ms (wrapping); arrival: host time (s) by which the packet's last byte had arrived."""
+
+    __slots__ = ("arrival", "distance", "end_angle", "intensity", "speed", "start_angle", "timestamp")
+
+    def __init__(self, packets, arrival):
+        self.speed = packets["speed"].astype(np.float64)
+        self.start_angle = packets["start_angle"] / 100.0
+        self.end_angle = packets["end_angle"] / 100.0
+        self.distance = packets["points"]["distance"].astype(np.float64)
+        self.intensity = packets["points"]["intensity"].astype(np.float64)
+        self.timestamp = packets["timestamp"].astype(np.int64)
+        self.arrival = np.asarray(arrival, dtype=np.float64)
+
+    def __len__(self):
+        return self.speed.shape[0]
+
+    def point_angles(self):
+        """(K, 12) sensor angles of the points, spread evenly from start to end angle, wrapping at 360."""
+        span = np.mod(self.end_angle - self.start_angle, 360.0)
+        steps = np.arange(POINTS_PER_PACKET) / (POINTS_PER_PACKET - 1.0)
+        return np.mod(self.start_angle[:, None] + span[:, None] * steps, 360.0)
+
+
+class Ld19Parser:
+    """Incremental packet parser: feed it chunks of any size; it resynchronises on the CRC after garbage.
+
+    Counters: bytes_in, packets, crc_errors (a header whose 47 bytes fail the CRC or the angle range check),
+    skipped_bytes (bytes that belong to no valid packet)."""
+
+    MAX_ANGLE = 36000
+
+    def __init__(self):
+        self._buf = b""
+        self.bytes_in = 0
+        self.packets = 0
+        self.crc_errors = 0
+        self.skipped_bytes = 0
+
+    def reset(self):
+        """Forget buffered bytes (after a reconnect); counters are kept."""
+        self._buf = b""
+
+    def feed(self, data, t_recv=0.0):
+        """Parse a chunk received (completely) by host time t_recv; returns a PacketBatch (possibly empty)."""
+        self.bytes_in += len(data)
+        buf = self._buf + bytes(data) if self._buf else bytes(data)
+        n = len(buf)
+        raw = np.frombuffer(buf, dtype=np.uint8)
+        if n < 2:
+            self._buf = buf
+            return self._batch(np.zeros(0, PACKET_DTYPE), np.zeros(0), t_recv, n)
+        starts = np.flatnonzero((raw[:-1] == HEADER) & (raw[1:] == VER_LEN))
+        complete = starts[starts + PACKET_LEN <= n]
+        if complete.size:
+            rows = raw[complete[:, None] + np.arange(PACKET_LEN)]
+            packets = rows.view(PACKET_DTYPE).ravel()
+            ok = ((crc8_rows(rows[:, :PACKET_LEN - 1]) == rows[:, PACKET_LEN - 1])
+                  & (packets["start_angle"] < self.MAX_ANGLE) & (packets["end_angle"] < self.MAX_ANGLE))
+            valid = complete[ok]
+        else:
+            valid = complete
+        accepted = self._non_overlapping(valid)
+        # Where parsing resumes next time: the first header candidate that is neither inside an accepted packet
+        # nor complete, or a trailing 0x54 that may be the start of a header.
+        consumed_to = int(accepted[-1]) + PACKET_LEN if accepted.size else 0
+        pending = starts[(starts >= consumed_to) & (starts + PACKET_LEN > n)]
+        if pending.size:
+            keep_from = int(pending[0])
+        elif raw[-1] == HEADER and n - 1 >= consumed_to:
+            keep_from = n - 1
+        else:
+            keep_from = n
+        # Failed candidates outside accepted packets and before the kept tail are CRC errors; a header inside
+        # an accepted packet is just data.
+        failed = np.setdiff1d(complete, accepted)
+        if failed.size:
+            inside = np.zeros(failed.shape, dtype=bool)
+            if accepted.size:
+                pos = np.searchsorted(accepted, failed, side="right") - 1
+                inside = (pos >= 0) & (failed < accepted[np.maximum(pos, 0)] + PACKET_LEN)
+            self.crc_errors += int(np.count_nonzero(~inside & (failed < keep_from)))
+        self.skipped_bytes += keep_from - PACKET_LEN * int(np.count_nonzero(accepted < keep_from))
+        self._buf = buf[keep_from:]
+        self.packets += accepted.size
+        if accepted.size:
+            packets = raw[accepted[:, None] + np.arange(PACKET_LEN)].view(PACKET_DTYPE).ravel()
+        else:
+            packets = np.zeros(0, PACKET_DTYPE)
+        return self._batch(packets, accepted, t_recv, n)
+
+    @staticmethod
+    def _batch(packets, offsets, t_recv, n):
+        # The bytes after a packet took at least their line time to arrive, so this bounds its arrival from above.
+        arrival = t_recv - (n - (np.asarray(offsets) + PACKET_LEN)) * BYTE_TIME
+        return PacketBatch(packets, arrival)
+
+    @staticmethod
+    def _non_overlapping(valid):
+        """Greedy earliest-first choice of CRC-valid packets that do not overlap (the usual case is all of them)."""
+        if valid.size < 2 or np.all(np.diff(valid) >= PACKET_LEN):
+            return valid
+        chosen = []
+        next_free = -1
+        for pos in valid.tolist():  # only reached when a false header inside data passed the CRC: rare
+            if pos >= next_free:
+                chosen.append(pos)
+                next_free = pos + PACKET_LEN
+        return np.asarray(chosen, dtype=valid.dtype)
+
+
+class SensorClock:
+    """Maps the sensor's millisecond timestamps to host time, rejecting host scheduling jitter.
+
+    unwrap() turns wrapping timestamps into continuous sensor seconds; observe() records, per packet, the host's
+    upper bound for its transmit start; offset is the lower envelope (window minimum) of host minus sensor time,
+    plus half a millisecond for the timestamps' quantisation. When the timestamps do not advance (some firmware
+    sends none) the clock reports itself unusable and the driver falls back to host times."""
+
+    WINDOW = 2.0        # s of history in the envelope: long enough to catch an undelayed packet, short for drift
+    MAX_LATE = 0.5      # s: a residual this far above the envelope means the clocks lost each other: restart
+    MAX_EARLY = 0.05    # s: a residual this far below it means the sensor clock jumped: restart
+
+    def __init__(self):
+        self.resets = 0
+        self.reset()
+
+    def reset(self):
+        self._last_ms = None
+        self._sensor_s = 0.0
+        self._hosts = np.zeros(0)
+        self._residuals = np.zeros(0)
+        self._stuck = 0
+
+    @property
+    def usable(self):
+        return self._residuals.size > 0 and self._stuck < 8
+
+    @property
+    def offset(self):
+        return float(self._residuals.min()) + 0.0005
+
+    def unwrap(self, timestamp_ms):
+        """Continuous sensor time (s) of each timestamp, continuing from the previous call."""
+        ts = np.asarray(timestamp_ms, dtype=np.int64)
+        if ts.size == 0:
+            return np.zeros(0)
+        prev = ts[0] if self._last_ms is None else self._last_ms
+        steps = np.mod(np.diff(np.concatenate(([prev], ts))), TIMESTAMP_WRAP_MS)
+        stuck_run = np.flatnonzero(steps != 0)
+        self._stuck = (self._stuck + ts.size) if stuck_run.size == 0 else (ts.size - 1 - int(stuck_run[-1]))
+        sensor_s = self._sensor_s + np.cumsum(steps) / 1000.0
+        self._last_ms = int(ts[-1])
+        self._sensor_s = float(sensor_s[-1])
+        return sensor_s
+
+    def observe(self, sensor_s, tx_host):
+        """Add packets' sensor times and host upper bounds for their transmit start."""
+        if sensor_s.size == 0:
+            return
+        residual = tx_host - sensor_s
+        if self._residuals.size:
+            env = self._residuals.min()
+            bad = np.flatnonzero((residual > env + self.MAX_LATE) | (residual < env - self.MAX_EARLY))
+            if bad.size:
+                self.resets += 1
+                self._hosts, self._residuals = np.zeros(0), np.zeros(0)
+                tx_host, residual = tx_host[bad[-1]:], residual[bad[-1]:]
+        hosts = np.concatenate((self._hosts, tx_host))
+        residuals = np.concatenate((self._residuals, residual))
+        keep = hosts >= hosts[-1] - self.WINDOW
+        self._hosts, self._residuals = hosts[keep], residuals[keep]
+
+
+class Revolution:
+    """One revolution's points in sensor terms plus its time model.
+
+    theta: (n,) sensor angles (deg, clockwise, within [0, 360), increasing); distance (mm), intensity: (n,);
+    time_at(theta) = t0 + seconds_per_degree * theta gives the host time at which the sensor pointed at theta;
+    step: the sensor's angular step between points (deg); packets: number of packets it came from."""
+
+    __slots__ = ("distance", "intensity", "packets", "seconds_per_degree", "step", "t0", "theta")
+
+    def __init__(self, theta, distance, intensity, t0, seconds_per_degree, step, packets):
+        self.theta, self.distance, self.intensity = theta, distance, intensity
+        self.t0, self.seconds_per_degree, self.step, self.packets = t0, seconds_per_degree, step, packets
+
+    def time_at(self, theta):
+        return self.t0 + self.seconds_per_degree * np.asarray(theta)
+
+    @property
+    def rate_hz(self):
+        return 1.0 / (360.0 * self.seconds_per_degree)
+
+
+class RevolutionAssembler:
+    """Collects decoded packets and cuts them into revolutions where the sensor angle wraps past 360.
+
+    A revolution is only emitted whole: its beginning must have been seen (the first one after a start or
+    reset is dropped), and no hole in it (packets lost to CRC errors or resynchronisation) may exceed max_hole
+    degrees. Smaller holes stay holes: the scan reads NaN there."""
+
+    def __init__(self, max_hole=30.0):
+        self.max_hole = max_hole
+        self.dropped = 0
+        self._offset = None
+        self.reset()
+
+    def reset(self):
+        self._prev_start = None  # unwrapped start angle of the last packet
+        self._rev = None         # index of the revolution being collected
+        self._last_theta = None  # unwrapped angle of the last point before the current revolution
+        self._theta = np.zeros(0)
+        self._dist = np.zeros(0)
+        self._inten = np.zeros(0)
+        self._pkt_first = np.zeros(0)
+        self._pkt_last = np.zeros(0)
+        self._pkt_sensor = np.zeros(0)
+        self._pkt_host = np.zeros(0)
+        self._pkt_step = np.zeros(0)
+        self._pkt_speed = np.zeros(0)
+
+    def push(self, batch, sensor_s, tx_host, clock_offset=None):
+        """Add a PacketBatch; returns the revolutions it completed.
+
+        sensor_s: each packet's continuous sensor time (s); tx_host: the host's upper bound for its transmit start;
+        clock_offset: host minus sensor time, or None to time packets by tx_host alone. The offset given with
+        the packets that complete a revolution times the whole revolution, so every packet gains from the
+        envelope's latest, tightest value."""
+        self._offset = clock_offset
+        if len(batch) == 0:
+            return []
+        span = np.mod(batch.end_angle - batch.start_angle, 360.0)
+        prev = batch.start_angle[0] if self._prev_start is None else self._prev_start
+        # Unwrap start angles: a step is taken as forward unless it goes back by more than half a turn.
+        steps = np.mod(np.diff(np.concatenate(([prev], batch.start_angle))) + 180.0, 360.0) - 180.0
+        if self._prev_start is None:
+            start = batch.start_angle[0] + np.cumsum(steps)
+        else:
+            start = self._prev_start + np.cumsum(steps)
+        self._prev_start = float(start[-1])
+        frac = np.arange(POINTS_PER_PACKET) / (POINTS_PER_PACKET - 1.0)
+        theta = (start[:, None] + span[:, None] * frac).ravel()
+        self._theta = np.concatenate((self._theta, theta))
+        self._dist = np.concatenate((self._dist, batch.distance.ravel()))
+        self._inten = np.concatenate((self._inten, batch.intensity.ravel()))
+        self._pkt_first = np.concatenate((self._pkt_first, start))
+        self._pkt_last = np.concatenate((self._pkt_last, start + span))
+        self._pkt_sensor = np.concatenate((self._pkt_sensor, sensor_s))
+        self._pkt_host = np.concatenate((self._pkt_host, tx_host))
+        self._pkt_step = np.concatenate((self._pkt_step, span / (POINTS_PER_PACKET - 1.0)))
+        self._pkt_speed = np.concatenate((self._pkt_speed, batch.speed))
+        if self._rev is None:
+            self._rev = math.floor(self._theta[0] / 360.0)
+        done = []
+        while self._theta.size and self._theta[-1] >= 360.0 * (self._rev + 1):
+            rev = self._cut()
+            if rev is not None:
+                done.append(rev)
+        return done
+
+    def _cut(self):
+        lo, hi = 360.0 * self._rev, 360.0 * (self._rev + 1)
+        in_rev = (self._theta >= lo) & (self._theta < hi)
+        after = self._theta >= hi
+        theta = self._theta[in_rev]
+        pkts = (self._pkt_last >= lo) & (self._pkt_first < hi)
+        result = None
+        if self._last_theta is not None and theta.size:
+            edges = np.concatenate(([self._last_theta], theta, [self._theta[after][0]]))
+            if np.max(np.diff(edges)) <= self.max_hole and np.count_nonzero(pkts) >= 3:
+                result = self._make(theta - lo, self._dist[in_rev], self._inten[in_rev], pkts, lo)
+        if result is None:
+            self.dropped += 1
+        before_next = self._theta[~after]
+        self._last_theta = float(before_next.max()) if before_next.size else None
+        self._theta, self._dist, self._inten = self._theta[after], self._dist[after], self._inten[after]
+        keep = self._pkt_last >= hi
+        for name in ("_pkt_first", "_pkt_last", "_pkt_sensor", "_pkt_host", "_pkt_step", "_pkt_speed"):
+            setattr(self, name, getattr(self, name)[keep])
+        self._rev += 1
+        if self._theta.size and self._theta[0] >= 360.0 * (self._rev + 1):
+            # A jump of more than a turn (a long gap): restart from where the data is.
+            self._rev = math.floor(self._theta[0] / 360.0)
+            self._last_theta = None
+        return result
+
+    def _make(self, theta, dist, inten, pkts, lo):
+        angle = self._pkt_last[pkts] - lo
+        if self._offset is None:
+            times = self._pkt_host[pkts]
+        else:
+            times = self._pkt_sensor[pkts] + self._offset
+        speed = float(np.median(self._pkt_speed[pkts]))
+        # Least squares over the revolution's packets averages out the timestamps' millisecond quantisation.
+        a = angle - angle.mean()
+        slope = float(np.dot(a, times - times.mean()) / max(np.dot(a, a), 1e-12))
+        nominal = 1.0 / speed if speed > 0 else slope
+        if not (slope > 0 and 0.8 < slope / nominal < 1.25):
+            slope = nominal  # timing too disturbed to fit: trust the sensor's own speed
+        if not (1.0 < 1.0 / (360.0 * slope) < 40.0):
+            return None      # not a plausible rotation rate: not a revolution of a real sensor
+        t0 = float(times.mean() - slope * angle.mean())
+        step = float(np.median(self._pkt_step[pkts]))
+        return Revolution(theta, dist, inten, t0, slope, step, int(np.count_nonzero(pkts)))
+
+
+class ScanData:
+    """The fields of a sensor_msgs/LaserScan for one revolution (angles in radians, stamp in host seconds)."""
+
+    __slots__ = (
+        "angle_increment",
+        "angle_max",
+        "angle_min",
+        "intensities",
+        "range_max",
+        "range_min",
+        "ranges",
+        "scan_time",
+        "stamp",
+        "time_increment",
+    )
+
+    def __init__(self, **fields):
+        for name in self.__slots__:
+            setattr(self, name, fields[name])
+
+    def beam_angles(self):
+        return self.angle_min + np.arange(len(self.ranges)) * self.angle_increment
+
+    def beam_times(self):
+        return self.stamp + np.arange(len(self.ranges)) * self.time_increment
+
+
+def _best_per_slot(slot, ranges, intensities, n):
+    """Reduce points to n slots: per slot the nearest valid range, else a zero reading, else NaN (no return)."""
+    out_r = np.full(n, np.nan, dtype=np.float32)
+    out_i = np.zeros(n, dtype=np.float32)
+    if slot.size == 0:
+        return out_r, out_i
+    key = np.where(np.isnan(ranges), 3e9, np.where(ranges <= 0, 2e9, ranges))
+    order = np.lexsort((key, slot))
+    first = np.concatenate(([True], np.diff(slot[order]) != 0))
+    chosen = order[first]
+    out_r[slot[chosen]] = ranges[chosen]
+    out_i[slot[chosen]] = intensities[chosen]
+    return out_r, out_i
+
+
+def in_windows(angles_deg, windows):
+    """Boolean mask: angles (deg, any turn) inside any [from, to] window, counter-clockwise from `from` to `to`."""
+    angles = np.mod(np.asarray(angles_deg, dtype=np.float64), 360.0)
+    mask = np.zeros(angles.shape, dtype=bool)
+    for start, end in windows:
+        width = (end - start) % 360.0
+        if width == 0.0 and end != start:
+            width = 360.0  # e.g. [0, 360]: the whole turn
+        mask |= np.mod(angles - start, 360.0) <= width
+    return mask
+
+
+def _check_direction(direction):
+    if direction == "cw":
+        return "sensor"
+    if direction not in ("ccw", "sensor"):
+        raise ValueError(f"direction must be 'ccw' (REP-103) or 'sensor' (the sensor's clockwise order), "
+                         f"not {direction!r}")
+    return direction
+
+
+def revolution_to_scan(rev, bins=0, direction="ccw", crop_windows=(), range_min=0.02, range_max=12.0):
+    """Turn a Revolution into ScanData.
+
+    bins: 0 keeps the sensor's native beam spacing (a beam per point, holes as NaN); N > 0 resamples into exactly
+    N fixed bins of 360/N deg whose edges fall on the wrap, keeping the nearest return per bin.
+    direction: "ccw" orders beams counter-clockwise (REP-103, angle_increment > 0); "sensor" keeps the sensor's
+    order (clockwise, angle_increment < 0). Either way angle_i = angle_min + i*angle_increment are REP-103 bearings
+    and t_i = stamp + i*time_increment is beam i's time: stamp is beam 0's time, so with "ccw" beam 0 is the
+    revolution's last-measured beam and time_increment is negative.
+    crop_windows: [[from, to], ...] REP-103 bearings in degrees whose beams read NaN."""
+    direction = _check_direction(direction)
+    ranges = rev.distance / 1000.0
+    ranges[(rev.distance == 0) & (rev.intensity == 0)] = np.nan  # the sensor's "no return", as its maker reads it
+    if bins > 0:
+        step = 360.0 / bins
+        slot = np.minimum((rev.theta / step).astype(np.int64), bins - 1)
+        n = bins
+        theta0 = 0.5 * step
+    else:
+        # A beam per measured point plus one per point missing in holes. (Dividing the whole span by the step
+        # instead would be half a beam out: the step read from 0.01-degree packet angles is that coarse.)
+        step = rev.step if rev.step > 0 else 360.0 / max(rev.theta.size, 1)
+        theta0 = float(rev.theta[0])
+        gaps = np.diff(rev.theta)
+        holes = gaps > 1.5 * step
+        n = rev.theta.size + int(np.sum(np.rint(gaps[holes] / step) - 1))
+        if n > 1:
+            step = float(rev.theta[-1] - theta0) / (n - 1)  # the mean spacing keeps the grid on the points
+        slot = np.clip(np.rint((rev.theta - theta0) / step).astype(np.int64), 0, n - 1)
+    out_r, out_i = _best_per_slot(slot, ranges, rev.intensity, n)
+    # Sensor-order beam k looks at sensor angle theta0 + k*step, i.e. REP-103 bearing 360 - that.
+    if direction == "ccw":
+        out_r, out_i = out_r[::-1].copy(), out_i[::-1].copy()
+        theta_first = theta0 + (n - 1) * step
+        angle_increment = step
+    else:
+        theta_first = theta0
+        angle_increment = -step
+    angle_min = 360.0 - theta_first
+    if crop_windows:
+        crop = in_windows(angle_min + np.arange(n) * angle_increment, crop_windows)
+        out_r[crop] = np.nan
+        out_i[crop] = 0.0
+    seconds_per_degree = rev.seconds_per_degree
+    return ScanData(
+        stamp=float(rev.time_at(theta_first)),
+        angle_min=math.radians(angle_min),
+        angle_max=math.radians(angle_min + (n - 1) * angle_increment),
+        angle_increment=math.radians(angle_increment),
+        time_increment=-angle_increment * seconds_per_degree,
+        scan_time=360.0 * seconds_per_degree,
+        range_min=range_min, range_max=range_max,
+        ranges=out_r, intensities=out_i)
+
+
+class Ld19Driver:
+    """Bytes in, ScanData out: parser, sensor clock, revolution assembler and scan conversion together.
+
+    feed(data, t_recv) takes each chunk read from the port with the host time of the read's return."""
+
+    def __init__(self, bins=0, direction="ccw", crop_windows=(), range_min=0.02, range_max=12.0, max_hole=30.0,
+                 max_gap=0.1):
+        direction = _check_direction(direction)
+        if bins < 0:
+            raise ValueError(f"bins must be 0 (native) or positive, not {bins!r}")
+        self.scan_options = {"bins": int(bins), "direction": direction,
+                             "crop_windows": [tuple(w) for w in crop_windows],
+                             "range_min": range_min, "range_max": range_max}
+        self.max_gap = max_gap
+        self.parser = Ld19Parser()
+        self.clock = SensorClock()
+        self.assembler = RevolutionAssembler(max_hole=max_hole)
+        self.revolutions = 0
+        self.last_packet_time = None
+        self.last_revolution = None
+
+    def reset(self):
+        """Drop everything in flight (after a reconnect or a silence): nothing stale is emitted later."""
+        self.parser.reset()
+        self.clock.reset()
+        self.assembler.reset()
+        self.last_packet_time = None
+
+    def feed(self, data, t_recv):
+        batch = self.parser.feed(data, t_recv)
+        if len(batch) == 0:
+            return []
+        # A silence longer than max_gap between packets breaks the revolution in progress.
+        gaps = np.diff(np.concatenate(([batch.arrival[0] if self.last_packet_time is None
+                                        else self.last_packet_time], batch.arrival)))
+        if self.last_packet_time is not None and gaps.size and gaps.max() > self.max_gap + 0.05:
+            self.assembler.reset()
+            self.clock.reset()
+        self.last_packet_time = float(batch.arrival[-1])
+        tx_host = batch.arrival - PACKET_TX_TIME
+        sensor_s = self.clock.unwrap(batch.timestamp)
+        self.clock.observe(sensor_s, tx_host)
+        offset = self.clock.offset if self.clock.usable else None
+        scans = []
+        for rev in self.assembler.push(batch, sensor_s, tx_host, offset):
+            self.revolutions += 1
+            self.last_revolution = rev
+            scans.append(revolution_to_scan(rev, **self.scan_options))
+        return scans

@@ -1,0 +1,251 @@
+"""ld19_driver: an LDROBOT LD19 / LD06 on a serial port -> sensor_msgs/LaserScan on `scan`, with diagnostics.
+
+The protocol, timing and scan geometry live in lidar_sweep.ld19 (ROS-free); this node only opens the port,
+feeds it bytes with their receive times, publishes what comes out and keeps going through device trouble:
+a port that cannot be opened, a device that is unplugged or falls silent are reported, and the node reconnects
+with backoff, never dying and never publishing a revolution that is not fresh and whole.
+
+Private parameters (see docs/ld19_driver.md): port, baud, frame_id, bins, direction, crop_windows, range_min,
+range_max, max_hole, silence_timeout, reconnect_max.
+"""
+import math
+import time
+
+import diagnostic_updater
+import rospy
+import serial
+from diagnostic_msgs.msg import DiagnosticStatus
+from sensor_msgs.msg import LaserScan
+
+from lidar_sweep.ld19 import BAUD, Ld19Driver
+
+READ_TIMEOUT = 0.02       # s: each read returns after this, so ~50 reads/s, cheap and prompt
+STALE_AFTER = 0.5         # s: a revolution whose last beam is older than this on arrival is not published
+REOPEN_AFTER_SILENCE = 3.0  # s without a single byte: close and reopen the port (a wedged adapter)
+
+
+class ParameterError(ValueError):
+    pass
+
+
+def _number(name, value, low=None, integer=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+        raise ParameterError(f"~{name} must be a number, not {value!r}")
+    if integer and int(value) != value:
+        raise ParameterError(f"~{name} must be a whole number, not {value!r}")
+    if low is not None and value < low:
+        raise ParameterError(f"~{name} must be >= {low:g}, not {value!r}")
+    return int(value) if integer else float(value)
+
+
+def read_params(get=rospy.get_param):
+    """The node's private parameters, checked; raises ParameterError with a message naming the bad one."""
+    p = {
+        "port": str(get("~port", "/dev/ttyUSB0")),
+        "baud": _number("baud", get("~baud", BAUD), 1, integer=True),
+        "frame_id": str(get("~frame_id", "laser")),
+        "bins": _number("bins", get("~bins", 0), 0, integer=True),
+        "direction": str(get("~direction", "ccw")),
+        "range_min": _number("range_min", get("~range_min", 0.02), 0.0),
+        "range_max": _number("range_max", get("~range_max", 12.0), 0.0),
+        "max_hole": _number("max_hole", get("~max_hole", 30.0), 0.0),
+        "silence_timeout": _number("silence_timeout", get("~silence_timeout", 1.0), 0.05),
+        "reconnect_max": _number("reconnect_max", get("~reconnect_max", 5.0), 0.1),
+    }
+    if p["direction"] not in ("ccw", "sensor", "cw"):
+        raise ParameterError("~direction must be 'ccw' (REP-103 order) or 'sensor' (the sensor's clockwise order), "
+                             "not {!r}".format(p["direction"]))
+    windows = get("~crop_windows", [])
+    try:
+        p["crop_windows"] = [(float(w[0]), float(w[1])) for w in windows]
+        if any(len(w) != 2 for w in windows):
+            raise ValueError
+    except (TypeError, ValueError, IndexError, KeyError):
+        raise ParameterError(f"~crop_windows must be a list of [from_deg, to_deg] pairs, not {windows!r}")
+    return p
+
+
+class Ld19Node:
+    def __init__(self, params):
+        self.params = params
+        self.driver = Ld19Driver(bins=params["bins"], direction=params["direction"],
+                                 crop_windows=params["crop_windows"], range_min=params["range_min"],
+                                 range_max=params["range_max"], max_hole=params["max_hole"])
+        self.pub = rospy.Publisher("scan", LaserScan, queue_size=10)
+        self.msg = LaserScan()
+        self.msg.header.frame_id = params["frame_id"]
+        self.state, self.state_level = "starting", DiagnosticStatus.WARN
+        self.published = 0
+        self.stale = 0
+        self.last_beams = 0
+        self._diag_last = None
+        self._last_complaint = {}
+        self.updater = diagnostic_updater.Updater()
+        self.updater.setHardwareID("LD19 on {}".format(params["port"]))
+        self.updater.add("LD19 driver", self._diagnose)
+
+    # -- device handling ------------------------------------------------------------------------------------
+    def run(self):
+        backoff = 0.5
+        while not rospy.is_shutdown():
+            port = self._open()
+            if port is None:
+                self._wait(backoff)
+                backoff = min(backoff * 2.0, self.params["reconnect_max"])
+                continue
+            backoff = 0.5
+            try:
+                self._read(port)
+            except (serial.SerialException, OSError) as exc:
+                self._set_state(DiagnosticStatus.ERROR, "device lost")
+                self._complain("lost", "LD19 on {} lost ({}): unplugged? reconnecting".format(
+                    self.params["port"], _reason(exc)), rospy.logerr)
+            finally:
+                try:
+                    port.close()
+                except (serial.SerialException, OSError):
+                    pass
+                self.driver.reset()  # nothing from before the break may end up in a scan
+
+    def _open(self):
+        try:
+            port = serial.Serial(self.params["port"], self.params["baud"], timeout=READ_TIMEOUT, exclusive=True)
+            port.reset_input_buffer()  # bytes queued while nobody listened would carry wrong receive times
+        except (serial.SerialException, OSError, ValueError) as exc:
+            reason = _reason(exc)
+            hint = ""
+            if "ermission" in reason:
+                hint = " (is the user in group dialout?)"
+            elif "No such file" in reason:
+                hint = " (is the sensor plugged in?)"
+            self._set_state(DiagnosticStatus.ERROR, "cannot open port")
+            self._complain("open:" + reason, "cannot open LD19 port {}: {}{}; retrying".format(
+                self.params["port"], reason, hint), rospy.logerr)
+            return None
+        self._set_state(DiagnosticStatus.WARN, "port open, waiting for packets")
+        rospy.loginfo("opened LD19 port %s at %d baud", self.params["port"], self.params["baud"])
+        self._last_complaint.clear()
+        return port
+
+    def _read(self, port):
+        now = time.time()
+        last_byte = last_packet = now
+        silent = False
+        packets = self.driver.parser.packets
+        while not rospy.is_shutdown():
+            data = port.read(4096)
+            now = time.time()
+            if data:
+                last_byte = now
+                for scan in self.driver.feed(data, now):
+                    self._publish(scan, now)
+            if self.driver.parser.packets != packets:
+                packets = self.driver.parser.packets
+                last_packet = now
+                if silent:
+                    rospy.loginfo("LD19 on %s: packets again", self.params["port"])
+                    silent = False
+                if self.published:
+                    self._set_state(DiagnosticStatus.OK, "publishing")
+            elif now - last_packet > self.params["silence_timeout"]:
+                if not silent:
+                    silent = True
+                    self.driver.reset()  # drop the revolution in progress: it will never be whole
+                    if now - last_byte > self.params["silence_timeout"]:
+                        what = "device silent: no bytes"
+                    else:
+                        baud = self.params["baud"]
+                        what = f"bytes but no valid packets (not an LD19, or not at {baud} baud?)"
+                    self._set_state(DiagnosticStatus.ERROR, what)
+                    rospy.logwarn("LD19 on %s: %s for %.1f s; publishing nothing until it recovers",
+                                  self.params["port"], what, now - last_packet)
+                if now - last_byte > REOPEN_AFTER_SILENCE:
+                    rospy.logwarn("LD19 on %s: still silent, reopening the port", self.params["port"])
+                    return
+            self.updater.update()
+
+    def _publish(self, scan, now):
+        last_beam = max(scan.stamp, scan.stamp + (len(scan.ranges) - 1) * scan.time_increment)
+        if now - last_beam > STALE_AFTER:
+            self.stale += 1
+            return
+        msg = self.msg
+        msg.header.stamp = rospy.Time.from_sec(scan.stamp)
+        msg.angle_min, msg.angle_max, msg.angle_increment = scan.angle_min, scan.angle_max, scan.angle_increment
+        msg.time_increment, msg.scan_time = scan.time_increment, scan.scan_time
+        msg.range_min, msg.range_max = scan.range_min, scan.range_max
+        msg.ranges = scan.ranges.tolist()
+        msg.intensities = scan.intensities.tolist()
+        self.pub.publish(msg)
+        self.published += 1
+        self.last_beams = len(scan.ranges)
+
+    def _wait(self, seconds):
+        end = time.time() + seconds
+        while not rospy.is_shutdown() and time.time() < end:
+            self.updater.update()
+            time.sleep(min(0.05, max(end - time.time(), 0.0)))
+
+    def _set_state(self, level, text):
+        self.state_level, self.state = level, text
+
+    def _complain(self, key, text, log):
+        """Log a device problem once, then at most every 30 s while it lasts."""
+        now = time.time()
+        if now - self._last_complaint.get(key, -1e9) >= 30.0:
+            self._last_complaint[key] = now
+            log(text)
+
+    # -- diagnostics --------------------------------------------------------------------------------------------
+    def _diagnose(self, stat):
+        parser, now = self.driver.parser, time.time()
+        counts = (now, parser.packets, parser.crc_errors, self.driver.revolutions)
+        prev = self._diag_last or counts
+        self._diag_last = counts
+        dt = max(counts[0] - prev[0], 1e-9)
+        packet_rate = (counts[1] - prev[1]) / dt
+        crc_rate = (counts[2] - prev[2]) / dt
+        level, text = self.state_level, self.state
+        share = crc_rate / max(packet_rate + crc_rate, 1e-9)
+        if level == DiagnosticStatus.OK and share > 0.01:
+            level, text = DiagnosticStatus.WARN, "publishing, with CRC errors"
+        stat.summary(level, text)
+        rev = self.driver.last_revolution
+        stat.add("Port", self.params["port"])
+        stat.add("Rotation rate (Hz)", f"{rev.rate_hz if rev is not None else 0.0:.2f}")
+        stat.add("Packet rate (1/s)", f"{packet_rate:.1f}")
+        stat.add("CRC errors (1/s)", f"{crc_rate:.2f}")
+        stat.add("CRC error share (%)", f"{100.0 * share:.3f}")
+        stat.add("Skipped bytes (total)", str(parser.skipped_bytes))
+        stat.add("Last revolution points", str(rev.theta.size if rev is not None else 0))
+        stat.add("Last scan beams", str(self.last_beams))
+        stat.add("Scans published", str(self.published))
+        stat.add("Revolutions dropped (incomplete)", str(self.driver.assembler.dropped))
+        stat.add("Revolutions dropped (stale)", str(self.stale))
+        stat.add("Stamp clock", "sensor timestamps" if self.driver.clock.usable else "host receive times")
+        return stat
+
+
+def _reason(exc):
+    """The useful part of a serial/OS error, without errno boilerplate repeated by pyserial."""
+    text = str(exc)
+    if isinstance(exc, OSError) and exc.strerror:
+        text = exc.strerror
+    return text.replace("[Errno ", "[").strip()
+
+
+def main(argv=None):
+    rospy.init_node("ld19_driver")
+    try:
+        params = read_params()
+    except ParameterError as exc:
+        rospy.logfatal("ld19_driver: %s", exc)
+        return 2
+    node = Ld19Node(params)
+    rospy.loginfo("ld19_driver: port %s, frame %s, %s beams, %s order", params["port"], params["frame_id"],
+                  params["bins"] or "native", params["direction"])
+    try:
+        node.run()
+    except (rospy.ROSInterruptException, KeyboardInterrupt):
+        pass
+    return 0
