@@ -59,7 +59,8 @@ class ReversalDetector:
                 self._high = self._follow(self._high, a, t, +1)
                 for extreme, direction in ((self._low, +1), (self._high, -1)):
                     if (a - extreme[0]) * direction > hysteresis:
-                        if extreme[1] > self._first_time:   # it moved the other way first: a reversal
+                        if (self._origin - extreme[0]) * direction > hysteresis:
+                            # It had moved the other way by more than the hysteresis first: a reversal.
                             found.append(self._confirm(extreme[1], extreme[2]))
                         self._start(direction, a, t)
                         break

@@ -1,0 +1,136 @@
+"""The assembler on recordings with an analytic truth (a wall at x = 2 m)."""
+import math
+
+import numpy as np
+import pytest
+
+from bagtools import WALL_X, write_wall_bag
+from lidar_sweep import config as configuration
+from lidar_sweep.assembler import NO_ANGLE, SweepAssembler
+from lidar_sweep.cloud import Cloud
+from test_bagread import read_all
+
+
+def assemble(batch, times, values, chunks=1, **overrides):
+    config = configuration.validate(dict({"scan_stamp": "end"}, **overrides))
+    assembler = SweepAssembler(config)
+    passes = []
+    scan_parts = np.array_split(np.arange(batch.size), chunks)
+    angle_parts = np.array_split(np.arange(times.size), chunks)
+    for scans, angles in zip(scan_parts, angle_parts):
+        assembler.add_angles(times[angles], values[angles])
+        mask = np.zeros(batch.size, dtype=bool)
+        mask[scans] = True
+        assembler.add_scans(batch.select(mask))
+        passes += assembler.process()
+    passes += assembler.process(final=True)
+    return assembler, passes
+
+
+@pytest.fixture(scope="module")
+def wall(tmp_path_factory):
+    path = tmp_path_factory.mktemp("wall") / "wall.bag"
+    write_wall_bag(str(path), duration=20.0, lag=0.04)
+    return read_all(path)
+
+
+def test_points_lie_on_the_wall_with_the_true_lag(wall):
+    _, passes = assemble(*wall, servo_lag=0.04)
+    cloud = Cloud.concatenate(p.cloud for p in passes)
+    assert cloud.size > 20000
+    # Only interpolation between 50 Hz samples of a triangle sweep separates these from the wall.
+    assert np.sqrt(np.mean((cloud.points[:, 0] - WALL_X) ** 2)) < 2e-3
+
+
+def test_a_wrong_lag_spreads_the_wall(wall):
+    _, passes = assemble(*wall, servo_lag=0.0)
+    cloud = Cloud.concatenate(p.cloud for p in passes)
+    assert np.sqrt(np.mean((cloud.points[:, 0] - WALL_X) ** 2)) > 5e-3
+
+
+def test_passes_split_at_reversals(wall):
+    assembler, passes = assemble(*wall, servo_lag=0.04)
+    # ±60° at 30°/s: reversals every 4 s from t = 2 s.
+    np.testing.assert_allclose(np.array(assembler.reversals) - 1700000000.0, [2, 6, 10, 14, 18], atol=0.05)
+    assert [p.index for p in passes] == [0, 1, 2, 3, 4, 5]
+    assert [p.complete for p in passes] == [False, True, True, True, True, False]
+    for p in passes:
+        if p.start is not None:
+            assert p.cloud.times.min() - 0.04 >= p.start - 1e-9
+        if p.end is not None:
+            assert p.cloud.times.max() - 0.04 <= p.end + 1e-9
+        assert abs(p.cloud.stamp - p.cloud.times.min()) < 1e-12
+
+
+def test_incremental_feeding_gives_the_same_points(wall):
+    _, whole = assemble(*wall, servo_lag=0.04)
+    _, pieces = assemble(*wall, chunks=37, servo_lag=0.04)
+    assert [p.index for p in whole] == [p.index for p in pieces]
+    for a, b in zip(whole, pieces):
+        order_a, order_b = np.argsort(a.cloud.times, kind="stable"), np.argsort(b.cloud.times, kind="stable")
+        np.testing.assert_allclose(a.cloud.points[order_a], b.cloud.points[order_b])
+
+
+def test_angles_out_of_order_are_sorted(wall):
+    batch, times, values = wall
+    order = np.random.default_rng(0).permutation(times.size)
+    _, shuffled = assemble(batch, times[order], values[order], servo_lag=0.04)
+    _, ordered = assemble(batch, times, values, servo_lag=0.04)
+    assert sum(p.cloud.size for p in shuffled) == sum(p.cloud.size for p in ordered)
+
+
+def test_beams_without_angles_are_dropped_not_extrapolated(wall):
+    batch, times, values = wall
+    keep = times < times[0] + 10.0
+    assembler, passes = assemble(batch, times[keep], values[keep], servo_lag=0.04)
+    cloud = Cloud.concatenate(p.cloud for p in passes)
+    assert cloud.times.max() - 0.04 <= times[keep][-1] + 1e-9
+    assert assembler.scans[NO_ANGLE] > 80
+    assert assembler.beams["no servo angle"] > 0
+    assert np.sqrt(np.mean((cloud.points[:, 0] - WALL_X) ** 2)) < 2e-3
+
+
+def test_a_gap_in_the_angles_drops_the_beams_inside_it(wall):
+    batch, times, values = wall
+    gap = (times > times[0] + 7.0) & (times < times[0] + 8.0)
+    _, passes = assemble(batch, times[~gap], values[~gap], servo_lag=0.04, max_angle_gap=0.1)
+    cloud = Cloud.concatenate(p.cloud for p in passes)
+    lagged = cloud.times - 0.04 - times[0]
+    assert not np.any((lagged > 7.0 + 0.02) & (lagged < 8.0 - 0.02))
+
+
+def test_ranges_outside_limits_make_no_point(wall):
+    _, passes = assemble(*wall, servo_lag=0.04, range_max=2.5)
+    cloud = Cloud.concatenate(p.cloud for p in passes)
+    assert np.linalg.norm(cloud.points, axis=1).max() <= 2.5 + 1e-6
+
+
+def test_bearing_windows_and_voxels(wall):
+    _, passes = assemble(*wall, servo_lag=0.04, keep_bearings=[[-20, 20]])
+    cloud = Cloud.concatenate(p.cloud for p in passes)
+    # Beam bearing −20…20° on the perpendicular mount is elevation: z/r = sin a.
+    elevation = np.degrees(np.arcsin(cloud.points[:, 2] / np.linalg.norm(cloud.points, axis=1)))
+    assert np.abs(elevation).max() <= 20.0 + 1e-3
+    _, everything = assemble(*wall, servo_lag=0.04)
+    _, voxelled = assemble(*wall, servo_lag=0.04, voxel_size=0.1)
+    full, reduced = sum(p.cloud.size for p in everything), sum(p.cloud.size for p in voxelled)
+    assert reduced < 0.9 * full
+    for p in voxelled:     # centroids of 0.1 m voxels of a plane: never two within one voxel of each other
+        keys = np.floor(p.cloud.points / 0.1).astype(int)
+        assert len(np.unique(keys, axis=0)) >= 0.95 * p.cloud.size
+
+
+def test_time_jump_reset_starts_over(wall):
+    batch, times, values = wall
+    config = configuration.validate({"scan_stamp": "end", "servo_lag": 0.04})
+    assembler = SweepAssembler(config)
+    assembler.add_angles(times, values)
+    assembler.add_scans(batch)
+    first = assembler.process(final=True)
+    assembler.reset()
+    assert assembler.reversals == [] and assembler.pending_scans == 0
+    assembler.add_angles(times, values)
+    assembler.add_scans(batch)
+    again = assembler.process(final=True)
+    assert [p.cloud.size for p in first] == [p.cloud.size for p in again]
+    assert math.isclose(assembler.angle_at(times[10] + 0.04), values[10])

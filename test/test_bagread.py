@@ -1,0 +1,134 @@
+"""The fast bag reader against rosbag's own API, on bags the tests write and on the real recording."""
+import numpy as np
+import pytest
+import rosbag
+
+from bagtools import write_wall_bag
+from lidar_sweep.bagread import BagError, BagReader, decode_angles, decode_scans
+from lidar_sweep.timing import ScanBatch
+
+
+def read_all(path, topic_scans="/scan", topic_angles="/servo/angle", angle_type="lidar_sweep/ServoAngle"):
+    batches, angle_times, angle_values = [], [], []
+    with BagReader(str(path)) as reader:
+        scans = [c.id for c in reader.connections_on(topic_scans)]
+        angles = [c.id for c in reader.connections_on(topic_angles)]
+        for messages, _ in reader.chunk_messages(scans + angles):
+            for conn in scans:
+                batches.append(decode_scans(messages[conn]).batch)
+            for conn in angles:
+                t, v, _ = decode_angles(messages[conn], angle_type)
+                angle_times.append(t)
+                angle_values.append(v)
+    times = np.concatenate(angle_times) if angle_times else np.zeros(0)
+    values = np.concatenate(angle_values) if angle_values else np.zeros(0)
+    return ScanBatch.concatenate(batches), times, values
+
+
+@pytest.mark.parametrize("compression", ["none", "bz2", "lz4"])
+def test_reader_matches_rosbag(tmp_path, compression):
+    path = tmp_path / "wall.bag"
+    write_wall_bag(str(path), duration=8.0, compression=compression)
+    batch, times, values = read_all(path)
+    with rosbag.Bag(str(path)) as bag:
+        scans = [m.message for m in bag.read_messages(topics=["/scan"])]
+        angles = [m.message for m in bag.read_messages(topics=["/servo/angle"])]
+    assert batch.size == len(scans) > 70
+    np.testing.assert_array_equal(batch.counts, [len(s.ranges) for s in scans])
+    np.testing.assert_array_equal(batch.ranges, np.concatenate([np.asarray(s.ranges, np.float32) for s in scans]))
+    np.testing.assert_allclose(batch.stamp, [s.header.stamp.to_sec() for s in scans], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(batch.angle_increment, [s.angle_increment for s in scans], rtol=1e-7)
+    np.testing.assert_allclose(batch.time_increment, [s.time_increment for s in scans], rtol=1e-7)
+    np.testing.assert_allclose(times, [a.header.stamp.to_sec() for a in angles], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(values, [a.angle for a in angles], rtol=1e-7)
+
+
+def test_unstamped_angles_take_the_receive_time(tmp_path):
+    path = tmp_path / "student.bag"
+    write_wall_bag(str(path), duration=4.0, angle_type="uint16")
+    _, times, values = read_all(path, angle_type="std_msgs/UInt16")
+    with rosbag.Bag(str(path)) as bag:
+        expected = [(m.timestamp.to_sec(), m.message.data) for m in bag.read_messages(topics=["/servo/angle"])]
+    np.testing.assert_allclose(times, [e[0] for e in expected], rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(values, [e[1] for e in expected])
+
+
+def test_real_recording_matches_rosbag(real_bag):
+    batch, _, _ = read_all(real_bag)
+    with rosbag.Bag(str(real_bag)) as bag:
+        scans = [m.message for m in bag.read_messages(topics=["/scan"])]
+    assert batch.size == len(scans) == 597
+    assert len(set(batch.counts.tolist())) > 5       # the beam count changes
+    np.testing.assert_array_equal(batch.ranges, np.concatenate([np.asarray(s.ranges, np.float32) for s in scans]))
+    np.testing.assert_array_equal(batch.intensities,
+                                  np.concatenate([np.asarray(s.intensities, np.float32) for s in scans]))
+
+
+def test_not_a_bag(tmp_path):
+    path = tmp_path / "notes.bag"
+    path.write_text("hello, I am not a bag\n")
+    with pytest.raises(BagError, match="not a rosbag file"):
+        BagReader(str(path))
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(BagError, match="cannot open"):
+        BagReader(str(tmp_path / "absent.bag"))
+
+
+def test_truncated_bag(tmp_path):
+    path = tmp_path / "wall.bag"
+    write_wall_bag(str(path), duration=4.0)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    with pytest.raises(BagError, match="truncated"):
+        BagReader(str(cut))
+
+
+def test_unindexed_bag(tmp_path):
+    path = tmp_path / "open.bag"
+    bag = rosbag.Bag(str(path), "w")
+    from std_msgs.msg import UInt16
+    bag.write("/servo/angle", UInt16(3))
+    bag.flush()
+    # Copy the file as it is while the recorder still has it open: no index yet.
+    copy = tmp_path / "copy.bag"
+    copy.write_bytes(path.read_bytes())
+    bag.close()
+    with pytest.raises(BagError, match="unindexed|truncated"):
+        BagReader(str(copy))
+
+
+def test_corrupt_chunk_is_reported(tmp_path):
+    path = tmp_path / "wall.bag"
+    write_wall_bag(str(path), duration=4.0, compression="bz2")
+    data = bytearray(path.read_bytes())
+    with BagReader(str(path)) as reader:
+        position = reader.chunks[0][0]
+    for i in range(position + 200, position + 400):
+        data[i] ^= 0x5A
+    bad = tmp_path / "bad.bag"
+    bad.write_bytes(bytes(data))
+    with BagReader(str(bad)) as reader:
+        with pytest.raises(BagError, match="corrupt chunk"):
+            for _ in reader.chunk_messages(list(reader.connections)):
+                pass
+
+
+def test_decode_scans_drops_bad_scans_with_reasons():
+    from io import BytesIO
+    from sensor_msgs.msg import LaserScan
+
+    def encoded(ranges, intensities):
+        scan = LaserScan(ranges=ranges, intensities=intensities, angle_increment=0.1, time_increment=0.001)
+        buffer = BytesIO()
+        scan.serialize(buffer)
+        return (0.0, buffer.getvalue())
+
+    chunk = decode_scans([encoded([], []), encoded([1.0, 2.0], [5.0]), encoded([1.0, 2.0], []),
+                          encoded([1.0], [3.0]), (0.0, b"\x01\x02")])
+    assert chunk.batch.size == 2
+    np.testing.assert_array_equal(chunk.batch.intensities, [0.0, 0.0, 3.0])
+    assert chunk.dropped == {"no beams": 1, "ranges and intensities of different lengths": 1,
+                             "malformed message": 1}

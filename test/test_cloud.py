@@ -1,0 +1,70 @@
+"""Cloud layout: PointCloud2 round trip through sensor_msgs' own reader, PLY/PCD files written whole."""
+import os
+
+import numpy as np
+import pytest
+from sensor_msgs import point_cloud2
+
+from lidar_sweep.cloud import Cloud, POINT_DTYPE
+from lidar_sweep.cloud_io import OutputError, read_cloud, render_preview, write_cloud
+from lidar_sweep.rosmsg import cloud_to_msg, msg_to_cloud
+
+
+def sample_cloud(n=1000, seed=0):
+    rng = np.random.default_rng(seed)
+    return Cloud(rng.uniform(-5, 5, (n, 3)), rng.uniform(0, 255, n).astype(np.float32),
+                 1700000000.25 + np.sort(rng.uniform(0, 6, n)), "sweep_base")
+
+
+def test_pointcloud2_round_trip_through_read_points():
+    cloud = sample_cloud()
+    msg = cloud_to_msg(cloud)
+    assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity", "t"]
+    assert msg.point_step == 20 and msg.width == cloud.size and msg.height == 1
+    assert msg.header.frame_id == "sweep_base"
+    assert abs(msg.header.stamp.to_sec() - cloud.times.min()) < 1e-6
+    rows = np.array(list(point_cloud2.read_points(msg, field_names=("x", "y", "z", "intensity", "t"))))
+    np.testing.assert_allclose(rows[:, :3], cloud.points, atol=1e-5)
+    np.testing.assert_allclose(rows[:, 3], cloud.intensity)
+    np.testing.assert_allclose(rows[:, 4], cloud.times - cloud.times.min(), atol=1e-6)
+    back = msg_to_cloud(msg)
+    np.testing.assert_allclose(back.times, cloud.times, atol=1e-6)
+
+
+def test_structured_layout_is_float32_fields():
+    assert POINT_DTYPE.names == ("x", "y", "z", "intensity", "t")
+    assert POINT_DTYPE.itemsize == 20
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_files_round_trip(tmp_path, suffix):
+    cloud = sample_cloud()
+    path = str(tmp_path / ("cloud" + suffix))
+    write_cloud(path, cloud)
+    back = read_cloud(path, stamp=cloud.stamp)
+    np.testing.assert_allclose(back.points, cloud.points, atol=1e-5)
+    np.testing.assert_allclose(back.intensity, cloud.intensity)
+    np.testing.assert_allclose(back.times, cloud.times, atol=1e-6)
+    assert os.listdir(str(tmp_path)) == ["cloud" + suffix]      # no temporary file left behind
+
+
+def test_bad_output_paths_are_refused_before_writing(tmp_path):
+    with pytest.raises(OutputError, match="must end in"):
+        write_cloud(str(tmp_path / "cloud.xyz"), sample_cloud())
+    with pytest.raises(OutputError, match="does not exist"):
+        write_cloud(str(tmp_path / "nowhere" / "cloud.ply"), sample_cloud())
+    assert os.listdir(str(tmp_path)) == []
+
+
+def test_preview_is_rendered(tmp_path):
+    path = str(tmp_path / "preview.png")
+    render_preview(path, sample_cloud(5000), width=320, height=240)
+    from PIL import Image
+    image = np.asarray(Image.open(path).convert("RGB"))
+    assert image.shape == (240, 320, 3)
+    # Something was drawn on the white background, in the height colours.
+    coloured = (np.abs(image.astype(int) - 255).sum(axis=2) > 60).mean()
+    assert 0.01 < coloured < 0.9
+    with pytest.raises(OutputError, match="empty"):
+        render_preview(str(tmp_path / "empty.png"), Cloud(np.zeros((0, 3)), np.zeros(0, np.float32),
+                                                          np.zeros(0)))

@@ -1,0 +1,52 @@
+"""Per-beam timing from each scan's own fields, both stamp conventions, and angle interpolation."""
+import numpy as np
+
+from lidar_sweep.timing import ScanBatch, beam_times, first_beam_times, interpolate_angles, last_beam_times
+
+
+def batch_of(counts, stamps, scan_time=0.1):
+    counts = np.array(counts)
+    k = counts.size
+    return ScanBatch(np.array(stamps, dtype=float), counts, np.zeros(k), 2 * np.pi / (counts - 1),
+                     np.full(k, scan_time) / (counts - 1), np.full(k, scan_time),
+                     np.ones(counts.sum(), np.float32), np.zeros(counts.sum(), np.float32))
+
+
+def test_beam_times_follow_each_scans_own_count():
+    batch = batch_of([447, 461], [10.0, 10.1])
+    t = beam_times(batch, "start")
+    assert t.size == 447 + 461
+    # Each scan's last beam is exactly scan_time after its first, whatever its count.
+    assert t[446] - t[0] == np.float64(0.1) or abs(t[446] - t[0] - 0.1) < 1e-12
+    assert abs(t[-1] - 10.2) < 1e-12
+    assert abs(t[447] - 10.1) < 1e-12
+    # The bearing of the last beam is 2π for both (not 446·2π/454 as a 455-beam assumption would give).
+    bearings = batch.bearings()
+    assert abs(bearings[446] - 2 * np.pi) < 1e-9 and abs(bearings[-1] - 2 * np.pi) < 1e-9
+
+
+def test_end_stamp_means_last_beam_at_stamp():
+    batch = batch_of([440, 473], [20.1, 20.2])
+    np.testing.assert_allclose(first_beam_times(batch, "end"), [20.0, 20.1])
+    np.testing.assert_allclose(last_beam_times(batch, "end"), [20.1, 20.2])
+    np.testing.assert_allclose(first_beam_times(batch, "start"), [20.1, 20.2])
+
+
+def test_zero_scan_time_falls_back_to_increments():
+    batch = batch_of([101], [5.0])._replace(scan_time=np.zeros(1))
+    np.testing.assert_allclose(first_beam_times(batch, "end"), [5.0 - 100 * 0.1 / 100])
+
+
+def test_interpolation_exact_linear_and_never_extrapolated():
+    ts = np.array([0.0, 1.0, 2.0, 5.0, 6.0])
+    angles = np.array([0.0, 10.0, 20.0, 50.0, 60.0])
+    queries = np.array([-0.1, 0.0, 0.5, 1.0, 2.0, 2.5, 5.0, 5.5, 6.0, 6.1])
+    values, ok = interpolate_angles(ts, angles, queries, max_gap=1.5)
+    np.testing.assert_array_equal(ok, [False, True, True, True, True, False, True, True, True, False])
+    np.testing.assert_allclose(values[ok], [0.0, 5.0, 10.0, 20.0, 50.0, 55.0, 60.0])
+    assert np.isnan(values[~ok]).all()
+
+
+def test_interpolation_with_no_samples():
+    values, ok = interpolate_angles(np.zeros(0), np.zeros(0), np.array([1.0, 2.0]), 0.1)
+    assert not ok.any() and np.isnan(values).all()
