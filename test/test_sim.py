@@ -186,7 +186,7 @@ def test_a_minute_simulates_in_a_few_seconds(room):
     beams = sum(len(r.ranges) for r in simulator.revolutions(60.0))
     elapsed = time.perf_counter() - start
     assert beams > 590 * 447
-    assert elapsed < 10.0, "60 s of recording took %.1f s to simulate" % elapsed
+    assert elapsed < 10.0, f"60 s of recording took {elapsed:.1f} s to simulate"
 
 
 def test_model_statistics_are_close_to_the_real_recording(real_bag, recording):
@@ -210,3 +210,27 @@ def test_model_statistics_are_close_to_the_real_recording(real_bag, recording):
     assert abs(nan / total - np.mean(np.isnan(simulated))) < 0.01
     assert abs(zero / total - np.mean(simulated == 0)) < 0.004
     assert abs(np.mean(spacing) - 0.1) < 0.001
+
+
+def test_sensor_layout_is_the_same_rig_measured_clockwise(room):
+    simulator = RigSimulator(room, Mount.preset("perpendicular"), seed=4)
+    driver = list(simulator.revolutions(1.0))
+    sensor = list(simulator.revolutions(1.0, layout="sensor"))
+    assert [len(r.ranges) for r in sensor] == [len(r.ranges) for r in driver]
+    for a, b in zip(driver, sensor):
+        n = len(b.ranges)
+        assert (b.t_start, b.scan_time) == (a.t_start, a.scan_time)
+        np.testing.assert_allclose(b.times - b.t_start, (np.arange(n) + 0.5) * b.scan_time / n, atol=1e-6)
+        np.testing.assert_allclose(b.bearings, -(np.arange(n) + 0.5) * 2 * math.pi / n)
+        origins, directions = simulator.mount.rays(b.bearings, b.shaft_angles)
+        np.testing.assert_array_equal(b.exact_ranges, room.ray_cast(origins, directions))
+    with pytest.raises(ValueError, match="layout"):
+        next(simulator.revolutions(1.0, layout="sideways"))
+
+
+def test_a_longer_recording_begins_like_a_shorter_one(room):
+    simulator = RigSimulator(room, Mount.preset("perpendicular"), seed=9)
+    short, long = list(simulator.revolutions(3.05)), list(simulator.revolutions(7.0))
+    for a, b in zip(short, long):
+        np.testing.assert_array_equal(a.ranges, b.ranges)
+        np.testing.assert_array_equal(a.times, b.times)

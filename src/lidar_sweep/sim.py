@@ -126,13 +126,15 @@ class LD19Model:
             "beams_min", "beams_max", "range_noise", "range_resolution", "max_range", "dropout_fraction",
             "dropout_run", "zero_fraction", "zero_run")}
 
-    def revolution_bounds(self, clock_rng, beams_rng, t0, duration):
+    def revolution_bounds(self, rng, t0, duration, beams_rng=None):
         """(boundaries, counts): revolution j spans boundaries[j]..boundaries[j+1] and has counts[j] beams.
 
         Boundaries tick a steady clock with small independent jitter (the first is exactly t0); only
-        revolutions that end by t0 + duration are kept. Draws are in time order from their own generators, so a
-        longer recording starts exactly like a shorter one with the same seed.
+        revolutions that end by t0 + duration are kept. The clock jitter is drawn from ``rng``, the beam counts
+        from ``beams_rng`` (default: ``rng`` too). With two generators every draw is in time order, so a longer
+        recording starts exactly like a shorter one with the same seed.
         """
+        clock_rng, beams_rng = rng, rng if beams_rng is None else beams_rng
         ticks = math.floor(duration * self.rate) + 2
         jitter = np.clip(clock_rng.normal(0.0, self.clock_jitter, ticks), -self.max_clock_jitter,
                          self.max_clock_jitter)
@@ -280,11 +282,20 @@ class RigSimulator:
     def _rng(self, *stream):
         return np.random.default_rng([self.seed, *stream])
 
-    def revolutions(self, duration, t0=DEFAULT_T0):
-        """Yield the Revolution objects of a recording of ``duration`` s starting at ``t0`` (the first beam)."""
+    def revolutions(self, duration, t0=DEFAULT_T0, layout="driver"):
+        """Yield the Revolution objects of a recording of ``duration`` s starting at ``t0``.
+
+        ``layout="driver"``: beams as the manufacturer's driver publishes them, beam i of n at
+        ``t_start + i·scan_time/(n−1)`` and bearing ``i·2π/(n−1)`` (counter-clockwise), the first at ``t0``.
+        ``layout="sensor"``: beams in the order the clockwise-turning sensor measures them, beam i at
+        ``t_start + (i + ½)·scan_time/n`` and bearing ``−(i + ½)·2π/n`` (for an LD19 byte-stream emitter; the
+        increments properties of Revolution describe the driver layout only). Same seed, same scene truth.
+        """
         duration = _check("duration", duration, 0.0, 1e6)
-        boundaries, counts = self.ld19.revolution_bounds(self._rng(self._CLOCK), self._rng(self._BEAMS), float(t0),
-                                                         duration)
+        if layout not in ("driver", "sensor"):
+            raise ValueError(f"layout must be driver or sensor, not {layout!r}")
+        boundaries, counts = self.ld19.revolution_bounds(self._rng(self._CLOCK), float(t0), duration,
+                                                         beams_rng=self._rng(self._BEAMS))
         jitter_sigma = math.radians(self.servo.shaft_jitter)
         for first in range(0, counts.size, self.CHUNK_REVOLUTIONS):
             chunk = range(first, min(first + self.CHUNK_REVOLUTIONS, counts.size))
@@ -294,9 +305,15 @@ class RigSimulator:
             # Beam index within its revolution, for every beam of the chunk at once.
             offsets = np.repeat(np.cumsum(chunk_counts) - chunk_counts, chunk_counts)
             index = np.arange(offsets.size) - offsets
-            last = np.repeat(chunk_counts - 1, chunk_counts).astype(np.float64)
-            times = np.repeat(starts, chunk_counts) + index * (np.repeat(ends - starts, chunk_counts) / last)
-            bearings = index * (2.0 * math.pi / last)
+            if layout == "driver":
+                steps = np.repeat(chunk_counts - 1, chunk_counts).astype(np.float64)
+                position, sign = index.astype(np.float64), 1.0
+            else:
+                # Half a step off the wrap, so no beam sits exactly where rounding would decide its revolution.
+                steps = np.repeat(chunk_counts, chunk_counts).astype(np.float64)
+                position, sign = index + 0.5, -1.0
+            times = np.repeat(starts, chunk_counts) + position * (np.repeat(ends - starts, chunk_counts) / steps)
+            bearings = sign * position * (2.0 * math.pi / steps)
             shaft = self.servo.shaft(times)
             if jitter_sigma > 0:
                 shaft += np.concatenate([rng.normal(0.0, jitter_sigma, n) for rng, n in zip(generators, chunk_counts)])
