@@ -33,8 +33,9 @@ def test_same_seed_same_output_other_seed_other_output(room):
         for field in ("times", "bearings", "ranges", "intensities", "shaft_angles"):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
     np.testing.assert_array_equal(angles_a[0], angles_b[0])
-    assert not np.array_equal(np.concatenate([r.ranges for r in first[:5]]),
-                              np.concatenate([r.ranges for r in other[:5]]), equal_nan=True)
+    differ = [len(a.ranges) != len(b.ranges) or not np.array_equal(np.nan_to_num(a.ranges), np.nan_to_num(b.ranges))
+              for a, b in zip(first, other)]
+    assert all(differ)
     # Asking again from the same simulator repeats itself too (no hidden state).
     simulator = RigSimulator(room, Mount.preset("perpendicular"), seed=7)
     np.testing.assert_array_equal(next(iter(simulator.revolutions(1.0))).ranges, first[0].ranges)

@@ -158,6 +158,7 @@ def exit_status(argv):
 
 @pytest.mark.parametrize("args, expected", [
     (["--duration", "-1"], "--duration"),
+    (["--duration", "0.1"], "two LD19 revolutions"),
     (["--duration", "abc"], "invalid float value"),
     (["--scene", "nowhere"], "unknown scene 'nowhere'"),
     (["--mount", "sideways"], "invalid choice"),

@@ -94,8 +94,10 @@ class _Fail(Exception):
 
 def _build(args):
     """(scene, mount, config, simulator) from the parsed arguments; raises _Fail naming the problem."""
-    if not math.isfinite(args.duration) or not 0 < args.duration <= 24 * 3600:
-        raise _Fail(f"--duration must be more than 0 and at most a day of seconds, not {args.duration:g}")
+    if not math.isfinite(args.duration) or not 0.2 <= args.duration <= 24 * 3600:
+        raise _Fail(f"--duration must be from 0.2 s (two LD19 revolutions) to a day, not {args.duration:g}")
+    if not math.isfinite(args.t0) or not 0 <= args.t0 < 4e9:
+        raise _Fail(f"--t0 must be a time in seconds since 1970 (0 to 4e9), not {args.t0:g}")
     if args.seed < 0:
         raise _Fail(f"--seed must be a non-negative integer, not {args.seed}")
     if args.format == "student" and (args.limits[0] < -90 or args.limits[1] > 90):
