@@ -5,7 +5,13 @@ import numpy as np
 import pytest
 import yaml
 
-from lidar_sweep.scene import Scene, SceneError, available_scenes, load_scene, surface_error
+from lidar_sweep.scene import (
+    Scene,
+    SceneError,
+    available_scenes,
+    load_scene,
+    surface_error,
+)
 
 
 def unit(*v):
