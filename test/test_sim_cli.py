@@ -192,3 +192,26 @@ def test_rosrun_entry_point(tmp_path):
                           capture_output=True, text=True, check=False, timeout=60)
     assert done.returncode == 0, done.stderr
     assert "scans on /scan" in done.stdout and out.is_file() and out.with_suffix(".truth.yaml").is_file()
+
+
+@pytest.mark.skipif(shutil.which("rosrun") is None, reason="rosrun not on PATH (source .ws/devel/setup.bash)")
+def test_bag_to_cloud_rebuilds_the_scene_from_a_simulated_recording(tmp_path):
+    """End to end: with the truth's config, bag_to_cloud's points lie on the scene's surfaces (LD19 noise only)."""
+    from sensor_msgs import point_cloud2
+
+    from lidar_sweep.scene import load_scene, surface_error
+    rec = tmp_path / "rec.bag"
+    assert main(["--duration", "8", "--speed", "45", "-o", str(rec)]) == 0
+    truth = yaml.safe_load(rec.with_suffix(".truth.yaml").read_text())
+    config = tmp_path / "truth_config.yaml"
+    config.write_text(yaml.safe_dump(truth["config"]))
+    done = subprocess.run(["rosrun", "lidar_sweep", "bag_to_cloud", str(rec), "-o", str(tmp_path / "cloud.pcd"),
+                           "--config", str(config), "--bag-out", str(tmp_path / "clouds.bag")],
+                          capture_output=True, text=True, check=False, timeout=120)
+    assert done.returncode == 0, done.stderr
+    with rosbag.Bag(str(tmp_path / "clouds.bag")) as bag:
+        points = np.array([p for _, msg, _ in bag.read_messages(topics=["/sweep/cloud"])
+                           for p in point_cloud2.read_points(msg, field_names=("x", "y", "z"))])
+    assert len(points) > 20000
+    error = surface_error(load_scene(truth["scene"]["name"]), points)
+    assert error["rms"] < 0.012 and error["p95"] < 0.025, error
