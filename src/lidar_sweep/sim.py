@@ -316,14 +316,16 @@ class RigSimulator:
             bearings = sign * position * (2.0 * math.pi / steps)
             shaft = self.servo.shaft(times)
             if jitter_sigma > 0:
-                shaft += np.concatenate([rng.normal(0.0, jitter_sigma, n) for rng, n in zip(generators, chunk_counts)])
+                shaft += np.concatenate([rng.normal(0.0, jitter_sigma, n)
+                                         for rng, n in zip(generators, chunk_counts)])
             origins, directions = self.mount.rays(bearings, shaft)
             exact = self.scene.ray_cast(origins, directions)
             split = np.cumsum(chunk_counts)[:-1]
             for k, (t, b, s, e) in enumerate(zip(*(np.split(a, split) for a in (times, bearings, shaft, exact)))):
                 ranges, intensities = self.ld19.measure(generators[k], e)
                 yield Revolution(t_start=float(starts[k]), scan_time=float(ends[k] - starts[k]), times=t,
-                                 bearings=b, ranges=ranges, intensities=intensities, shaft_angles=s, exact_ranges=e)
+                                 bearings=b, ranges=ranges, intensities=intensities, shaft_angles=s,
+                                 exact_ranges=e)
 
     def angle_samples(self, duration, t0=DEFAULT_T0):
         """(stamps, angles_rad) of the servo's angle messages over ``duration`` s from ``t0``.
@@ -337,7 +339,8 @@ class RigSimulator:
         angles = self.servo.command(times)
         if self.servo.stamp_jitter > 0:
             bound = 0.4 / self.servo.rate
-            times = times + np.clip(self._rng(self._STAMPS).normal(0.0, self.servo.stamp_jitter, count), -bound, bound)
+            jitter = self._rng(self._STAMPS).normal(0.0, self.servo.stamp_jitter, count)
+            times = times + np.clip(jitter, -bound, bound)
         return times, angles
 
 

@@ -53,38 +53,38 @@ class _Parser(argparse.ArgumentParser):
 
 def _parser():
     parser = _Parser(prog="sweep_sim", description=__doc__.split("\n\n")[0])
-    parser.add_argument("-o", "--output", required=True, metavar="OUT.bag", help="bag to write")
-    parser.add_argument("--scene", default="room", metavar="NAME|FILE",
-                        help="bundled scene name (config/scenes/NAME.yaml) or a scene YAML file (default %(default)s)")
-    parser.add_argument("--mount", choices=PRESETS, default=None,
-                        help="mount preset (default: the config's mount, else perpendicular)")
-    parser.add_argument("--config", metavar="FILE.yaml",
-                        help="configuration keys (DESIGN.md) describing the simulated rig: servo_axis, mount_xyz, "
-                             "mount_rpy, servo_zero, servo_direction, servo_lag, mount")
-    parser.add_argument("--duration", type=float, default=40.0, metavar="S", help="seconds to record (default %(default)s)")
-    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="random seed (same seed, same bag) (default %(default)s)")
-    parser.add_argument("--t0", type=float, default=DEFAULT_T0, metavar="EPOCH", help="time of the first beam (default %(default)s)")
-    parser.add_argument("--speed", type=float, default=30.0, metavar="DEG_S", help="mean servo speed (default %(default)s)")
-    parser.add_argument("--limits", type=float, nargs=2, default=[-90.0, 90.0], metavar=("MIN", "MAX"),
-                        help="servo limits in degrees, 0 = centre of the sweep (default -90 90)")
-    parser.add_argument("--profile", choices=PROFILES, default="triangle", help="servo motion profile (default %(default)s)")
-    parser.add_argument("--dwell", type=float, default=0.0, metavar="S", help="pause at each limit (default %(default)s)")
-    parser.add_argument("--phase", type=float, default=0.0, metavar="FRACTION",
-                        help="fraction of the servo cycle done at t0 (default 0: starting up from MIN)")
-    parser.add_argument("--lag", type=float, default=None, metavar="S",
-                        help="time by which the shaft trails its reported angle (default: the config's "
-                             "servo_lag if it sets one, else 0.05)")
-    parser.add_argument("--shaft-jitter", type=float, default=0.05, metavar="DEG",
-                        help="σ of the shaft's random deviation from its lagged command (default %(default)s)")
-    parser.add_argument("--angle-rate", type=float, default=None, metavar="HZ",
-                        help=f"servo angle messages per second (default 50, or {STUDENT_ANGLE_RATE:g} with "
-                             "--format student)")
-    parser.add_argument("--angle-stamp-jitter", type=float, default=0.0, metavar="S",
-                        help="σ of the angle messages' stamp jitter (default %(default)s)")
-    parser.add_argument("--range-noise", type=float, default=0.010, metavar="M", help="σ of the range noise (default %(default)s)")
-    parser.add_argument("--format", choices=("design", "student"), default="design",
-                        help="design: stamped lidar_sweep/ServoAngle in radians; student: the original project's "
-                             "unstamped std_msgs/UInt16 whole degrees 0-180, 90 = centre (default design)")
+    add = parser.add_argument
+    add("-o", "--output", required=True, metavar="OUT.bag", help="bag to write")
+    add("--scene", default="room", metavar="NAME|FILE",
+        help="bundled scene name (config/scenes/NAME.yaml) or a scene YAML file (default %(default)s)")
+    add("--mount", choices=PRESETS, default=None,
+        help="mount preset (default: the config's mount, else perpendicular)")
+    add("--config", metavar="FILE.yaml",
+        help="configuration keys (DESIGN.md) describing the simulated rig: mount, servo_axis, mount_xyz, mount_rpy, "
+             "servo_zero, servo_direction, servo_lag")
+    add("--duration", type=float, default=40.0, metavar="S", help="seconds to record (default %(default)s)")
+    add("--seed", type=int, default=DEFAULT_SEED, help="random seed: same seed, same bag (default %(default)s)")
+    add("--t0", type=float, default=DEFAULT_T0, metavar="EPOCH", help="time of the first beam (default %(default)s)")
+    add("--speed", type=float, default=30.0, metavar="DEG_S", help="mean servo speed (default %(default)s)")
+    add("--limits", type=float, nargs=2, default=[-90.0, 90.0], metavar=("MIN", "MAX"),
+        help="servo limits in degrees, 0 = centre of the sweep (default -90 90)")
+    add("--profile", choices=PROFILES, default="triangle", help="servo motion profile (default %(default)s)")
+    add("--dwell", type=float, default=0.0, metavar="S", help="pause at each limit (default %(default)s)")
+    add("--phase", type=float, default=0.0, metavar="FRACTION",
+        help="fraction of the servo cycle done at t0 (default 0: starting up from MIN)")
+    add("--lag", type=float, default=None, metavar="S",
+        help="time by which the shaft trails its reported angle (default: the config's servo_lag if it sets one, "
+             "else 0.05)")
+    add("--shaft-jitter", type=float, default=0.05, metavar="DEG",
+        help="σ of the shaft's random deviation from its lagged command (default %(default)s)")
+    add("--angle-rate", type=float, default=None, metavar="HZ",
+        help=f"servo angle messages per second (default 50, or {STUDENT_ANGLE_RATE:g} with --format student)")
+    add("--angle-stamp-jitter", type=float, default=0.0, metavar="S",
+        help="σ of the angle messages' stamp jitter (default %(default)s)")
+    add("--range-noise", type=float, default=0.010, metavar="M", help="σ of the range noise (default %(default)s)")
+    add("--format", choices=("design", "student"), default="design",
+        help="design: stamped lidar_sweep/ServoAngle in radians; student: the original project's unstamped "
+             "std_msgs/UInt16 whole degrees 0-180, 90 = centre (default design)")
     return parser
 
 
