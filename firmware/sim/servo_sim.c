@@ -22,6 +22,7 @@
  *   F <cycle>              pin 9 falling edge
  *   W <cycle> <value>      firmware wrote OCR1A (Timer1 PWM IRQ); on hardware it is latched at the next BOTTOM
  *   X <cycle> <byte>       a byte left the device (end of its stop bit)
+ *   I <cycle> <byte>       a byte from the host reached the UART
  *   L <max_lag_ns> <dropped_bytes>   once, last line
  * simavr 1.6 does not move the pin 9 falling edge when OCR1A changes at run time, so the commanded width must
  * be taken from the W lines and the frame timing from the R lines.
@@ -243,7 +244,9 @@ int main(int argc, char **argv) {
     ssize_t n = read(master, buf, sizeof buf);
     for (ssize_t i = 0; i < n && rx.head - rx.tail < RX_QUEUE; i++) rx.byte[rx.head++ % RX_QUEUE] = buf[i];
     if (rx.head != rx.tail && avr->cycle >= rx.next_cycle) {
-      avr_raise_irq(uart_in, rx.byte[rx.tail++ % RX_QUEUE]);
+      uint8_t b = rx.byte[rx.tail++ % RX_QUEUE];
+      fprintf(log_file, "I %" PRIu64 " %u\n", (uint64_t)avr->cycle, b);
+      avr_raise_irq(uart_in, b);
       rx.next_cycle = avr->cycle + cycles_per_byte();
     }
   }

@@ -1,0 +1,176 @@
+"""servo_bridge: the plain-serial servo firmware on a serial port -> lidar_sweep/ServoAngle on `servo/angle`.
+
+For systems without rosserial (Debian's ROS has none). Decoding and the device-to-host clock estimate live in
+lidar_sweep.servo_link (ROS-free); this node opens the port, feeds it bytes with their read times, publishes
+the stamped angles, forwards sweep commands from `servo/sweep_command` (std_msgs/String, "key=value ...") to the
+device and logs the device's replies. A port that cannot be opened, or a device that goes away or falls silent,
+is reported and retried with backoff; the node never dies because of the device.
+
+Private parameters: port (/dev/ttyACM0), baud (115200, as the firmware is built), frame_id (sweep_base),
+latency (s, known fixed delay of the USB adapter, default 0), clock_window (s, 30), reconnect_max (s, 5), and the
+sweep parameters sent to the device on every connect when set: min_deg, max_deg, speed_dps, accel_dps2,
+rate_hz, center_us, us_per_deg (see firmware/README.md; the pulse-width-to-angle map is the firmware's).
+"""
+import math
+import threading
+import time
+
+import rospy
+import serial
+from std_msgs.msg import String
+
+from lidar_sweep.servo_link import FrameDecoder, LogLine, SampleStamper, sweep_command
+
+SWEEP_KEYS = ("min_deg", "max_deg", "speed_dps", "accel_dps2", "rate_hz", "center_us", "us_per_deg")
+READ_TIMEOUT = 0.01       # s: reads return this often at least, so reads are timed closely
+SILENCE_TIMEOUT = 2.0     # s without a frame: the device is gone or wedged; reopen
+
+
+class ParameterError(ValueError):
+    pass
+
+
+def read_params(get=rospy.get_param):
+    """The node's private parameters, checked; raises ParameterError naming the bad one."""
+    p = {
+        "port": get("~port", "/dev/ttyACM0"),
+        "baud": get("~baud", 115200),
+        "frame_id": get("~frame_id", "sweep_base"),
+        "latency": get("~latency", 0.0),
+        "clock_window": get("~clock_window", 30.0),
+        "reconnect_max": get("~reconnect_max", 5.0),
+    }
+    if not isinstance(p["port"], str) or not p["port"]:
+        raise ParameterError(f"~port must be a device path, not {p['port']!r}")
+    if not isinstance(p["frame_id"], str):
+        raise ParameterError(f"~frame_id must be a string, not {p['frame_id']!r}")
+    for name, low in (("baud", 300), ("latency", 0.0), ("clock_window", 5.0), ("reconnect_max", 0.1)):
+        value = p[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= low:
+            raise ParameterError(f"~{name} must be a number >= {low:g}, not {value!r}")
+    p["baud"] = int(p["baud"])
+    sweep = {}
+    for key in SWEEP_KEYS:
+        value = get("~" + key, None)
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+            raise ParameterError(f"~{key} must be a number, not {value!r}")
+        sweep[key] = float(value)
+    p["sweep_command"] = sweep_command(sweep)
+    return p
+
+
+class ServoBridge:
+    def __init__(self, params, publish, log=None):
+        self.p = params
+        self.publish = publish      # publish(stamp_seconds, angle_radians)
+        self.log = log or {"info": rospy.loginfo, "warn": rospy.logwarn, "error": rospy.logerr}
+        self.port = None
+        self.lock = threading.Lock()
+        self.pending = []           # command lines waiting for the port
+        self.published = 0
+
+    def command(self, text):
+        """Queue a command line for the device (sent as soon as the port is open)."""
+        line = text.replace("\n", " ").replace("\r", " ").strip()
+        if line:
+            with self.lock:
+                self.pending.append(line)
+
+    def _send_pending(self):
+        with self.lock:
+            lines, self.pending = self.pending, []
+        for line in lines:
+            self.port.write((line + "\n").encode("ascii", "replace"))
+
+    def run(self, is_shutdown):
+        backoff = 0.2
+        while not is_shutdown():
+            try:
+                self.port = serial.Serial(self.p["port"], self.p["baud"], timeout=READ_TIMEOUT)
+            except (serial.SerialException, OSError, ValueError) as exc:
+                self.log["error"](f"servo_bridge: cannot open serial port {self.p['port']} at {self.p['baud']} baud "
+                                  f"({exc}); retrying in {backoff:.1f} s")
+                self._sleep(backoff, is_shutdown)
+                backoff = min(backoff * 2, self.p["reconnect_max"])
+                continue
+            self.log["info"](f"servo_bridge: reading {self.p['port']} at {self.p['baud']} baud")
+            try:
+                if self._session(is_shutdown):
+                    backoff = 0.2
+            except (serial.SerialException, OSError) as exc:
+                self.log["warn"](f"servo_bridge: lost {self.p['port']} ({exc}); reconnecting")
+            finally:
+                try:
+                    self.port.close()
+                except (serial.SerialException, OSError):
+                    pass
+                self.port = None
+            self._sleep(backoff, is_shutdown)
+            backoff = min(backoff * 2, self.p["reconnect_max"])
+
+    def _session(self, is_shutdown):
+        """Reads one connection until shutdown, error or silence; True if any frame came."""
+        stamper = SampleStamper(self.p["baud"], latency=self.p["latency"], window=self.p["clock_window"])
+        decoder = FrameDecoder(stamper.byte_time)
+        self.port.reset_input_buffer()  # bytes queued before we opened have unknown arrival times
+        if self.p["sweep_command"]:
+            self.command(self.p["sweep_command"])
+        last_frame = time.monotonic()
+        got_any = False
+        while not is_shutdown():
+            self._send_pending()
+            data = self.port.read(max(1, self.port.in_waiting))
+            now = time.time()  # rospy's clock (wall time) in a normal system
+            if not data:
+                if time.monotonic() - last_frame > SILENCE_TIMEOUT:
+                    self.log["warn"](f"servo_bridge: no frames from {self.p['port']} for {SILENCE_TIMEOUT:.0f} s; "
+                                     "reopening")
+                    return got_any
+                continue
+            for frame in decoder.feed(data, now):
+                last_frame = time.monotonic()
+                got_any = True
+                if isinstance(frame, LogLine):
+                    self.log[frame.level](f"servo firmware: {frame.text}")
+                    continue
+                restarts = stamper.restarts
+                stamp, angle = stamper.stamp(frame)
+                if stamper.restarts != restarts:
+                    self.log["warn"]("servo_bridge: device clock restarted; clock estimate reset")
+                    if self.p["sweep_command"]:
+                        self.command(self.p["sweep_command"])
+                self.publish(stamp, angle)
+                self.published += 1
+        return got_any
+
+    @staticmethod
+    def _sleep(seconds, is_shutdown):
+        end = time.monotonic() + seconds
+        while not is_shutdown() and time.monotonic() < end:
+            time.sleep(0.05)
+
+
+def main():
+    rospy.init_node("servo_bridge")
+    try:
+        params = read_params()
+    except ParameterError as exc:
+        rospy.logfatal(f"servo_bridge: {exc}")
+        return 2
+    from lidar_sweep.msg import ServoAngle
+
+    pub = rospy.Publisher("servo/angle", ServoAngle, queue_size=50)
+    msg = ServoAngle()
+    msg.header.frame_id = params["frame_id"]
+
+    def publish(stamp, angle):
+        msg.header.stamp = rospy.Time.from_sec(stamp)
+        msg.angle = angle
+        pub.publish(msg)
+
+    bridge = ServoBridge(params, publish)
+    rospy.Subscriber("servo/sweep_command", String, lambda m: bridge.command(m.data), queue_size=10)
+    bridge.run(rospy.is_shutdown)
+    return 0
