@@ -204,14 +204,16 @@ class Ld19Parser:
 class SensorClock:
     """Maps the sensor's millisecond timestamps to host time, rejecting host scheduling jitter.
 
-    unwrap() turns wrapping timestamps into continuous sensor seconds; observe() records, per packet, the host's
-    upper bound for its transmit start; offset is the lower envelope (window minimum) of host minus sensor time,
-    plus half a millisecond for the timestamps' quantisation. When the timestamps do not advance (some firmware
-    sends none) the clock reports itself unusable and the driver falls back to host times."""
+    unwrap() turns the wrapping timestamps into continuous sensor seconds. For each revolution the driver fits
+    a line to its packets' sensor times against angle, which averages out the millisecond quantisation, and
+    hands settle() the smallest gap between the host's upper bounds for those packets' transmit times and the
+    line. The host-minus-sensor offset is the lower envelope (minimum) of these gaps over a sliding window: a
+    prompt read anywhere in the window pins it, however late the other reads were. When the timestamps do not
+    advance (some firmware sends none) the clock reports itself unusable and the driver uses host times alone."""
 
-    WINDOW = 2.0        # s of history in the envelope: long enough to catch an undelayed packet, short for drift
-    MAX_LATE = 0.5      # s: a residual this far above the envelope means the clocks lost each other: restart
-    MAX_EARLY = 0.05    # s: a residual this far below it means the sensor clock jumped: restart
+    WINDOW = 3.0        # s of history in the envelope: long enough to catch a prompt read, short for drift
+    MAX_LATE = 0.5      # s: a gap this far above the envelope means the clocks lost each other: restart
+    MAX_EARLY = 0.05    # s: a gap this far below it means the sensor clock jumped: restart
 
     def __init__(self):
         self.resets = 0
@@ -220,17 +222,13 @@ class SensorClock:
     def reset(self):
         self._last_ms = None
         self._sensor_s = 0.0
-        self._hosts = np.zeros(0)
-        self._residuals = np.zeros(0)
+        self._hosts = []
+        self._gaps = []
         self._stuck = 0
 
     @property
     def usable(self):
-        return self._residuals.size > 0 and self._stuck < 8
-
-    @property
-    def offset(self):
-        return float(self._residuals.min()) + 0.0005
+        return self._last_ms is not None and self._stuck < 8
 
     def unwrap(self, timestamp_ms):
         """Continuous sensor time (s) of each timestamp, continuing from the previous call."""
@@ -239,29 +237,26 @@ class SensorClock:
             return np.zeros(0)
         prev = ts[0] if self._last_ms is None else self._last_ms
         steps = np.mod(np.diff(np.concatenate(([prev], ts))), TIMESTAMP_WRAP_MS)
-        stuck_run = np.flatnonzero(steps != 0)
-        self._stuck = (self._stuck + ts.size) if stuck_run.size == 0 else (ts.size - 1 - int(stuck_run[-1]))
+        moved = np.flatnonzero(steps != 0)
+        self._stuck = (self._stuck + ts.size) if moved.size == 0 else (ts.size - 1 - int(moved[-1]))
         sensor_s = self._sensor_s + np.cumsum(steps) / 1000.0
         self._last_ms = int(ts[-1])
         self._sensor_s = float(sensor_s[-1])
         return sensor_s
 
-    def observe(self, sensor_s, tx_host):
-        """Add packets' sensor times and host upper bounds for their transmit start."""
-        if sensor_s.size == 0:
-            return
-        residual = tx_host - sensor_s
-        if self._residuals.size:
-            env = self._residuals.min()
-            bad = np.flatnonzero((residual > env + self.MAX_LATE) | (residual < env - self.MAX_EARLY))
-            if bad.size:
+    def settle(self, gap, host_time):
+        """Add one revolution's gap (host bound minus sensor line, s) seen at host_time; returns the offset."""
+        if self._gaps:
+            envelope = min(self._gaps)
+            if gap > envelope + self.MAX_LATE or gap < envelope - self.MAX_EARLY:
                 self.resets += 1
-                self._hosts, self._residuals = np.zeros(0), np.zeros(0)
-                tx_host, residual = tx_host[bad[-1]:], residual[bad[-1]:]
-        hosts = np.concatenate((self._hosts, tx_host))
-        residuals = np.concatenate((self._residuals, residual))
-        keep = hosts >= hosts[-1] - self.WINDOW
-        self._hosts, self._residuals = hosts[keep], residuals[keep]
+                self._hosts, self._gaps = [], []
+        self._hosts.append(host_time)
+        self._gaps.append(gap)
+        while self._hosts[0] < host_time - self.WINDOW:
+            self._hosts.pop(0)
+            self._gaps.pop(0)
+        return min(self._gaps)
 
 
 class Revolution:
@@ -292,10 +287,11 @@ class RevolutionAssembler:
     reset is dropped), and no hole in it (packets lost to CRC errors or resynchronisation) may exceed max_hole
     degrees. Smaller holes stay holes: the scan reads NaN there."""
 
-    def __init__(self, max_hole=30.0):
+    def __init__(self, max_hole=30.0, clock=None):
         self.max_hole = max_hole
+        self.clock = SensorClock() if clock is None else clock
         self.dropped = 0
-        self._offset = None
+        self._use_sensor = True
         self.reset()
 
     def reset(self):
@@ -312,14 +308,12 @@ class RevolutionAssembler:
         self._pkt_step = np.zeros(0)
         self._pkt_speed = np.zeros(0)
 
-    def push(self, batch, sensor_s, tx_host, clock_offset=None):
+    def push(self, batch, sensor_s, tx_host, use_sensor=True):
         """Add a PacketBatch; returns the revolutions it completed.
 
-        sensor_s: each packet's continuous sensor time (s); tx_host: the host's upper bound for its transmit start;
-        clock_offset: host minus sensor time, or None to time packets by tx_host alone. The offset given with
-        the packets that complete a revolution times the whole revolution, so every packet gains from the
-        envelope's latest, tightest value."""
-        self._offset = clock_offset
+        sensor_s: each packet's continuous sensor time (s, from self.clock.unwrap); tx_host: the host's upper
+        bound for its transmit start; use_sensor False times packets by tx_host alone."""
+        self._use_sensor = use_sensor
         if len(batch) == 0:
             return []
         span = np.mod(batch.end_angle - batch.start_angle, 360.0)
@@ -378,11 +372,10 @@ class RevolutionAssembler:
         return result
 
     def _make(self, theta, dist, inten, pkts, lo):
+        # The angle of a packet's last point, when (the model says) it started to be sent.
         angle = self._pkt_last[pkts] - lo
-        if self._offset is None:
-            times = self._pkt_host[pkts]
-        else:
-            times = self._pkt_sensor[pkts] + self._offset
+        host = self._pkt_host[pkts]
+        times = self._pkt_sensor[pkts] if self._use_sensor else host
         speed = float(np.median(self._pkt_speed[pkts]))
         # Least squares over the revolution's packets averages out the timestamps' millisecond quantisation.
         a = angle - angle.mean()
@@ -392,7 +385,14 @@ class RevolutionAssembler:
             slope = nominal  # timing too disturbed to fit: trust the sensor's own speed
         if not (1.0 < 1.0 / (360.0 * slope) < 40.0):
             return None      # not a plausible rotation rate: not a revolution of a real sensor
-        t0 = float(times.mean() - slope * angle.mean())
+        if self._use_sensor:
+            # Timestamps are whole milliseconds, truncated: the true line runs half a millisecond above theirs.
+            line0 = float(times.mean() - slope * angle.mean()) + 0.0005
+            offset = self.clock.settle(float(np.min(host - (line0 + slope * angle))), float(host.max()))
+            t0 = line0 + offset
+        else:
+            # Host times only: each is an upper bound, so the line under all of them is the best estimate.
+            t0 = float(np.min(times - slope * angle))
         step = float(np.median(self._pkt_step[pkts]))
         return Revolution(theta, dist, inten, t0, slope, step, int(np.count_nonzero(pkts)))
 
@@ -531,7 +531,7 @@ class Ld19Driver:
         self.max_gap = max_gap
         self.parser = Ld19Parser()
         self.clock = SensorClock()
-        self.assembler = RevolutionAssembler(max_hole=max_hole)
+        self.assembler = RevolutionAssembler(max_hole=max_hole, clock=self.clock)
         self.revolutions = 0
         self.last_packet_time = None
         self.last_revolution = None
@@ -556,10 +556,8 @@ class Ld19Driver:
         self.last_packet_time = float(batch.arrival[-1])
         tx_host = batch.arrival - PACKET_TX_TIME
         sensor_s = self.clock.unwrap(batch.timestamp)
-        self.clock.observe(sensor_s, tx_host)
-        offset = self.clock.offset if self.clock.usable else None
         scans = []
-        for rev in self.assembler.push(batch, sensor_s, tx_host, offset):
+        for rev in self.assembler.push(batch, sensor_s, tx_host, self.clock.usable):
             self.revolutions += 1
             self.last_revolution = rev
             scans.append(revolution_to_scan(rev, **self.scan_options))
