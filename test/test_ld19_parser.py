@@ -121,7 +121,7 @@ def test_truncated_packet_is_dropped_and_the_next_one_found():
 
 
 def test_reads_split_at_every_offset_give_the_same_packets():
-    data, starts, dist, inten, ts = some_packets(4, seed=6)
+    data = some_packets(4, seed=6)[0]
     stream = b"\x00\x54" + data[:100] + b"\x54\x2c\x99" + data[100:]  # a broken packet and garbage inside
     whole = decoded([ld19.Ld19Parser().feed(stream)])
     assert len(whole[0]) == 3

@@ -156,7 +156,7 @@ def test_fixed_bins_resample_to_exactly_n():
             step = 360.0 / bins
             times = scan.beam_times()
             bin_theta = 360.0 - np.degrees(scan.beam_angles())   # sensor angle of each bin's centre
-            rev = [r for r in revs if r.times[0] < times.mean() < r.times[-1]][0]
+            rev = next(r for r in revs if r.times[0] < times.mean() < r.times[-1])
             rev_beams = (truth.times >= rev.times[0]) & (truth.times <= rev.times[-1])
             theta, rng = truth.theta[rev_beams], truth.ranges[rev_beams]
             # Packet angles are 0.01 deg: a beam within 0.02 deg of a bin edge may land in either bin.
@@ -192,7 +192,7 @@ def test_lost_packet_leaves_a_hole_and_a_long_gap_drops_the_revolution():
     lost_time = packets[100][0]
     hit = [s for s in holed if min(s.stamp, s.beam_times()[-1]) < lost_time < max(s.stamp, s.beam_times()[-1])]
     assert len(hit) == 1
-    best, angle_err, _ = truth.match(hit[0])
+    _best, angle_err, _ = truth.match(hit[0])
     assert angle_err.max() < ANGLE_TOL   # beams after the hole are still where they were measured
     # Five packets in a row (48 deg) is more than max_hole: that revolution is not published at all.
     driver = ld19.Ld19Driver()
@@ -211,7 +211,7 @@ def test_silence_breaks_the_revolution_in_progress():
     truth_late = Truth(revs)
     truth_late.times[truth_late.times > packets[300][0] - 0.01] += 0.5
     for scan in scans:
-        best, angle_err, time_err = truth_late.match(scan)
+        _best, angle_err, time_err = truth_late.match(scan)
         assert angle_err.max() < ANGLE_TOL and time_err.max() < 0.002
 
 
