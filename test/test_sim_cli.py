@@ -92,6 +92,8 @@ def test_angle_messages_and_truth(design_run):
     assert truth["ld19"]["range_noise"] == 0.01
     assert truth["scene"]["name"] == "room" and len(truth["scene"]["solids"]) > 5
     assert truth["counts"]["scans"] == len(messages["/scan"])
+    # 45°/s over ±90°: one complete pass, the rise from t0 to t0 + 4 s.
+    assert truth["sweep_passes"] == [{"start": pytest.approx(1700000000.0), "end": pytest.approx(1700000004.0)}]
     # The truth's config section is a valid reconstruction configuration with the true settings.
     config = sweep_config.validate(truth["config"])
     assert config["servo_lag"] == 0.05 and config["scan_stamp"] == "end"

@@ -61,7 +61,7 @@ def _parser():
         help="mount preset (default: the config's mount, else perpendicular)")
     add("--config", metavar="FILE.yaml",
         help="configuration keys (DESIGN.md) describing the simulated rig: mount, servo_axis, mount_xyz, mount_rpy, "
-             "servo_zero, servo_direction, servo_lag")
+             "servo_zero, servo_direction, servo_lag; the reconstruction's keys are checked and otherwise ignored")
     add("--duration", type=float, default=40.0, metavar="S", help="seconds to record (default %(default)s)")
     add("--seed", type=int, default=DEFAULT_SEED, help="random seed: same seed, same bag (default %(default)s)")
     add("--t0", type=float, default=DEFAULT_T0, metavar="EPOCH", help="time of the first beam (default %(default)s)")
@@ -220,7 +220,7 @@ def _write_bag(path, simulator, args, delay_rng):
     return counts[SCAN_TOPIC], counts[ANGLE_TOPIC], stats
 
 
-def _truth(args, argv, scene, mount, config, simulator, output, scans, angle_messages, passes):
+def _truth(args, argv, scene, mount, config, simulator, output, scans, angle_messages, legs):
     servo = simulator.servo
     student = args.format == "student"
     lag = servo.lag
@@ -251,7 +251,9 @@ def _truth(args, argv, scene, mount, config, simulator, output, scans, angle_mes
         "topics": {"scan": SCAN_TOPIC, "angle": ANGLE_TOPIC,
                    "angle_type": "std_msgs/UInt16" if student else "lidar_sweep/ServoAngle",
                    "scan_frame": LASER_FRAME, "scan_stamp": "end of revolution (last beam)"},
-        "counts": {"scans": scans, "angle_messages": angle_messages, "sweep_passes": passes},
+        "counts": {"scans": scans, "angle_messages": angle_messages, "sweep_passes": len(legs)},
+        # Complete sweep passes of the command; the shaft makes each one `lag` s later.
+        "sweep_passes": [{"start": start, "end": end} for start, end in legs],
         "mount": {"name": config["mount"], "servo_axis": mount.axis.tolist(), "servo_direction": mount.direction,
                   "servo_zero_deg": config["servo_zero"], "mount_xyz": config["mount_xyz"],
                   "mount_rpy_deg": config["mount_rpy"], "rotation": mount.rotation.tolist()},
@@ -315,8 +317,8 @@ def main(argv=None):
         bag_tmp = _atomic_paths(output)
         delay_rng = np.random.default_rng([args.seed, 1])
         scans, angle_messages, stats = _write_bag(bag_tmp, simulator, args, delay_rng)
-        passes = len(simulator.servo.legs(args.t0, args.t0 + args.duration))
-        truth = _truth(args, argv, scene, mount, config, simulator, output, scans, angle_messages, passes)
+        legs = simulator.servo.legs(args.t0, args.t0 + args.duration)
+        truth = _truth(args, argv, scene, mount, config, simulator, output, scans, angle_messages, legs)
         truth_tmp = _atomic_paths(truth_path)
         with open(truth_tmp, "w") as stream:
             stream.write(f"# Truth of {os.path.basename(output)}, written by sweep_sim. Angles in degrees, "
@@ -335,7 +337,7 @@ def main(argv=None):
             if leftover and os.path.exists(leftover):
                 os.remove(leftover)
 
-    print(_summary(args, scene, config, simulator, scans, angle_messages, passes, stats, output, truth_path))
+    print(_summary(args, scene, config, simulator, scans, angle_messages, len(legs), stats, output, truth_path))
     return 0
 
 
