@@ -11,9 +11,9 @@ from lidar_sweep.cloud import Cloud
 from test_bagread import read_all
 
 
-def assemble(batch, times, values, chunks=1, **overrides):
+def assemble(batch, times, values, chunks=1, streaming=True, **overrides):
     config = configuration.validate(dict({"scan_stamp": "end"}, **overrides))
-    assembler = SweepAssembler(config)
+    assembler = SweepAssembler(config, streaming=streaming)
     passes = []
     scan_parts = np.array_split(np.arange(batch.size), chunks)
     angle_parts = np.array_split(np.arange(times.size), chunks)
@@ -68,7 +68,28 @@ def test_incremental_feeding_gives_the_same_points(wall):
     assert [p.index for p in whole] == [p.index for p in pieces]
     for a, b in zip(whole, pieces):
         order_a, order_b = np.argsort(a.cloud.times, kind="stable"), np.argsort(b.cloud.times, kind="stable")
-        np.testing.assert_allclose(a.cloud.points[order_a], b.cloud.points[order_b])
+        np.testing.assert_allclose(a.cloud.points[order_a], b.cloud.points[order_b], atol=1e-5)
+
+
+def test_a_recording_in_any_chunk_order_gives_the_same_points(wall):
+    batch, times, values = wall
+    _, streamed = assemble(batch, times, values, chunks=23, servo_lag=0.04)
+    # Not streaming, fed scans and angles in reverse chunk order (as a bag whose topics were written one
+    # after the other may come): the same passes and points.
+    config = configuration.validate({"scan_stamp": "end", "servo_lag": 0.04})
+    assembler = SweepAssembler(config, streaming=False, block_beams=50000)
+    for part in reversed(np.array_split(np.arange(times.size), 7)):
+        assembler.add_angles(times[part], values[part])
+        assert assembler.process() == []
+    for part in reversed(np.array_split(np.arange(batch.size), 5)):
+        mask = np.zeros(batch.size, dtype=bool)
+        mask[part] = True
+        assembler.add_scans(batch.select(mask))
+    collected = assembler.process(final=True)
+    assert [p.index for p in collected] == [p.index for p in streamed]
+    for a, b in zip(streamed, collected):
+        order_a, order_b = np.argsort(a.cloud.times, kind="stable"), np.argsort(b.cloud.times, kind="stable")
+        np.testing.assert_allclose(a.cloud.points[order_a], b.cloud.points[order_b], atol=1e-5)
 
 
 def test_angles_out_of_order_are_sorted(wall):

@@ -43,21 +43,27 @@ TOO_LATE = "arrived after its sweep pass was published"
 
 
 class SweepAssembler:
-    """Incremental assembler for one configuration (see lidar_sweep.config.validate).
+    """Assembler for one configuration (see lidar_sweep.config.validate).
 
+    ``streaming`` (the live node): scans are projected and passes published as soon as their angles and
+    reversals are known. Not streaming (a recording, whose chunks need not come in time order): input is
+    only collected, and ``process(final=True)`` does everything at once over the time-sorted angles.
     ``hold_time``: a scan whose angles have not arrived this long (in data time) after newer scans is
     processed anyway, its uncovered beams dropped. ``angle_history``: seconds of angle samples kept behind
     the newest one, so scans that arrive late still find their angles. ``reorder_window``: how far (s) a
     scan may arrive out of order; a pass is published once scans this much newer than its end have come.
     """
 
-    def __init__(self, config, hold_time=1.0, angle_history=30.0, reorder_window=0.0):
+    def __init__(self, config, streaming=True, hold_time=1.0, angle_history=30.0, reorder_window=0.0,
+                 block_beams=1 << 20):
         self.config = config
         self.mount = mount_from_config(config)
         self.lag = config["servo_lag"]
         self.hold_time = hold_time
         self.angle_history = angle_history
         self.reorder_window = reorder_window
+        self.streaming = streaming
+        self.block_beams = block_beams    # beams projected at once: bounds the temporaries' memory
         self.scans = Counts()      # read, used, and a key per drop reason
         self.beams = Counts()      # total, used, invalid range, outside bearing windows, no servo angle
         self.reset()
@@ -93,9 +99,10 @@ class SweepAssembler:
         else:
             self._angle_times = np.concatenate([self._angle_times, times])
             self._angle_values = np.concatenate([self._angle_values, angles])
-        # Samples older than what the detector has seen do not move reversals already found.
-        self.detector.feed(times, angles)
-        self._trim_angles()
+        if self.streaming:
+            # Samples older than what the detector has seen do not move reversals already found.
+            self.detector.feed(times, angles)
+            self._trim_angles()
 
     def add_scans(self, batch):
         """A ScanBatch of scans (any number, in any order)."""
@@ -122,6 +129,10 @@ class SweepAssembler:
     def process(self, final=False):
         """Project every scan that is ready and return the sweep passes completed since the last call.
         ``final``: the input has ended, so process and emit everything left."""
+        if not self.streaming:
+            if not final:
+                return []
+            self.detector.feed(self._angle_times, self._angle_values)
         self._project_ready(final)
         return self._emit(final)
 
@@ -164,8 +175,15 @@ class SweepAssembler:
             else:
                 waiting.append((batch, first, last))
         self._pending = waiting
-        if ready:
-            self._project(timing.ScanBatch.concatenate(ready))
+        block, beams = [], 0
+        for batch in ready:
+            block.append(batch)
+            beams += batch.ranges.size
+            if beams >= self.block_beams:
+                self._project(timing.ScanBatch.concatenate(block))
+                block, beams = [], 0
+        if block:
+            self._project(timing.ScanBatch.concatenate(block))
 
     def _project(self, batch):
         config = self.config

@@ -181,8 +181,7 @@ class BagReader:
                 position = struct.unpack("<Q", fields["chunk_pos"])[0]
                 start, end = (_TIME.unpack(fields[k]) for k in ("start_time", "end_time"))
                 self.chunks.append((position, start[0] + 1e-9 * start[1], end[0] + 1e-9 * end[1]))
-        self.chunks.sort()
-        if self.chunks and self.chunks[-1][0] >= index_pos:
+        if any(c[0] >= index_pos for c in self.chunks):
             raise BagError("corrupt index (a chunk lies past the index)")
 
     def topics(self):
@@ -199,16 +198,17 @@ class BagReader:
         return [c for c in self.connections.values() if c.topic == topic]
 
     def chunk_messages(self, connection_ids):
-        """For each chunk in file order: ({connection id: [(receive time, data), …]} of the wanted
-        connections, the chunk's position in the file, for progress)."""
+        """For each chunk, in order of its first message's time (so a bag whose topics were written one
+        after the other still comes out roughly in time order): ({connection id: [(receive time, data), …]}
+        of the wanted connections, the number of chunks read so far)."""
         wanted = set(connection_ids)
-        for position, _, _ in self.chunks:
+        for done, (position, _, _) in enumerate(sorted(self.chunks, key=lambda c: (c[1], c[0])), 1):
             try:
                 raw = self._read_chunk(position)
                 messages = _chunk_messages(raw, wanted)
             except (BagError, struct.error, KeyError, OSError, ValueError, EOFError) as error:
                 raise BagError("%s: corrupt chunk at byte %d (%s)" % (self.path, position, error))
-            yield messages, position
+            yield messages, done
 
     def _read_chunk(self, position):
         """The decompressed records of the chunk at ``position``."""

@@ -187,14 +187,15 @@ def convert(args, config, progress):
         scan_ids, angle_ids, angle_type = check_topics(reader, args)
         units = config["angle_units"] or ("rad" if bagread.ANGLE_TYPES[angle_type][1] else "deg")
         to_radians = math.pi / 180.0 if units == "deg" else 1.0
-        assembler = SweepAssembler(config)
+        # A recording is read whole before it is projected: its chunks need not come in time order.
+        assembler = SweepAssembler(config, streaming=False)
         outputs = Outputs(args)
         angle_count = skipped_angles = 0
         passes = []
         try:
             outputs.open()
-            progress.start(reader.size)
-            for messages, position in reader.chunk_messages(scan_ids + angle_ids):
+            progress.start(len(reader.chunks))
+            for messages, chunks_done in reader.chunk_messages(scan_ids + angle_ids):
                 for conn in angle_ids:
                     times, values, skipped = bagread.decode_angles(messages[conn], angle_type)
                     assembler.add_angles(times, values * to_radians)
@@ -205,10 +206,7 @@ def convert(args, config, progress):
                     for reason, count in chunk.dropped.items():
                         assembler.count_dropped(reason, count)
                     assembler.add_scans(chunk.batch)
-                for sweep_pass in assembler.process():
-                    outputs.add(sweep_pass)
-                    passes.append(sweep_pass)
-                progress.update(position)
+                progress.update(chunks_done)
             for sweep_pass in assembler.process(final=True):
                 outputs.add(sweep_pass)
                 passes.append(sweep_pass)

@@ -1,0 +1,256 @@
+"""bag_to_cloud as a user runs it: the real command on bags written here, good and bad."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import rosbag
+
+from bagtools import WALL_X, write_wall_bag
+from lidar_sweep.cloud_io import read_cloud
+from lidar_sweep.rosmsg import msg_to_cloud
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run(*args, timeout=120):
+    """Run the installed executable as rosrun would; returns (exit status, stdout, stderr)."""
+    result = subprocess.run(["rosrun", "lidar_sweep", "bag_to_cloud"] + [str(a) for a in args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True,
+                            timeout=timeout, stdin=subprocess.DEVNULL)
+    return result.returncode, result.stdout, result.stderr
+
+
+@pytest.fixture(scope="module")
+def wall_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("b2c") / "wall.bag"
+    write_wall_bag.scans = write_wall_bag(str(path), duration=16.0, lag=0.03)
+    return path
+
+
+def wall_rms(points):
+    return float(np.sqrt(np.mean((points[:, 0] - WALL_X) ** 2)))
+
+
+def test_merged_ply_with_summary(wall_bag, tmp_path):
+    out = tmp_path / "wall.ply"
+    status, stdout, stderr = run(wall_bag, "-o", out, "--scan-stamp", "end", "--servo-lag", "0.03")
+    assert status == 0, stderr
+    cloud = read_cloud(str(out))
+    assert cloud.size > 20000
+    assert wall_rms(cloud.points) < 2e-3
+    assert "scans: %d read, %d used, 0 dropped" % (write_wall_bag.scans, write_wall_bag.scans) in stdout
+    assert "passes" in stdout and "time span" in stdout and "points: %d" % cloud.size in stdout
+
+
+def test_stamp_convention_matters(wall_bag, tmp_path):
+    out = tmp_path / "wrong.pcd"
+    status, _, stderr = run(wall_bag, "-o", out, "--scan-stamp", "start", "--servo-lag", "0.03")
+    assert status == 0, stderr
+    assert wall_rms(read_cloud(str(out)).points) > 5e-3      # a whole revolution off: visibly wrong
+
+
+def test_per_sweep_bag_out_and_preview(wall_bag, tmp_path):
+    out = tmp_path / "sweep.ply"
+    bag_out = tmp_path / "clouds.bag"
+    preview = tmp_path / "preview.png"
+    status, stdout, stderr = run(wall_bag, "-o", out, "--scan-stamp", "end", "--servo-lag", "0.03",
+                                 "--per-sweep", "--bag-out", bag_out, "--preview", preview)
+    assert status == 0, stderr
+    files = sorted(f for f in os.listdir(str(tmp_path)) if f.startswith("sweep_"))
+    # ±60° at 30°/s over 16 s: reversals at 2, 6, 10, 14 s, so five passes.
+    assert files == ["sweep_%03d.ply" % i for i in range(5)]
+    with rosbag.Bag(str(bag_out)) as bag:
+        clouds = [m for m in bag.read_messages(topics=["/sweep/cloud"])]
+    assert len(clouds) == 5
+    for i, record in enumerate(clouds):
+        from_bag = msg_to_cloud(record.message)
+        from_file = read_cloud(str(tmp_path / files[i]), stamp=record.message.header.stamp.to_sec())
+        assert from_bag.frame_id == "sweep_base"
+        np.testing.assert_allclose(from_bag.points, from_file.points, atol=1e-5)
+        assert wall_rms(from_bag.points) < 2e-3
+    assert preview.stat().st_size > 10000
+    assert not [f for f in os.listdir(str(tmp_path)) if ".part" in f]
+
+
+def test_config_file_and_flags(wall_bag, tmp_path):
+    config = tmp_path / "rig.yaml"
+    config.write_text("mount: perpendicular\nservo_lag: 0.03\nscan_stamp: end\nrange_max: 2.3\n")
+    out = tmp_path / "c.ply"
+    status, _, stderr = run(wall_bag, "-o", out, "--config", config)
+    assert status == 0, stderr
+    cloud = read_cloud(str(out))
+    assert np.linalg.norm(cloud.points, axis=1).max() <= 2.3 + 1e-5
+    assert wall_rms(cloud.points) < 2e-3
+
+
+@pytest.mark.parametrize("angle_type", ["uint16", "float32"])
+def test_student_project_format(tmp_path, angle_type):
+    bag = tmp_path / "student.bag"
+    write_wall_bag(str(bag), duration=12.0, angle_type=angle_type)
+    out = tmp_path / "student.ply"
+    extra = ["--servo-zero", "-90"] if angle_type == "uint16" else []
+    status, stdout, stderr = run(bag, "-o", out, "--angle-units", "deg", "--scan-stamp", "end", *extra)
+    assert status == 0, stderr
+    assert "std_msgs/" in stdout and "in deg" in stdout
+    cloud = read_cloud(str(out))
+    # Whole-degree angles stamped at receive time: within a few centimetres, not metres.
+    assert wall_rms(cloud.points) < (0.05 if angle_type == "uint16" else 0.01)
+    assert abs(np.median(cloud.points[:, 0]) - WALL_X) < 0.02
+
+
+def test_angles_that_stop_mid_recording_are_counted(tmp_path):
+    bag = tmp_path / "stops.bag"
+    write_wall_bag(str(bag), duration=12.0, angles_until=6.0)
+    out = tmp_path / "stops.ply"
+    status, stdout, stderr = run(bag, "-o", out, "--scan-stamp", "end")
+    assert status == 0, stderr
+    assert "no servo angle around it: " in stdout
+    line = [l for l in stdout.splitlines() if "scans:" in l][0]
+    dropped = int(line.split("no servo angle around it: ")[1].split(")")[0].split(",")[0])
+    assert 50 <= dropped <= 62
+
+
+def expect_error(args, message, tmp_path):
+    status, stdout, stderr = run(*args)
+    assert status == 2, (stdout, stderr)
+    assert "Traceback" not in stderr
+    assert message in stderr, stderr
+    assert len(stderr.strip().splitlines()) == 1, stderr
+    assert not [f for f in os.listdir(str(tmp_path)) if f.endswith((".ply", ".pcd", ".png", ".part"))]
+
+
+def test_missing_file(tmp_path):
+    expect_error([tmp_path / "absent.bag", "-o", tmp_path / "x.ply"], "no such file", tmp_path)
+
+
+def test_not_a_bag(tmp_path):
+    path = tmp_path / "text.bag"
+    path.write_text("not a bag at all")
+    expect_error([path, "-o", tmp_path / "x.ply"], "not a rosbag file", tmp_path)
+
+
+def test_truncated_bag(wall_bag, tmp_path):
+    data = wall_bag.read_bytes()
+    path = tmp_path / "cut.bag"
+    path.write_bytes(data[: len(data) // 2])
+    expect_error([path, "-o", tmp_path / "x.ply"], "truncated", tmp_path)
+
+
+def test_bag_without_the_topics(wall_bag, tmp_path):
+    expect_error([wall_bag, "-o", tmp_path / "x.ply", "--angle-topic", "/servo/nothing"],
+                 "no topic /servo/nothing in the bag", tmp_path)
+    expect_error([wall_bag, "-o", tmp_path / "x.ply", "--scan-topic", "/lidar"], "no topic /lidar", tmp_path)
+
+
+def test_angle_topic_of_unexpected_type(tmp_path):
+    from std_msgs.msg import String
+
+    def extra(bag):
+        bag.write("/servo/name", String("hello"))
+    path = tmp_path / "typed.bag"
+    write_wall_bag(str(path), duration=3.0, extra=extra)
+    expect_error([path, "-o", tmp_path / "x.ply", "--angle-topic", "/servo/name"],
+                 "has type std_msgs/String; expected one of", tmp_path)
+    expect_error([path, "-o", tmp_path / "x.ply", "--scan-topic", "/servo/angle"],
+                 "not sensor_msgs/LaserScan", tmp_path)
+
+
+def test_bad_scans_are_dropped_and_counted(tmp_path):
+    import rospy
+    from sensor_msgs.msg import LaserScan
+
+    def extra(bag):
+        t = rospy.Time.from_sec(1700000005.0)
+        bag.write("/scan", LaserScan(), t)
+        bad = LaserScan(ranges=[1.0, 2.0, 3.0], intensities=[1.0], angle_increment=0.1, time_increment=1e-4)
+        bad.header.stamp = t
+        bag.write("/scan", bad, t)
+    path = tmp_path / "badscans.bag"
+    count = write_wall_bag(str(path), duration=8.0, extra=extra)
+    status, stdout, stderr = run(path, "-o", tmp_path / "x.ply", "--scan-stamp", "end")
+    assert status == 0, stderr
+    assert "scans: %d read, %d used, 2 dropped" % (count + 2, count) in stdout
+    assert "no beams: 1" in stdout and "ranges and intensities of different lengths: 1" in stdout
+
+
+def test_no_usable_point_is_an_error(tmp_path):
+    path = tmp_path / "late.bag"
+    write_wall_bag(str(path), duration=6.0, angles_until=0.01)
+    expect_error([path, "-o", tmp_path / "x.ply"], "no point could be made", tmp_path)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--mount", "sideways"], "invalid choice"),
+    (["--servo-lag", "abc"], "invalid float value"),
+    (["--config", "/nonexistent.yaml"], "cannot read config"),
+])
+def test_bad_arguments(wall_bag, tmp_path, args, message):
+    status, _, stderr = run(wall_bag, "-o", tmp_path / "x.ply", *args)
+    assert status == 2 and message in stderr and "Traceback" not in stderr
+
+
+def test_bad_config_values(wall_bag, tmp_path):
+    config = tmp_path / "bad.yaml"
+    config.write_text("mount: perpendicular\nservo_lagg: 0.03\n")
+    expect_error([wall_bag, "-o", tmp_path / "x.ply", "--config", config], "unknown configuration key", tmp_path)
+    config.write_text("range_min: 5\nrange_max: 1\n")
+    expect_error([wall_bag, "-o", tmp_path / "x.ply", "--config", config], "range_max", tmp_path)
+
+
+def test_bad_output_suffix(wall_bag, tmp_path):
+    expect_error([wall_bag, "-o", tmp_path / "x.xyz"], "must end in .ply or .pcd", tmp_path)
+
+
+def test_real_recording_has_no_angles(real_bag, tmp_path):
+    # The real LD19 recording is 2D only: the tool must say so clearly, naming the topics it has.
+    expect_error([real_bag, "-o", tmp_path / "x.ply"], "no topic /servo/angle in the bag", tmp_path)
+
+
+def test_real_recording_scans_with_synthetic_angles(real_bag, tmp_path):
+    # Add a servo sweep to the real scans (same time span): every real scan is then used, its NaN and
+    # zero ranges make no point, and its changing beam counts are read per scan.
+    import math
+    import rospy
+    from lidar_sweep.msg import ServoAngle
+    path = tmp_path / "real_swept.bag"
+    with rosbag.Bag(str(real_bag)) as source, rosbag.Bag(str(path), "w") as bag:
+        start, end = source.get_start_time(), source.get_end_time()
+        scans = nan_or_zero = total = 0
+        for topic, msg, t in source.read_messages(topics=["/scan"]):
+            bag.write(topic, msg, t)
+            ranges = np.asarray(msg.ranges)
+            scans += 1
+            total += ranges.size
+            nan_or_zero += int(np.sum(~np.isfinite(ranges) | (ranges == 0) | (ranges > msg.range_max)
+                                      | (ranges < msg.range_min)))
+        for k in range(int((end - start + 1) * 50)):
+            stamp = start - 0.5 + k / 50.0
+            angle = ServoAngle(angle=math.radians(80) * math.sin(2 * math.pi * stamp / 12.0))
+            angle.header.stamp = rospy.Time.from_sec(stamp)
+            bag.write("/servo/angle", angle, angle.header.stamp)
+    out = tmp_path / "real.ply"
+    status, stdout, stderr = run(path, "-o", out, "--scan-stamp", "end")
+    assert status == 0, stderr
+    assert "scans: %d read, %d used, 0 dropped" % (scans, scans) in stdout
+    cloud = read_cloud(str(out))
+    assert cloud.size == total - nan_or_zero
+    assert np.linalg.norm(cloud.points, axis=1).min() >= 0.02 - 1e-6
+
+
+def test_help():
+    status, stdout, _ = run("--help")
+    assert status == 0
+    for option in ("--mount", "--config", "--scan-topic", "--angle-topic", "--angle-units", "--servo-lag",
+                   "--scan-stamp", "--per-sweep", "--bag-out", "--preview"):
+        assert option in stdout
+
+
+def test_python_module_entry_point_matches(wall_bag, tmp_path):
+    out = tmp_path / "m.ply"
+    result = subprocess.run([sys.executable, os.path.join(REPO, "scripts", "bag_to_cloud"), str(wall_bag), "-o",
+                             str(out), "--quiet", "--scan-stamp", "end"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
+    assert result.returncode == 0 and result.stdout == ""
+    assert out.exists()
