@@ -1,0 +1,703 @@
+"""Calibration of a swept 2D LiDAR from an ordinary recording: servo lag, servo zero and the laser's mounting
+offset and tilt (issue 5). ROS-free; the calibrate_sweep tool reads the bag and prints what this finds.
+
+The signal
+----------
+A wrong lag δ turns every forward pass by +ω·δ about the servo axis and every backward pass by −ω·δ, so the
+two disagree about the same walls. A wrong mounting offset or beam-plane tilt bends what should be flat: the
+scan planes no longer contain the axis as assumed, so walls twist, the floor becomes a shallow cone and the
+two ends of a 180° sweep (which see the same plane) disagree. Two residual blocks measure this:
+
+- consistency: each sampled forward-pass point against the local plane of the backward-pass cloud around it
+  (neighbours from SciPy's cKDTree, plane by PCA of the neighbourhood), and each backward one against the
+  forward cloud; a point-to-plane residual, as hector_calibration does for the half-scans of a spinning lidar;
+- planes: the large planes of the cloud (walls, floor, ceiling, table tops), found with Open3D's RANSAC
+  plane segmentation; each member point's distance to the plane refitted (PCA) to all its members.
+
+Both are re-evaluated by re-projecting the recording's beams with candidate parameters through the one
+implementation of geometry and timing (geometry.Mount.project, timing.interpolate_angles), vectorised.
+scipy.optimize.least_squares minimises them; correspondences and plane memberships are held fixed during a
+solve and renewed between solves (ICP-style), with outliers trimmed at three robust sigmas.
+
+Uncertainty: the formal covariance σ²·(JᵀJ)⁻¹ at the solution, J the finite-difference Jacobian of the
+trimmed residuals and σ² = Σr²/(m − n). Neighbouring residuals share points, so it is optimistic; the
+reported one-sigma values are multiplied by INFLATION (√ of the neighbourhood size, see below).
+
+What the recording cannot tell
+------------------------------
+- A rotation of the whole cloud about the servo axis: the servo zero φ0, and equally a mounting yaw about the
+  axis (R(u, θ)·R(u, ε) = R(u, θ + ε)). Self-consistency never sees it. It is kept as given unless an
+  external reference is asked for: ``sweep-centre`` (the middle of the reported sweep is the base frame's
+  zero, which is what DESIGN.md calls 0) or ``level-floor`` (the floor is horizontal in the sweep base frame;
+  this only constrains φ0 when the servo axis is horizontal, the parallel mount).
+- A translation along the servo axis (the laser's offset along it): it moves the whole cloud. Kept as given.
+- The rest (lag, the offset's two components across the axis, the beam-plane tilt and the in-plane bearing
+  offset) is estimated when the recording constrains it: a parameter whose uncertainty is above the
+  thresholds below is reported as not observable and kept at its starting value.
+"""
+import math
+from typing import NamedTuple, Optional
+
+import numpy as np
+
+from lidar_sweep import filters, timing
+from lidar_sweep.geometry import Mount, rotation_about_axis
+from lidar_sweep.sweeps import find_reversals
+
+# Free parameters, their display units and the step (in those units) of the finite-difference Jacobian.
+PARAMETERS = ("lag", "offset_radial", "offset_normal", "plane_tilt", "bearing_offset")
+UNITS = {"lag": ("ms", 1e-3), "offset_radial": ("mm", 1e-3), "offset_normal": ("mm", 1e-3),
+         "plane_tilt": ("deg", math.radians(1.0)), "bearing_offset": ("deg", math.radians(1.0))}
+# Internal scaling: the solver works in ms, mm and hundredths of a degree, so every unknown is of order one.
+SCALE = {"lag": 1e-3, "offset_radial": 1e-3, "offset_normal": 1e-3, "plane_tilt": math.radians(0.01),
+         "bearing_offset": math.radians(0.01)}
+DESCRIPTION = {
+    "lag": "servo lag",
+    "offset_radial": "laser offset across the axis, in the scan plane",
+    "offset_normal": "laser offset across the axis, along the scan plane's normal",
+    "plane_tilt": "beam-plane tilt against the servo axis",
+    "bearing_offset": "bearing offset (rotation of the scan within its plane)",
+}
+# A parameter whose (inflated) one-sigma is above this is not observable from the recording.
+OBSERVABLE_SIGMA = {"lag": 2e-3, "offset_radial": 3e-3, "offset_normal": 3e-3, "plane_tilt": math.radians(0.2),
+                    "bearing_offset": math.radians(0.2)}
+INFLATION = 3.0
+MOUNT_PARAMETERS = PARAMETERS[1:]
+
+
+class CalibrationError(ValueError):
+    """The recording cannot be calibrated at all (no beam with an angle, say); the message says why."""
+
+
+# --------------------------------------------------------------------------------------------------------
+# The recording, read once
+# --------------------------------------------------------------------------------------------------------
+class Recording:
+    """The valid beams of a recording (range, bearing, time) and its servo angle samples, ready to be
+    re-projected with any parameters."""
+
+    def __init__(self, batch, angle_times, angle_values, config):
+        config = dict(config)
+        self.config = config
+        valid = filters.valid_ranges(batch.ranges, config["range_min"], config["range_max"])
+        times = timing.beam_times(batch, config["scan_stamp"])
+        bearings = batch.bearings()
+        if config["keep_bearings"]:
+            valid &= filters.bearing_mask(bearings, config["keep_bearings"])
+        self.ranges = np.asarray(batch.ranges, dtype=np.float64)[valid]
+        self.bearings = bearings[valid]
+        self.times = times[valid]
+        self.scan = batch.scan_of_beam()[valid]
+        self.scan_count = batch.size
+        angle_times = np.asarray(angle_times, dtype=np.float64)
+        angle_values = np.asarray(angle_values, dtype=np.float64)
+        finite = np.isfinite(angle_times) & np.isfinite(angle_values)
+        order = np.argsort(angle_times[finite], kind="stable")
+        self.angle_times = angle_times[finite][order]
+        self.angle_values = angle_values[finite][order]
+        if self.angle_times.size > 1:
+            keep = np.concatenate([[True], np.diff(self.angle_times) > 0])
+            self.angle_times, self.angle_values = self.angle_times[keep], self.angle_values[keep]
+        self.reversals = find_reversals(self.angle_times, self.angle_values,
+                                        math.radians(config["reversal_hysteresis"]))
+        if self.angle_times.size > 2:
+            self.angle_rates = np.gradient(self.angle_values, self.angle_times)
+        else:
+            self.angle_rates = np.zeros(self.angle_times.size)
+
+    @property
+    def size(self):
+        return int(self.ranges.size)
+
+    def angles(self, index, lag):
+        """(servo angles, ok) of the beams ``index`` with ``lag``."""
+        return timing.interpolate_angles(self.angle_times, self.angle_values, self.times[index] - lag,
+                                         self.config["max_angle_gap"])
+
+    def rates(self, index, lag):
+        """Reported angular speed (rad/s) at each beam's lagged time."""
+        if not self.angle_times.size:
+            return np.zeros(np.size(index))
+        return np.interp(self.times[index] - lag, self.angle_times, self.angle_rates)
+
+    def sweep_span(self):
+        """(low, high) of the reported servo angles (rad)."""
+        return float(self.angle_values.min()), float(self.angle_values.max())
+
+
+# --------------------------------------------------------------------------------------------------------
+# Parameters
+# --------------------------------------------------------------------------------------------------------
+class Rig(NamedTuple):
+    """Everything projection needs: lag (s) and the Mount (axis, direction, zero, R_m, t_m)."""
+    lag: float
+    mount: Mount
+
+
+def mount_of(config):
+    return Mount.preset(config["mount"], axis=config.get("servo_axis"), direction=config["servo_direction"],
+                        zero=math.radians(config["servo_zero"]),
+                        rpy=[math.radians(v) for v in config["mount_rpy"]], offset=config["mount_xyz"])
+
+
+def rpy_of_matrix(matrix):
+    """(roll, pitch, yaw) in radians of R = Rz(yaw)·Ry(pitch)·Rx(roll) (geometry.rpy_matrix's convention)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    pitch = math.asin(max(-1.0, min(1.0, -m[2, 0])))
+    roll = math.atan2(m[2, 1], m[2, 2])
+    yaw = math.atan2(m[1, 0], m[0, 0])
+    return roll, pitch, yaw
+
+
+def _unit(v):
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v)
+
+
+class Parametrisation:
+    """Maps the free parameters (in SCALE units) to a Rig around a starting configuration.
+
+    The directions across the axis: ``radial`` is the scan plane's direction perpendicular to the servo axis
+    at φ = 0, ``normal`` the plane's normal made perpendicular to the axis. A tilt is a small rotation of R_m
+    about ``radial`` (the beam plane leans against the axis); the bearing offset one about ``normal`` (the scan
+    turns within its plane). Rotation about the axis itself and offset along it are gauge (see the module).
+    """
+
+    def __init__(self, config, free):
+        self.config = config
+        self.free = tuple(free)
+        self.start = mount_of(config)
+        self.lag0 = float(config["servo_lag"])
+        u = self.start.axis
+        plane_normal = self.start.rotation[:, 2]
+        radial = np.cross(plane_normal, u)
+        if np.linalg.norm(radial) < 1e-6:       # a scan plane perpendicular to the axis: any direction
+            radial = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+        self.radial = _unit(radial)
+        # Orient ``radial`` along the laser's own x axis where possible, so positive means "forward".
+        if self.radial @ self.start.rotation[:, 0] < 0:
+            self.radial = -self.radial
+        self.normal = _unit(np.cross(u, self.radial))
+        if self.normal @ plane_normal < 0:
+            self.normal = -self.normal
+        preset = Mount.preset(config["mount"], axis=config.get("servo_axis"))
+        self.preset_rotation = preset.rotation
+
+    def values(self, x):
+        """{name: SI value} of a parameter vector (free ones from x, others 0 / the starting lag)."""
+        out = {name: 0.0 for name in PARAMETERS}
+        out["lag"] = self.lag0
+        for name, value in zip(self.free, np.asarray(x, dtype=np.float64)):
+            out[name] = float(value) * SCALE[name] + (self.lag0 if name == "lag" else 0.0)
+        return out
+
+    def x0(self, values=None):
+        values = values or {}
+        return np.array([(values.get(n, self.lag0 if n == "lag" else 0.0) - (self.lag0 if n == "lag" else 0.0))
+                         / SCALE[n] for n in self.free])
+
+    def rig(self, values):
+        start = self.start
+        correction = (rotation_about_axis(self.radial, values["plane_tilt"])
+                      @ rotation_about_axis(self.normal, values["bearing_offset"]))
+        offset = start.offset + values["offset_radial"] * self.radial + values["offset_normal"] * self.normal
+        mount = Mount(axis=start.axis, direction=start.direction, zero=start.zero,
+                      rotation=correction @ start.rotation, offset=offset)
+        return Rig(values["lag"], mount)
+
+    def config_of(self, values, zero_deg=None):
+        """The configuration keys (a dict) of the rig ``values`` describe."""
+        rig = self.rig(values)
+        config = dict(self.config)
+        config["servo_lag"] = round(float(values["lag"]), 6)
+        rpy = rpy_of_matrix(rig.mount.rotation @ self.preset_rotation.T)
+        config["mount_rpy"] = [round(math.degrees(v), 5) for v in rpy]
+        config["mount_xyz"] = [round(float(v), 6) for v in rig.mount.offset]
+        if zero_deg is not None:
+            config["servo_zero"] = round(float(zero_deg), 5)
+        return config
+
+
+def rig_of_config(config):
+    return Rig(float(config["servo_lag"]), mount_of(config))
+
+
+def project(recording, rig, index):
+    """(points N×3, ok) of the beams ``index`` projected with ``rig``; rows where ok is false are NaN."""
+    angles, ok = recording.angles(index, rig.lag)
+    points = rig.mount.project(recording.ranges[index], recording.bearings[index], np.where(ok, angles, 0.0))
+    points[~ok] = np.nan
+    return points, ok
+
+
+# --------------------------------------------------------------------------------------------------------
+# Neighbourhoods and planes
+# --------------------------------------------------------------------------------------------------------
+def local_planes(points):
+    """Normals, centroids, and eigenvalues (ascending) of the PCA plane of each neighbourhood: ``points``
+    is M×K×3 with NaN rows for missing neighbours."""
+    valid = np.isfinite(points[..., 0])
+    count = valid.sum(axis=1)
+    filled = np.where(valid[..., None], points, 0.0)
+    centroid = filled.sum(axis=1) / np.maximum(count, 1)[:, None]
+    centred = np.where(valid[..., None], points - centroid[:, None, :], 0.0)
+    covariance = np.einsum("mki,mkj->mij", centred, centred) / np.maximum(count, 1)[:, None, None]
+    eigenvalues, eigenvectors = np.linalg.eigh(covariance)
+    return eigenvectors[:, :, 0], centroid, eigenvalues, count
+
+
+class Correspondences(NamedTuple):
+    """Query beams, their neighbour beams (M×K, −1 = none) and fixed normals (M×3)."""
+    query: np.ndarray
+    neighbours: np.ndarray
+    normals: np.ndarray
+
+
+def find_correspondences(recording, rig, query, candidates, k=16, radius=0.25, max_thickness=0.03,
+                         min_width=0.03):
+    """For each beam of ``query``, its ``k`` nearest beams among ``candidates`` (projected with ``rig``)
+    within ``radius``, if they form a plane (thickness σ below max_thickness, spread above min_width in two
+    directions). Uses scipy.spatial.cKDTree."""
+    from scipy.spatial import cKDTree
+
+    q_points, q_ok = project(recording, rig, query)
+    c_points, c_ok = project(recording, rig, candidates)
+    query, q_points = query[q_ok], q_points[q_ok]
+    candidates, c_points = candidates[c_ok], c_points[c_ok]
+    empty = Correspondences(np.zeros(0, dtype=np.int64), np.zeros((0, k), dtype=np.int64), np.zeros((0, 3)))
+    if query.size == 0 or candidates.size < k:
+        return empty
+    tree = cKDTree(c_points)
+    # Radius grows with range: beams and scan lines spread apart with distance.
+    distance, index = tree.query(q_points, k=k, distance_upper_bound=radius)
+    found = np.isfinite(distance)
+    index = np.where(found, index, 0)
+    neighbourhood = np.where(found[..., None], c_points[index], np.nan)
+    normals, centroid, eigenvalues, count = local_planes(neighbourhood)
+    good = ((count >= max(6, k // 2)) & (eigenvalues[:, 0] < max_thickness ** 2)
+            & (eigenvalues[:, 1] > min_width ** 2))
+    neighbours = np.where(found, candidates[index], -1)
+    return Correspondences(query[good], neighbours[good], normals[good])
+
+
+def correspondence_residuals(recording, rig, corr):
+    """n·(p_query − centroid of its neighbours), both re-projected with ``rig`` (normals held fixed)."""
+    if corr.query.size == 0:
+        return np.zeros(0)
+    beams = np.concatenate([corr.query, corr.neighbours[corr.neighbours >= 0]])
+    unique, inverse = np.unique(beams, return_inverse=True)
+    points, _ = project(recording, rig, unique)
+    q = points[inverse[:corr.query.size]]
+    neighbour_points = np.full(corr.neighbours.shape + (3,), np.nan)
+    neighbour_points[corr.neighbours >= 0] = points[inverse[corr.query.size:]]
+    valid = np.isfinite(neighbour_points[..., 0])
+    centroid = (np.where(valid[..., None], neighbour_points, 0.0).sum(axis=1)
+                / np.maximum(valid.sum(axis=1), 1)[:, None])
+    residual = np.einsum("mi,mi->m", q - centroid, corr.normals)
+    return np.nan_to_num(residual, nan=0.0)
+
+
+def find_planes(points, max_planes=8, threshold=0.03, min_fraction=0.03, seed=0):
+    """Index arrays (into ``points``) of the large planes, largest first, by Open3D's RANSAC segmentation
+    applied repeatedly to what is left."""
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    finite = np.flatnonzero(np.isfinite(points[:, 0]))
+    remaining = finite
+    planes = []
+    minimum = max(200, int(min_fraction * finite.size))
+    o3d.utility.random.seed(seed)
+    for _ in range(max_planes):
+        if remaining.size < minimum:
+            break
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
+        _, inliers = cloud.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=400)
+        inliers = np.asarray(inliers, dtype=np.int64)
+        if inliers.size < minimum:
+            break
+        planes.append(remaining[inliers])
+        remaining = np.delete(remaining, inliers)
+    return planes
+
+
+def plane_residuals(recording, rig, members):
+    """Each member beam's distance to the PCA plane of all members of its plane, re-projected with ``rig``."""
+    if not members:
+        return np.zeros(0)
+    beams = np.concatenate(members)
+    points, _ = project(recording, rig, beams)
+    out = []
+    start = 0
+    for group in members:
+        p = points[start:start + group.size]
+        start += group.size
+        centroid = p.mean(axis=0)
+        _, vectors = np.linalg.eigh(np.cov((p - centroid).T))
+        out.append((p - centroid) @ vectors[:, 0])
+    return np.nan_to_num(np.concatenate(out), nan=0.0)
+
+
+def robust_sigma(values):
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 0:
+        return math.nan
+    return 1.4826 * float(np.median(np.abs(values - np.median(values))))
+
+
+# --------------------------------------------------------------------------------------------------------
+# The estimator
+# --------------------------------------------------------------------------------------------------------
+class Estimate(NamedTuple):
+    name: str
+    value: float             # SI (s, m, rad)
+    sigma: Optional[float]   # SI one-sigma, None when not estimated
+    estimated: bool
+    note: str = ""
+
+
+class Metrics(NamedTuple):
+    consistency_rms: float   # m, forward vs backward point-to-plane (trimmed at 10 cm)
+    consistency_median: float
+    consistency_count: int
+    planarity_rms: float     # m, points to their large plane
+    planarity_count: int
+    plane_count: int
+
+
+class Result(NamedTuple):
+    config: dict             # the calibrated configuration keys
+    estimates: list          # Estimate per parameter
+    zero: Estimate
+    before: Metrics
+    after: Metrics
+    warnings: list
+    notes: list
+
+
+class Calibrator:
+    """Runs the estimation on one Recording. ``work_beams``: beams sampled for the clouds the neighbourhoods
+    come from; ``queries``: residuals per direction per solve."""
+
+    def __init__(self, recording, config, work_beams=120000, queries=3000, plane_points=1500, seed=0,
+                 log=None):
+        self.recording = recording
+        self.config = config
+        self.rng = np.random.default_rng(seed)
+        self.queries = queries
+        self.plane_points = plane_points
+        self.log = log or (lambda message: None)
+        self.seed = seed
+        if recording.size == 0:
+            raise CalibrationError("the recording has no valid range")
+        if recording.angle_times.size < 2:
+            raise CalibrationError("the recording has fewer than two servo angle samples")
+        count = min(work_beams, recording.size)
+        self.work = np.sort(self.rng.choice(recording.size, count, replace=False))
+
+    # --- beam sets ---------------------------------------------------------------------------------------
+    def directions(self, lag):
+        """+1 / −1 for work beams moving forward / backward at a good speed, 0 otherwise (near reversals,
+        dwells, or without an angle)."""
+        rec = self.recording
+        _, ok = rec.angles(self.work, lag)
+        rate = rec.rates(self.work, lag)
+        speed = np.abs(rate[ok])
+        if speed.size == 0:
+            return np.zeros(self.work.size, dtype=np.int64)
+        typical = np.percentile(speed, 90)
+        moving = ok & (np.abs(rate) > 0.5 * typical) & (typical > 1e-3)
+        # Stay clear of reversals too: the interpolated angle rounds each turn off.
+        if rec.reversals.size:
+            t = rec.times[self.work] - lag
+            position = np.searchsorted(rec.reversals, t)
+            before = np.abs(t - rec.reversals[np.maximum(position - 1, 0)])
+            after = np.abs(rec.reversals[np.minimum(position, rec.reversals.size - 1)] - t)
+            moving &= np.minimum(before, after) > 0.25
+        return np.where(moving, np.sign(rate).astype(np.int64), 0)
+
+    def consistency_pairs(self, rig, queries=None):
+        """Correspondences forward→backward and backward→forward at ``rig``."""
+        queries = self.queries if queries is None else queries
+        direction = self.directions(rig.lag)
+        forward, backward = self.work[direction > 0], self.work[direction < 0]
+        parts = []
+        for mine, other in ((forward, backward), (backward, forward)):
+            if mine.size == 0 or other.size == 0:
+                continue
+            rng = np.random.default_rng(self.seed + len(parts))
+            pick = rng.choice(mine, min(queries, mine.size), replace=False)
+            parts.append(find_correspondences(self.recording, rig, pick, other))
+        if not parts:
+            return Correspondences(np.zeros(0, dtype=np.int64), np.zeros((0, 16), dtype=np.int64),
+                                   np.zeros((0, 3)))
+        return Correspondences(*(np.concatenate([p[i] for p in parts]) for i in range(3)))
+
+    def plane_members(self, rig):
+        points, _ = project(self.recording, rig, self.work)
+        rng = np.random.default_rng(self.seed + 7)
+        sample = rng.choice(self.work.size, min(40000, self.work.size), replace=False)
+        planes = find_planes(points[sample], seed=self.seed)
+        members = []
+        for plane in planes:
+            beams = self.work[sample[plane]]
+            if beams.size > self.plane_points:
+                beams = rng.choice(beams, self.plane_points, replace=False)
+            members.append(np.sort(beams))
+        return members
+
+    # --- metrics -----------------------------------------------------------------------------------------
+    def metrics(self, rig, members=None):
+        corr = self.consistency_pairs(rig)
+        residual = correspondence_residuals(self.recording, rig, corr)
+        inside = np.abs(residual) < 0.1
+        if members is None:
+            members = self.plane_members(rig)
+        planes = plane_residuals(self.recording, rig, members)
+        return Metrics(float(np.sqrt(np.mean(residual[inside] ** 2))) if inside.any() else math.nan,
+                       float(np.median(np.abs(residual))) if residual.size else math.nan, int(residual.size),
+                       float(np.sqrt(np.mean(planes ** 2))) if planes.size else math.nan, int(planes.size),
+                       len(members))
+
+    # --- lag ---------------------------------------------------------------------------------------------
+    def lag_profile(self, lags, base_rig, queries=800):
+        """Trimmed mean point-to-plane disagreement (m) between the passes at each candidate lag."""
+        out = []
+        for lag in lags:
+            rig = Rig(float(lag), base_rig.mount)
+            corr = self.consistency_pairs(rig, queries=queries)
+            if corr.query.size < 50:
+                out.append(math.nan)
+                continue
+            residual = np.abs(correspondence_residuals(self.recording, rig, corr))
+            # Queries without a plane among the other passes count as far off.
+            missing = 2 * queries - corr.query.size
+            out.append((np.minimum(residual, 0.1).sum() + 0.1 * missing) / (2 * queries))
+        return np.array(out)
+
+    def coarse_lag(self, base_rig, lag_range, step):
+        lags = np.arange(lag_range[0], lag_range[1] + 0.5 * step, step)
+        profile = self.lag_profile(lags, base_rig)
+        if not np.isfinite(profile).any():
+            return None, lags, profile
+        best = int(np.nanargmin(profile))
+        # Refine around the best with a finer grid.
+        fine = np.arange(lags[best] - step, lags[best] + step + 1e-9, step / 5)
+        fine_profile = self.lag_profile(fine, base_rig)
+        if np.isfinite(fine_profile).any():
+            return float(fine[int(np.nanargmin(fine_profile))]), lags, profile
+        return float(lags[best]), lags, profile
+
+    # --- solving -----------------------------------------------------------------------------------------
+    def solve(self, param, values, use_planes, outer=4):
+        """Minimise the residual blocks over ``param.free`` from ``values``. Returns (values, sigma dict,
+        residual count, rms)."""
+        from scipy.optimize import least_squares
+
+        x = param.x0(values)
+        sigma = {}
+        m = 0
+        rms = math.nan
+        for iteration in range(outer):
+            rig = param.rig(param.values(x))
+            corr = self.consistency_pairs(rig)
+            members = self.plane_members(rig) if use_planes else []
+            if corr.query.size + sum(g.size for g in members) < 10 * max(1, len(param.free)):
+                break
+            # Trim outliers at the current parameters: three robust sigmas, and never beyond 10 cm.
+            r_c = correspondence_residuals(self.recording, rig, corr)
+            cut = min(0.1, 3.0 * max(robust_sigma(r_c), 0.002))
+            keep = np.abs(r_c) < cut
+            corr = Correspondences(corr.query[keep], corr.neighbours[keep], corr.normals[keep])
+            if use_planes and members:
+                r_p = plane_residuals(self.recording, rig, members)
+                cut_p = min(0.1, 3.0 * max(robust_sigma(r_p), 0.002))
+                start, kept = 0, []
+                for group in members:
+                    part = r_p[start:start + group.size]
+                    start += group.size
+                    group = group[np.abs(part) < cut_p]
+                    if group.size >= 50:
+                        kept.append(group)
+                members = kept
+
+            def residuals(xv, corr=corr, members=members):
+                r = param.rig(param.values(xv))
+                blocks = [correspondence_residuals(self.recording, r, corr)]
+                if members:
+                    blocks.append(plane_residuals(self.recording, r, members))
+                return np.concatenate(blocks)
+
+            solution = least_squares(residuals, x, method="trf", diff_step=0.5 / np.maximum(1.0, np.abs(x)),
+                                     x_scale=1.0, max_nfev=60)
+            change = np.abs(solution.x - x)
+            x = solution.x
+            r = solution.fun
+            m, n = r.size, x.size
+            rms = float(np.sqrt(np.mean(r ** 2))) if m else math.nan
+            jac = solution.jac
+            try:
+                covariance = np.linalg.inv(jac.T @ jac) * (float(r @ r) / max(m - n, 1))
+                diag = np.sqrt(np.maximum(np.diag(covariance), 0.0))
+            except np.linalg.LinAlgError:
+                diag = np.full(n, np.inf)
+            sigma = {name: float(s) * SCALE[name] * INFLATION for name, s in zip(param.free, diag)}
+            self.log("  solve %d: %s, %d residuals, rms %.2f mm" % (
+                iteration + 1, ", ".join("%s %s" % (name, format_value(name, v)) for name, v in
+                                         param.values(x).items() if name in param.free), m, 1e3 * rms))
+            if np.all(change < 0.05):
+                break
+        return param.values(x), sigma, m, rms
+
+
+def format_value(name, value):
+    unit, factor = UNITS[name]
+    return "%.3f %s" % (value / factor, unit) if unit != "deg" else "%.4f deg" % math.degrees(value)
+
+
+def level_floor_zero(recording, rig, members):
+    """φ0 (rad, added to the rig's) that makes the floor horizontal, with its one-sigma, or None.
+
+    The floor is the largest plane below the sensor whose normal is within 20° of vertical. A rotation about
+    the servo axis u turns the floor normal about u; only the part of its tilt across u can be undone, so
+    this needs u roughly horizontal (the parallel mount)."""
+    u = rig.mount.axis
+    if abs(u[2]) > 0.5:
+        return None
+    best = None
+    for group in members:
+        points, _ = project(recording, rig, group)
+        centroid = points.mean(axis=0)
+        _, vectors = np.linalg.eigh(np.cov((points - centroid).T))
+        normal = vectors[:, 0] * (1 if vectors[2, 0] >= 0 else -1)
+        if centroid[2] < 0 and normal[2] > math.cos(math.radians(20)):
+            if best is None or group.size > best[0]:
+                best = (group.size, normal, points, centroid)
+    if best is None:
+        return None
+    _, normal, points, centroid = best
+    # Rotate by ε about u: the floor normal n moves to R(u, ε)·n; choose ε so it reaches the vertical plane
+    # through u, i.e. the component of n along (u × z) vanishes.
+    side = _unit(np.cross(u, [0.0, 0.0, 1.0]))
+    up = np.cross(side, u)
+    epsilon = -math.atan2(normal @ side, normal @ up)
+    # The normal's direction error: residual σ over the floor's extent.
+    distances = (points - centroid) @ normal
+    extent = math.sqrt(max(float(np.mean(((points - centroid) @ side) ** 2)), 1e-6))
+    sigma = INFLATION * float(np.std(distances)) / (extent * math.sqrt(points.shape[0]))
+    return epsilon, sigma
+
+
+def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-0.1, 0.4), lag_step=0.02,
+              log=None, seed=0, **options):
+    """Run the whole calibration; returns a Result. ``estimate``: auto (lag always, the mount parameters
+    when observable), lag, or an iterable of parameter names. ``zero_mode``: keep, sweep-centre,
+    level-floor."""
+    log = log or (lambda message: None)
+    calibrator = Calibrator(recording, config, seed=seed, log=log, **options)
+    warnings, notes = [], []
+    start_rig = rig_of_config(config)
+    before = calibrator.metrics(start_rig)
+
+    # Is there anything to compare? Both directions need points.
+    direction = calibrator.directions(config["servo_lag"])
+    n_forward, n_backward = int((direction > 0).sum()), int((direction < 0).sum())
+    estimates = {}
+    values = {name: 0.0 for name in PARAMETERS}
+    values["lag"] = float(config["servo_lag"])
+    lag_observable = n_forward >= 500 and n_backward >= 500
+    if not lag_observable:
+        warnings.append("servo lag is not observable: the recording has %s (%d forward and %d backward beams "
+                        "at speed); it needs at least one reversal with sweeping on both sides. Kept at %.4f s"
+                        % ("no sweep reversal" if recording.reversals.size == 0 else "too little sweeping",
+                           n_forward, n_backward, values["lag"]))
+    else:
+        coarse, lags, profile = calibrator.coarse_lag(start_rig, lag_range, lag_step)
+        if coarse is None:
+            lag_observable = False
+            warnings.append("servo lag is not observable: no planar surface is seen by both the forward and "
+                            "the backward passes (a featureless scene?). Kept at %.4f s" % values["lag"])
+        else:
+            log("coarse lag search %.3f..%.3f s: best %.4f s" % (lags[0], lags[-1], coarse))
+            values["lag"] = coarse
+            param = Parametrisation(config, ["lag"])
+            values, sigma, count, _ = calibrator.solve(param, values, use_planes=False)
+            estimates["lag"] = sigma.get("lag", math.inf)
+            if count < 200:
+                warnings.append("servo lag rests on only %d point-to-plane residuals: few surfaces are seen by "
+                                "both passes" % count)
+
+    free_mount = []
+    if estimate == "auto":
+        free_mount = list(MOUNT_PARAMETERS)
+    elif estimate != "lag":
+        free_mount = [name for name in estimate if name in MOUNT_PARAMETERS]
+    if free_mount:
+        free = (["lag"] if lag_observable else []) + free_mount
+        param = Parametrisation(config, free)
+        trial, sigma, count, _ = calibrator.solve(param, values, use_planes=True)
+        unobservable = [name for name in free_mount if not sigma.get(name, math.inf) <= OBSERVABLE_SIGMA[name]]
+        if unobservable and estimate == "auto":
+            for name in unobservable:
+                warnings.append("%s is not observable from this recording (one-sigma %s > %s): kept at its "
+                                "starting value" % (DESCRIPTION[name], format_sigma(name, sigma.get(name)),
+                                                    format_value(name, OBSERVABLE_SIGMA[name])))
+            free_mount = [name for name in free_mount if name not in unobservable]
+            if free_mount:
+                free = (["lag"] if lag_observable else []) + free_mount
+                param = Parametrisation(config, free)
+                trial, sigma, count, _ = calibrator.solve(param, values, use_planes=True)
+            else:
+                trial, sigma = values, {k: v for k, v in estimates.items()}
+        elif unobservable:
+            for name in unobservable:
+                warnings.append("%s is poorly constrained by this recording (one-sigma %s)"
+                                % (DESCRIPTION[name], format_sigma(name, sigma.get(name))))
+        values = trial
+        for name in free:
+            estimates[name] = sigma.get(name, math.inf)
+
+    final_rig = Parametrisation(config, []).rig(values)
+    # The servo zero.
+    zero_deg = float(config["servo_zero"])
+    zero_estimate = Estimate("servo_zero", math.radians(zero_deg), None, False,
+                             "not observable from self-consistency (a rotation of the whole cloud about the "
+                             "servo axis); kept as given")
+    if zero_mode == "sweep-centre":
+        low, high = recording.sweep_span()
+        centre = 0.5 * (low + high)
+        zero_deg = -math.degrees(centre * config["servo_direction"])
+        zero_estimate = Estimate("servo_zero", math.radians(zero_deg), None, True,
+                                 "assumed: the middle of the reported sweep (%.2f deg) points along the base "
+                                 "frame's zero" % math.degrees(centre))
+    elif zero_mode == "level-floor":
+        members = calibrator.plane_members(final_rig)
+        found = level_floor_zero(recording, final_rig, members)
+        if found is None:
+            reason = ("the servo axis is vertical, so turning about it cannot level a floor"
+                      if abs(final_rig.mount.axis[2]) > 0.5 else "no floor plane was found below the sensor")
+            warnings.append("servo zero not estimated from a level floor: %s; kept at %.3f deg"
+                            % (reason, zero_deg))
+        else:
+            epsilon, sigma_zero = found
+            zero_deg = math.degrees(final_rig.mount.zero + epsilon)
+            zero_estimate = Estimate("servo_zero", math.radians(zero_deg), sigma_zero, True,
+                                     "assumed: the floor is level in the sweep base frame")
+    param = Parametrisation(config, [])
+    calibrated = param.config_of(values, zero_deg)
+    after = calibrator.metrics(rig_of_config(calibrated))
+    out = []
+    for name in PARAMETERS:
+        if name in estimates:
+            out.append(Estimate(name, values[name], estimates[name], True))
+        else:
+            out.append(Estimate(name, values[name], None, False, "kept at the starting value"))
+    notes.append("the offset along the servo axis and any rotation about it are a shift / turn of the whole "
+                 "cloud: not observable, kept as given")
+    return Result(calibrated, out, zero_estimate, before, after, warnings, notes)
+
+
+def format_sigma(name, sigma):
+    if sigma is None or not math.isfinite(sigma):
+        return "unbounded"
+    return format_value(name, sigma)

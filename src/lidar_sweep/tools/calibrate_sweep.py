@@ -1,0 +1,277 @@
+"""calibrate_sweep: estimate servo lag, servo zero and the laser's mounting offset and tilt from an ordinary
+recording, and write them as a configuration YAML (issue 5).
+
+    rosrun lidar_sweep calibrate_sweep IN.bag --mount perpendicular|parallel [--config start.yaml] -o cal.yaml
+
+The estimation is lidar_sweep.calibration; the bag is read once by lidar_sweep.bagread.
+Exit status 0 on success, 2 on bad arguments or unreadable input, with one message on stderr.
+"""
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from lidar_sweep import bagread, calibration
+from lidar_sweep import config as configuration
+from lidar_sweep.cloud_io import AtomicPath, OutputError
+from lidar_sweep.timing import ScanBatch
+
+EXIT_OK, EXIT_BAD_INPUT = 0, 2
+
+EPILOG = """\
+What is estimated. The servo lag always (it is what makes the forward and the backward passes disagree). Then,
+with --estimate auto (the default), the laser's offset across the servo axis (two components: in the scan
+plane, and along its normal), the beam plane's tilt against the axis and the bearing offset (the scan turned
+within its plane): each is kept at its starting value, with a warning, when its uncertainty shows the
+recording does not constrain it (too few sweeps, too few planar surfaces).
+
+Not observable. A rotation of the whole cloud about the servo axis (the servo zero, or a mounting yaw about
+the axis) and a shift along the axis leave every sweep consistent with every other, so no recording can
+tell them. The servo zero is kept as given unless --servo-zero-from names an external reference:
+sweep-centre (the middle of the reported sweep is the base frame's zero, DESIGN.md's "0 = centre of the
+sweep") or level-floor (the floor is horizontal in the sweep base frame; this constrains the zero only when
+the servo axis is horizontal, i.e. the parallel mount).
+
+Uncertainties are one sigma: the formal covariance s^2 (J^T J)^-1 of the point-to-plane least squares at the
+solution (s^2 the residual variance), times 3 because neighbouring residuals share points.
+
+Exit status: 0 success (also when a parameter had to be kept: see the warnings), 2 bad arguments or
+unreadable input."""
+
+
+class InputError(Exception):
+    """Bad arguments or unusable input: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.exit(EXIT_BAD_INPUT, "%s: error: %s (see --help)\n" % (self.prog, message))
+
+
+def build_parser():
+    parser = _Parser(prog="calibrate_sweep", formatter_class=argparse.RawDescriptionHelpFormatter,
+                     description="Estimate the servo lag, servo zero and the laser's mounting offset and tilt "
+                                 "of a swept 2D LiDAR from an ordinary recording (any room with some flat "
+                                 "surfaces, a few sweeps), and write them as configuration keys that "
+                                 "bag_to_cloud --config and the sweep_assembler node load.",
+                     epilog=EPILOG)
+    parser.add_argument("bag", metavar="IN.bag", help="rosbag v2 recording (/scan and /servo/angle)")
+    parser.add_argument("-o", "--output", metavar="OUT.yaml", required=True, help="calibrated configuration "
+                        "to write (the starting configuration with the estimates)")
+    parser.add_argument("--mount", choices=("perpendicular", "parallel"), help="mount preset (default: from "
+                        "--config, else perpendicular)")
+    parser.add_argument("--config", metavar="FILE.yaml", help="starting configuration (mount, servo_lag, "
+                        "mount_xyz, mount_rpy, scan_stamp, ...); flags override it")
+    parser.add_argument("--scan-topic", default="/scan", help="LaserScan topic (default %(default)s)")
+    parser.add_argument("--angle-topic", default="/servo/angle", help="servo angle topic (default "
+                        "%(default)s)")
+    parser.add_argument("--angle-units", choices=("deg", "rad"), help="units of the angle values (default: "
+                        "rad for ServoAngle, deg for the unstamped std_msgs types)")
+    parser.add_argument("--scan-stamp", choices=("start", "end"), help="what a scan's header.stamp marks "
+                        "(default: from --config, else start). A wrong choice is absorbed by the lag "
+                        "(by one revolution's time)")
+    parser.add_argument("--estimate", default="auto", metavar="auto|lag|NAMES",
+                        help="what to estimate besides the lag: auto (every mount parameter the recording "
+                             "constrains), lag (the lag only), or a comma list of offset_radial, "
+                             "offset_normal, plane_tilt, bearing_offset (or offset, tilt for both of a kind)")
+    parser.add_argument("--servo-zero-from", choices=("keep", "sweep-centre", "level-floor"), default="keep",
+                        help="external reference for the servo zero (default keep: not observable otherwise)")
+    parser.add_argument("--lag-range", type=float, nargs=2, default=(-0.1, 0.4), metavar=("MIN", "MAX"),
+                        help="seconds searched for the lag before refining (default -0.1 0.4)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed of the point sampling (default 0)")
+    parser.add_argument("--quiet", action="store_true", help="print only warnings")
+    parser.add_argument("--verbose", action="store_true", help="print each solver step")
+    return parser
+
+
+def parse_estimate(text):
+    text = text.strip()
+    if text in ("auto", "lag"):
+        return text
+    names = []
+    aliases = {"offset": ["offset_radial", "offset_normal"], "tilt": ["plane_tilt", "bearing_offset"],
+               "offsets": ["offset_radial", "offset_normal"]}
+    for item in text.split(","):
+        item = item.strip()
+        if item in aliases:
+            names += aliases[item]
+        elif item in calibration.MOUNT_PARAMETERS:
+            names.append(item)
+        elif item != "lag":
+            raise InputError("--estimate: unknown parameter %r (auto, lag, or a comma list of %s)"
+                             % (item, ", ".join(calibration.MOUNT_PARAMETERS + ("offset", "tilt"))))
+    return tuple(dict.fromkeys(names))
+
+
+def load_configuration(args):
+    overrides = {}
+    if args.config:
+        overrides.update(configuration.load_yaml(args.config))
+    for key, value in (("mount", args.mount), ("scan_stamp", args.scan_stamp),
+                       ("angle_units", args.angle_units)):
+        if value is not None:
+            overrides[key] = value
+    return configuration.validate(overrides), overrides
+
+
+def read_recording(path, config, scan_topic="/scan", angle_topic="/servo/angle"):
+    """The Recording of a bag (read once, chunk by chunk) and the angle message type. Raises InputError or
+    bagread.BagError."""
+    from argparse import Namespace
+
+    from lidar_sweep.tools.bag_to_cloud import InputError as BagInputError
+    from lidar_sweep.tools.bag_to_cloud import check_topics
+
+    reader = bagread.BagReader(path)
+    try:
+        try:
+            scan_ids, angle_ids, angle_type = check_topics(
+                reader, Namespace(bag=path, scan_topic=scan_topic, angle_topic=angle_topic))
+        except BagInputError as error:
+            raise InputError(str(error))
+        units = config["angle_units"] or ("rad" if bagread.ANGLE_TYPES[angle_type][1] else "deg")
+        to_radians = math.pi / 180.0 if units == "deg" else 1.0
+        batches, times, values = [], [], []
+        for messages, _ in reader.chunk_messages(scan_ids + angle_ids):
+            for conn in angle_ids:
+                t, v, _ = bagread.decode_angles(messages[conn], angle_type)
+                times.append(t)
+                values.append(v * to_radians)
+            for conn in scan_ids:
+                batches.append(bagread.decode_scans(messages[conn]).batch)
+    finally:
+        reader.close()
+    batch = ScanBatch.concatenate(batches)
+    if batch.size == 0:
+        raise InputError("%s: no usable LaserScan on %s" % (path, scan_topic))
+    angle_times = np.concatenate(times) if times else np.zeros(0)
+    if angle_times.size < 2:
+        raise InputError("%s: fewer than two servo angle messages on %s" % (path, angle_topic))
+    recording = calibration.Recording(batch, angle_times, np.concatenate(values), config)
+    if recording.size == 0:
+        raise InputError("%s: no valid range in any scan" % path)
+    return recording, angle_type, units
+
+
+# YAML keys written, in this order; the rest of the starting configuration follows unchanged.
+CALIBRATED_KEYS = ("mount", "servo_axis", "servo_direction", "servo_lag", "servo_zero", "mount_xyz",
+                   "mount_rpy", "scan_stamp")
+
+
+def yaml_text(result, config, overrides, args, recording):
+    """The output file: the configuration keys with comments saying what was estimated and how."""
+    import yaml
+
+    lines = ["# calibrate_sweep of %s (%s mount). Load with bag_to_cloud --config or rosparam load." % (
+        os.path.basename(args.bag), config["mount"])]
+    for estimate in result.estimates:
+        if estimate.estimated:
+            lines.append("#   %-15s %s +/- %s (one sigma)" % (
+                estimate.name, calibration.format_value(estimate.name, estimate.value),
+                calibration.format_sigma(estimate.name, estimate.sigma)))
+        else:
+            lines.append("#   %-15s not estimated (%s)" % (estimate.name, estimate.note or "kept"))
+    zero = result.zero
+    lines.append("#   servo_zero      %s" % (
+        "%.4f deg (%s%s)" % (math.degrees(zero.value), zero.note,
+                             ", +/- %.4f deg" % math.degrees(zero.sigma) if zero.sigma else "")
+        if zero.estimated else "kept as given: %s" % zero.note))
+    lines.append("# The offset along the servo axis and any rotation about it cannot be seen in a recording "
+                 "(they move the whole cloud): kept from the start configuration.")
+    for warning in result.warnings:
+        lines.append("# warning: %s" % warning)
+    lines.append("# forward/backward consistency %.2f -> %.2f mm RMS; large-plane RMS %.2f -> %.2f mm" % (
+        1e3 * result.before.consistency_rms, 1e3 * result.after.consistency_rms,
+        1e3 * result.before.planarity_rms, 1e3 * result.after.planarity_rms))
+    calibrated = result.config
+    data = {}
+    for key in CALIBRATED_KEYS:
+        if key == "servo_axis" and calibrated.get(key) is None:
+            continue
+        data[key] = calibrated[key]
+    for key, value in overrides.items():
+        if key not in data:
+            data[key] = calibrated[key] if key in calibrated else value
+    text = "\n".join(lines) + "\n" + yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
+    return text
+
+
+def report_lines(result, recording, elapsed):
+    lines = ["calibrate_sweep: %d scans, %d valid beams, %d reversals, %.1f s" % (
+        recording.scan_count, recording.size, recording.reversals.size,
+        float(recording.times.max() - recording.times.min()))]
+    for estimate in result.estimates:
+        label = "%-15s" % estimate.name
+        if estimate.estimated:
+            lines.append("  %s %s +/- %s" % (label, calibration.format_value(estimate.name, estimate.value),
+                                             calibration.format_sigma(estimate.name, estimate.sigma)))
+        else:
+            lines.append("  %s %s (not estimated: %s)" % (label, calibration.format_value(
+                estimate.name, estimate.value), estimate.note))
+    zero = result.zero
+    lines.append("  %-15s %.4f deg (%s%s)" % ("servo_zero", math.degrees(zero.value), zero.note,
+                                              ", +/- %.4f deg" % math.degrees(zero.sigma) if zero.sigma else ""))
+    b, a = result.before, result.after
+    lines.append("  forward/backward consistency (RMS point-to-plane, %d points): %.2f mm before, %.2f mm "
+                 "after (median %.2f -> %.2f mm)" % (a.consistency_count, 1e3 * b.consistency_rms,
+                                                     1e3 * a.consistency_rms, 1e3 * b.consistency_median,
+                                                     1e3 * a.consistency_median))
+    lines.append("  planarity (RMS to the %d large planes, %d points): %.2f mm before, %.2f mm after" % (
+        a.plane_count, a.planarity_count, 1e3 * b.planarity_rms, 1e3 * a.planarity_rms))
+    for note in result.notes:
+        lines.append("  note: %s" % note)
+    lines.append("  took %.1f s" % elapsed)
+    return lines
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    started = time.perf_counter()
+    try:
+        estimate = parse_estimate(args.estimate)
+        config, overrides = load_configuration(args)
+        if not args.lag_range[0] < args.lag_range[1] or max(abs(v) for v in args.lag_range) > 1.0:
+            raise InputError("--lag-range must be MIN < MAX within -1..1 s, not %g %g" % tuple(args.lag_range))
+        if not os.path.exists(args.bag):
+            raise InputError("%s: no such file" % args.bag)
+        folder = os.path.dirname(os.path.abspath(args.output))
+        if os.path.splitext(args.output)[1].lower() not in (".yaml", ".yml"):
+            raise InputError("%s: the output name must end in .yaml or .yml" % args.output)
+        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+            raise InputError("%s: folder %s does not exist or is not writable" % (args.output, folder))
+        recording, _, _ = read_recording(args.bag, config, args.scan_topic, args.angle_topic)
+        log = print if args.verbose else None
+        result = calibration.calibrate(recording, config, estimate=estimate, zero_mode=args.servo_zero_from,
+                                       lag_range=tuple(args.lag_range), seed=args.seed, log=log)
+        configuration.validate({k: v for k, v in result.config.items()})   # what loaders will do
+        text = yaml_text(result, config, overrides, args, recording)
+        staged = AtomicPath(args.output)
+        with staged:
+            with open(staged.temp, "w") as stream:
+                stream.write(text)
+            staged.commit()
+    except (InputError, configuration.ConfigError, bagread.BagError, OutputError,
+            calibration.CalibrationError) as error:
+        print("calibrate_sweep: error: %s" % error, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as error:
+        print("calibrate_sweep: error: cannot write %s: %s" % (args.output, error.strerror or error),
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("calibrate_sweep: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    for warning in result.warnings:
+        print("calibrate_sweep: warning: %s" % warning, file=sys.stderr)
+    if not args.quiet:
+        print("\n".join(report_lines(result, recording, time.perf_counter() - started)))
+        print("  wrote %s" % args.output)
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
