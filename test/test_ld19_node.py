@@ -1,0 +1,331 @@
+"""ld19_driver node under a real roscore, reading a pty fed with the LD19 byte stream in real time.
+
+The node runs as its own process (scripts/ld19_driver), as on a robot; a recorder process subscribes to its scan
+and to /diagnostics and writes what it receives as JSON lines, so this test process needs no ROS node of its own.
+Every wait is bounded; every process and pty is closed at the end, whatever happens."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import REPO
+from test_ld19_scan import ANGLE_TOL, RANGE_TOL, Truth, check_native_scans
+
+from lidar_sweep import ld19_stream as stream
+
+RECORDER = r'''
+import json, sys, time
+import rospy
+from sensor_msgs.msg import LaserScan
+from diagnostic_msgs.msg import DiagnosticArray
+out = open(sys.argv[1], "w", buffering=1)
+lock = __import__("threading").Lock()
+def write(record):
+    with lock:
+        out.write(json.dumps(record) + "\n")
+def on_scan(m):
+    write({"kind": "scan", "recv": time.time(), "stamp": m.header.stamp.to_sec(), "frame_id": m.header.frame_id,
+           "angle_min": m.angle_min, "angle_max": m.angle_max, "angle_increment": m.angle_increment,
+           "time_increment": m.time_increment, "scan_time": m.scan_time, "range_min": m.range_min,
+           "range_max": m.range_max, "ranges": list(m.ranges), "intensities": list(m.intensities)})
+def on_diag(m):
+    for s in m.status:
+        write({"kind": "diag", "recv": time.time(), "name": s.name, "level": int(s.level), "message": s.message,
+               "values": {kv.key: kv.value for kv in s.values}})
+rospy.init_node("ld19_test_recorder", anonymous=True)
+rospy.Subscriber(sys.argv[2] + "/scan", LaserScan, on_scan, queue_size=200)
+rospy.Subscriber("/diagnostics", DiagnosticArray, on_diag, queue_size=200)
+rospy.spin()
+'''
+
+
+class ScanRecord:
+    """A received LaserScan, with the ScanData methods the truth checks use."""
+
+    def __init__(self, d):
+        self.__dict__.update(d)
+        self.ranges = np.array(d["ranges"], dtype=np.float64)
+        self.intensities = np.array(d["intensities"], dtype=np.float64)
+
+    def beam_angles(self):
+        return self.angle_min + np.arange(len(self.ranges)) * self.angle_increment
+
+    def beam_times(self):
+        return self.stamp + np.arange(len(self.ranges)) * self.time_increment
+
+
+def wait_for(predicate, timeout, step=0.1):
+    """Poll predicate until it returns something truthy or timeout passes; returns its last value."""
+    deadline = time.time() + timeout
+    while True:
+        value = predicate()
+        if value or time.time() > deadline:
+            return value
+        time.sleep(step)
+
+
+def stop(proc, sig=signal.SIGINT, timeout=10.0):
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, sig)
+            proc.wait(timeout)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            pass
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(5)
+    return proc.returncode
+
+
+class Rig:
+    """A pty port, a recorder and (once started) a driver node in namespace ns."""
+
+    def __init__(self, tmp_path, ns):
+        self.tmp, self.ns = tmp_path, ns
+        self.port = stream.Ld19PtyPort(str(tmp_path / "ttyLD19"))
+        self.port.plug()
+        self.record_path = tmp_path / "record.jsonl"
+        self.procs = []
+        self.emitters = []
+        self.recorder = self._spawn([sys.executable, "-c", RECORDER, str(self.record_path), ns], "recorder")
+        self.node = None
+
+    def _spawn(self, cmd, name):
+        out = open(self.tmp / (name + ".out"), "w")
+        err = open(self.tmp / (name + ".err"), "w")
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, start_new_session=True, cwd=str(self.tmp))
+        out.close()
+        err.close()
+        self.procs.append(proc)
+        return proc
+
+    def start_node(self, *params):
+        args = ["__ns:=" + self.ns, "_port:=" + self.port.link_path] + list(params)
+        self.node = self._spawn([sys.executable, str(REPO / "scripts" / "ld19_driver")] + args, "node")
+        return self.node
+
+    def emit(self, revolutions):
+        emitter = stream.Ld19Emitter(revolutions, self.port)
+        emitter.start()
+        self.emitters.append(emitter)
+        return emitter
+
+    def records(self, kind):
+        if not self.record_path.exists():
+            return []
+        lines = self.record_path.read_text().splitlines()
+        out = []
+        for line in lines:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue  # a line being written
+            if rec["kind"] == kind:
+                out.append(rec)
+        return out
+
+    def scans(self):
+        return [ScanRecord(r) for r in self.records("scan")]
+
+    def diagnostics(self):
+        return [r for r in self.records("diag") if r["name"].startswith(self.ns.strip("/") + "/")
+                or r["name"].startswith(self.ns + "/")]
+
+    def node_log(self):
+        return (self.tmp / "node.err").read_text() + (self.tmp / "node.out").read_text()
+
+    def close(self):
+        for emitter in self.emitters:
+            emitter.stop()
+        codes = [stop(p) for p in reversed(self.procs)]
+        self.port.unplug()
+        return codes
+
+
+@pytest.fixture
+def rig(roscore, tmp_path, request):
+    r = Rig(tmp_path, "/" + request.node.name.replace("[", "_").replace("]", "").replace("-", "_"))
+    yield r
+    r.close()
+
+
+def test_scans_match_the_rig_simulators_truth(rig):
+    from lidar_sweep import geometry, scene, sim
+    sim_rig = sim.RigSimulator(scene.load_scene("room"), geometry.Mount.preset("perpendicular"))
+    revs = list(stream.clockwise_revolutions(sim_rig, 6.0, t0=time.time() + 2.0))
+    rig.start_node()
+    emitter = rig.emit(revs)
+    wait_for(lambda: not emitter.is_alive(), 15.0)
+    scans = wait_for(lambda: len(rig.scans()) >= len(revs) - 2 and rig.scans(), 3.0) or rig.scans()
+    assert rig.node.poll() is None
+    assert len(scans) >= 40, rig.node_log()  # 60 revolutions: allow for a slow node start
+    assert all(s.frame_id == "laser" and s.range_min == pytest.approx(0.02) and s.range_max == 12.0 for s in scans)
+    # Every beam at its simulated bearing, with its simulated range (to the mm) and time (within 2 ms).
+    check_native_scans(scans, Truth(revs), time_tol=0.002)
+    for s in scans:
+        assert s.angle_increment > 0 > s.time_increment and s.recv > s.stamp
+        assert s.scan_time == pytest.approx(0.1, abs=0.002)
+    diags = wait_for(lambda: [d for d in rig.diagnostics() if d["level"] == 0], 3.0)
+    assert diags, rig.diagnostics()[-3:]
+    values = diags[-1]["values"]
+    assert 9.5 < float(values["Rotation rate (Hz)"]) < 10.5
+    assert 447 <= int(values["Last scan beams"]) <= 461
+    assert float(values["CRC errors (1/s)"]) == 0.0
+    assert 330 < float(values["Packet rate (1/s)"]) < 420
+
+
+def test_fixed_bins_sensor_order_and_crop_windows(rig):
+    revs = list(stream.synthetic_revolutions(time.time() + 2.0, duration=5.0, seed=3))
+    rig.start_node("_bins:=720", "_direction:=sensor", "_frame_id:=ld19", "_crop_windows:=[[80, 100]]")
+    emitter = rig.emit(revs)
+    wait_for(lambda: not emitter.is_alive(), 15.0)
+    scans = wait_for(lambda: len(rig.scans()) >= len(revs) - 2 and rig.scans(), 3.0) or rig.scans()
+    assert len(scans) >= 30, rig.node_log()
+    truth = Truth(revs)
+    for s in scans:
+        assert s.frame_id == "ld19" and len(s.ranges) == 720 and len(s.intensities) == 720
+        assert s.angle_increment == pytest.approx(-2 * np.pi / 720) and s.time_increment > 0
+        bearing = np.mod(np.degrees(s.beam_angles()), 360.0)
+        cropped = (bearing >= 80) & (bearing <= 100)
+        assert np.all(np.isnan(s.ranges[cropped])) and np.count_nonzero(cropped) == 40
+        # Stamp: when the sensor pointed at bin 0's centre (sensor angle 0.25 deg), just after the wrap.
+        after_wrap = np.flatnonzero((np.abs(truth.times - s.stamp) < 0.02) & (truth.theta < 1.0))
+        assert after_wrap.size
+        t_true = np.interp(0.25, truth.theta[after_wrap], truth.times[after_wrap])
+        assert abs(s.stamp - t_true) < 0.002
+        # Each uncropped bin's range is that of a beam measured in it (nearest first).
+        best, angle_err, time_err = truth.match(s)
+        ok = ~np.isnan(s.ranges) & (s.ranges > 0)
+        assert np.max(angle_err[ok]) < 0.25 + ANGLE_TOL and np.max(time_err[ok]) < 0.002
+        assert np.all(s.ranges[ok] <= truth.ranges[best][ok] + 0.3)  # nearest of the beams near the bin centre
+
+
+def test_unplug_and_replug_recovers_without_stale_scans(rig):
+    revs = stream.synthetic_revolutions(time.time() + 2.0, duration=30.0, seed=4)
+    revs = list(revs)
+    truth = Truth(revs)
+    rig.start_node("_reconnect_max:=1.0")
+    rig.emit(revs)
+    assert wait_for(lambda: len(rig.scans()) >= 5, 15.0), rig.node_log()
+    t_unplug = time.time()
+    rig.port.unplug()
+    lost = wait_for(lambda: [d for d in rig.diagnostics() if d["level"] == 2 and d["recv"] > t_unplug], 6.0)
+    assert lost, rig.diagnostics()[-3:]
+    time.sleep(1.0)
+    assert rig.node.poll() is None
+    t_replug = time.time()
+    during = [s for s in rig.scans() if s.recv > t_unplug + 0.3]
+    assert not during                                    # nothing published while unplugged
+    rig.port.plug()
+    back = wait_for(lambda: [s for s in rig.scans() if s.recv > t_replug], 15.0)
+    assert back, rig.node_log()
+    assert all(s.stamp > t_replug for s in back)         # nothing from before the unplug came out later
+    assert wait_for(lambda: len([s for s in rig.scans() if s.recv > t_replug]) >= 5, 5.0)
+    back = [s for s in rig.scans() if s.recv > t_replug]
+    check_native_scans(back[1:], truth, time_tol=0.002)  # the first may still carry a few jittery reads
+    log = rig.node_log()
+    assert "lost" in log and "Traceback" not in log
+
+
+def test_random_bytes_publish_nothing_then_real_data_does(rig):
+    rig.start_node()
+    stop_noise = threading.Event()
+
+    def noise():
+        rng = np.random.RandomState(5)
+        while not stop_noise.wait(0.05):
+            rig.port.write(rng.randint(0, 256, 880).astype(np.uint8).tobytes())  # 17.6 kB/s, like the sensor
+
+    thread = threading.Thread(target=noise, daemon=True)
+    thread.start()
+    try:
+        warned = wait_for(lambda: [d for d in rig.diagnostics() if "no valid packets" in d["message"]], 10.0)
+        time.sleep(1.0)
+    finally:
+        stop_noise.set()
+        thread.join(5)
+    assert warned, rig.diagnostics()[-3:]
+    assert rig.node.poll() is None and not rig.scans()
+    # The same node, port and recorder publish as soon as the bytes are an LD19's.
+    rig.emit(stream.synthetic_revolutions(time.time() + 0.2, duration=3.0, seed=6))
+    assert wait_for(lambda: len(rig.scans()) >= 3, 10.0), rig.node_log()
+    assert "Traceback" not in rig.node_log()
+
+
+def test_port_that_cannot_be_opened_gives_a_clear_message(rig, tmp_path):
+    rig.start_node("_port:=" + str(tmp_path / "no_such_tty"))
+    msg = "cannot open LD19 port " + str(tmp_path / "no_such_tty")
+    assert wait_for(lambda: msg in rig.node_log(), 10.0), rig.node_log()
+    assert wait_for(lambda: [d for d in rig.diagnostics() if d["level"] == 2], 5.0)
+    time.sleep(1.0)
+    assert rig.node.poll() is None
+    assert "Traceback" not in rig.node_log()
+    assert stop(rig.node) == 0
+
+
+def test_bad_parameter_is_refused_by_name(rig):
+    rig.start_node("_bins:=-3")
+    assert wait_for(lambda: rig.node.poll() is not None, 15.0)
+    assert rig.node.returncode == 2
+    assert "~bins must be >= 0" in rig.node_log() and "Traceback" not in rig.node_log()
+
+
+def bag_revolutions(bag_path, first_scan, count, t0):
+    """`count` scans from scan `first_scan` of a recording made by the manufacturer's driver, as the LD19
+    measured them.
+
+    That driver lays a revolution out counter-clockwise from bearing 0 to 2*pi inclusive (N beams, the first
+    and last in the same direction) and stamps it at its end. Beams 1..N-1 are re-measured in the sensor's
+    clockwise order, half a beam off the wrap so no beam sits exactly on it, at their times within the
+    revolution, shifted to start at t0."""
+    import rosbag
+    scans = []
+    with rosbag.Bag(str(bag_path)) as bag:
+        for index, (_, msg, _) in enumerate(bag.read_messages(topics=["/scan"])):
+            if index >= first_scan:
+                scans.append(msg)
+            if len(scans) == count:
+                break
+    shift = t0 - (scans[0].header.stamp.to_sec() - scans[0].scan_time)
+    revs, expected = [], []
+    for m in scans:
+        n = len(m.ranges)
+        ranges = np.array(m.ranges, dtype=np.float64)
+        intensities = np.nan_to_num(np.array(m.intensities, dtype=np.float64))
+        bearings = m.angle_min + (np.arange(n) - 0.5) * m.angle_increment
+        first = m.header.stamp.to_sec() - m.scan_time + shift
+        k = np.arange(n - 1)
+        index = n - 1 - k   # sensor order: bag beam N-1 first
+        revs.append(stream.Ld19Revolution(first + (k + 0.5) * m.time_increment, bearings[index], ranges[index],
+                                          intensities[index]))
+        expected.append({"stamp": first + (n - 1.5) * m.time_increment, "bearings": bearings[1:],
+                         "ranges": ranges[1:], "intensities": intensities[1:], "scan_time": m.scan_time})
+    return revs, expected
+
+
+def test_real_recording_is_reproduced(rig, real_bag):
+    # Scans 55-104: the first zero readings of the recording are among them.
+    revs, expected = bag_revolutions(real_bag, 55, 50, time.time() + 2.0)
+    rig.start_node()
+    emitter = rig.emit(revs)
+    wait_for(lambda: not emitter.is_alive(), 15.0)
+    scans = wait_for(lambda: len(rig.scans()) >= len(revs) - 2 and rig.scans(), 3.0) or rig.scans()
+    assert len(scans) >= 35, rig.node_log()
+    stamps = np.array([e["stamp"] for e in expected])
+    for s in scans:
+        e = expected[int(np.argmin(np.abs(stamps - s.stamp)))]
+        assert abs(s.stamp - e["stamp"]) < 0.002
+        assert len(s.ranges) == len(e["ranges"])          # the recording's beam count, revolution by revolution
+        assert np.degrees(np.max(np.abs(s.beam_angles() - e["bearings"]))) < 0.1
+        assert np.array_equal(np.isnan(s.ranges), np.isnan(e["ranges"]))
+        finite = ~np.isnan(s.ranges)
+        assert np.max(np.abs(s.ranges[finite] - e["ranges"][finite])) <= RANGE_TOL
+        lit = finite & (e["ranges"] > 0)
+        np.testing.assert_array_equal(s.intensities[lit], e["intensities"][lit])
+        assert s.scan_time == pytest.approx(e["scan_time"], abs=0.001)
+    assert np.mean([np.mean(s.ranges == 0) for s in scans]) > 0.001  # its zero readings survive as 0.0
