@@ -46,7 +46,7 @@ demo: build
 	$(ROSENV) $(PY) -m lidar_sweep.tools.demo --out $(DEMO_DIR)
 
 lint: venv
-	$(VENV)/bin/vermin --target=3.8- --no-tips --violations --eval-annotations src scripts
+	$(VENV)/bin/vermin --target=3.8- --no-tips --violations --eval-annotations src scripts bench
 	$(VENV)/bin/ruff check --target-version py38 src scripts test bench
 
 test: build lint

@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 import rosbag
-
 from bagtools import WALL_X, write_wall_bag
+
 from lidar_sweep.cloud_io import read_cloud
 from lidar_sweep.rosmsg import msg_to_cloud
 
@@ -107,7 +107,7 @@ def test_angles_that_stop_mid_recording_are_counted(tmp_path):
     status, stdout, stderr = run(bag, "-o", out, "--scan-stamp", "end")
     assert status == 0, stderr
     assert "no servo angle around it: " in stdout
-    line = [l for l in stdout.splitlines() if "scans:" in l][0]
+    line = [text for text in stdout.splitlines() if "scans:" in text][0]
     dropped = int(line.split("no servo angle around it: ")[1].split(")")[0].split(",")[0])
     assert 50 <= dropped <= 62
 
@@ -212,6 +212,7 @@ def test_real_recording_scans_with_synthetic_angles(real_bag, tmp_path):
     # Add a servo sweep to the real scans (same time span): every real scan is then used, its NaN and
     # zero ranges make no point, and its changing beam counts are read per scan.
     import math
+
     import rospy
     from lidar_sweep.msg import ServoAngle
     path = tmp_path / "real_swept.bag"

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 import rosbag
-
 from bagtools import write_wall_bag
+
 from lidar_sweep.bagread import BagError, BagReader, decode_angles, decode_scans
 from lidar_sweep.timing import ScanBatch
 
@@ -118,6 +118,7 @@ def test_corrupt_chunk_is_reported(tmp_path):
 
 def test_decode_scans_drops_bad_scans_with_reasons():
     from io import BytesIO
+
     from sensor_msgs.msg import LaserScan
 
     def encoded(ranges, intensities):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from sensor_msgs import point_cloud2
 
-from lidar_sweep.cloud import Cloud, POINT_DTYPE
+from lidar_sweep.cloud import POINT_DTYPE, Cloud
 from lidar_sweep.cloud_io import OutputError, read_cloud, render_preview, write_cloud
 from lidar_sweep.rosmsg import cloud_to_msg, msg_to_cloud
 

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from lidar_sweep.geometry import Mount, mount_from_config, rpy_matrix
 from lidar_sweep import config as configuration
+from lidar_sweep.geometry import Mount, mount_from_config, rpy_matrix
 
 R = np.array([2.0, 3.0, 1.5, 4.0])
 A = np.radians([0.0, 30.0, -60.0, 135.0])

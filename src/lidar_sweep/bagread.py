@@ -73,7 +73,7 @@ def _fields(header):
         name, sep, value = bytes(header[offset:offset + length]).partition(b"=")
         if not sep:
             raise BagError("corrupt record header field")
-        fields[name.decode("latin-1")] = value
+        fields[str(name, "latin-1")] = value
         offset += length
     return fields
 
@@ -111,7 +111,7 @@ def _decompress(compression, data, size):
         except ImportError:
             raise BagError("the bag is lz4-compressed and roslz4 is not installed (Debian: python3-roslz4)")
         return roslz4.decompress(bytes(data))
-    raise BagError("unknown chunk compression %r" % compression.decode("latin-1"))
+    raise BagError("unknown chunk compression %r" % str(compression, "latin-1"))
 
 
 class BagReader:
@@ -149,8 +149,8 @@ class BagReader:
         magic = self._file.read(len(MAGIC))
         if magic != MAGIC:
             if magic.startswith(b"#ROSBAG V"):
-                raise BagError("unsupported bag version %r (only rosbag v2.0 is read)" % magic.strip().decode())
-            raise BagError("not a rosbag file (it does not start with %r)" % MAGIC.strip().decode())
+                raise BagError("unsupported bag version %r (only rosbag v2.0 is read)" % str(magic.strip(), "latin-1"))
+            raise BagError("not a rosbag file (it does not start with %r)" % str(MAGIC.strip(), "latin-1"))
         head = self._file.read(4096 + 8)
         header, _ = next(_records(head, 0, len(head)), (None, None))
         if header is None:
@@ -175,8 +175,8 @@ class BagReader:
             if op == OP_CONNECTION:
                 conn = _U32.unpack(fields["conn"])[0]
                 info = _fields(data)
-                self.connections[conn] = Connection(conn, fields["topic"].decode(), info["type"].decode(),
-                                                    info["md5sum"].decode())
+                self.connections[conn] = Connection(conn, str(fields["topic"], "utf-8"), str(info["type"], "utf-8"),
+                                                    str(info["md5sum"], "utf-8"))
             elif op == OP_CHUNK_INFO:
                 position = struct.unpack("<Q", fields["chunk_pos"])[0]
                 start, end = (_TIME.unpack(fields[k]) for k in ("start_time", "end_time"))

@@ -11,11 +11,11 @@ import os
 import sys
 import time
 
-from lidar_sweep import bagread, config as configuration
+from lidar_sweep import bagread
+from lidar_sweep import config as configuration
 from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.cloud import Cloud
-from lidar_sweep.cloud_io import CLOUD_SUFFIXES, AtomicPath, OutputError, check_output_path, render_preview, \
-    write_cloud
+from lidar_sweep.cloud_io import CLOUD_SUFFIXES, AtomicPath, OutputError, check_output_path, render_preview, write_cloud
 from lidar_sweep.filters import voxel_downsample
 from lidar_sweep.progress import Progress
 
