@@ -332,8 +332,12 @@ def plane_residuals(recording, rig, members):
     for group in members:
         p = points[start:start + group.size]
         start += group.size
-        centroid = p.mean(axis=0)
-        _, vectors = np.linalg.eigh(np.cov((p - centroid).T))
+        finite = np.isfinite(p[:, 0])
+        if finite.sum() < 3:
+            out.append(np.zeros(group.size))
+            continue
+        centroid = p[finite].mean(axis=0)
+        _, vectors = np.linalg.eigh(np.cov((p[finite] - centroid).T))
         out.append((p - centroid) @ vectors[:, 0])
     return np.nan_to_num(np.concatenate(out), nan=0.0)
 
@@ -380,7 +384,7 @@ class Calibrator:
     come from; ``queries``: residuals per direction per solve."""
 
     def __init__(self, recording, config, work_beams=120000, queries=3000, plane_points=1500, seed=0,
-                 log=None):
+                 log=None, lag_range=(-0.1, 0.4)):
         self.recording = recording
         self.config = config
         self.rng = np.random.default_rng(seed)
@@ -392,8 +396,15 @@ class Calibrator:
             raise CalibrationError("the recording has no valid range")
         if recording.angle_times.size < 2:
             raise CalibrationError("the recording has fewer than two servo angle samples")
-        count = min(work_beams, recording.size)
-        self.work = np.sort(self.rng.choice(recording.size, count, replace=False))
+        # Only beams that have a servo angle at every lag searched, so no candidate loses points.
+        everywhere = np.ones(recording.size, dtype=bool)
+        for lag in (lag_range[0], lag_range[1], config["servo_lag"]):
+            everywhere &= recording.angles(np.arange(recording.size), lag)[1]
+        usable = np.flatnonzero(everywhere)
+        if usable.size == 0:
+            raise CalibrationError("no beam has a servo angle around it at every lag searched")
+        count = min(work_beams, usable.size)
+        self.work = np.sort(self.rng.choice(usable, count, replace=False))
 
     # --- beam sets ---------------------------------------------------------------------------------------
     def directions(self, lag):
@@ -594,7 +605,7 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
     when observable), lag, or an iterable of parameter names. ``zero_mode``: keep, sweep-centre,
     level-floor."""
     log = log or (lambda message: None)
-    calibrator = Calibrator(recording, config, seed=seed, log=log, **options)
+    calibrator = Calibrator(recording, config, seed=seed, log=log, lag_range=lag_range, **options)
     warnings, notes = [], []
     start_rig = rig_of_config(config)
     before = calibrator.metrics(start_rig)
