@@ -13,6 +13,7 @@ import numpy as np
 from lidar_sweep.cloud import Cloud
 
 CLOUD_SUFFIXES = (".ply", ".pcd")
+CEILING_CUT = 0.1   # fraction of the height range a preview leaves out at the top
 
 
 class OutputError(Exception):
@@ -130,12 +131,17 @@ def height_colours(z):
 
 def render_preview(path, cloud, width=1280, height=960, max_points=400000):
     """Render ``cloud`` coloured by height to a PNG, headless (Open3D's offscreen renderer), seen from above
-    and behind the rig, looking at the cloud's centre. Raises OutputError."""
+    and behind the rig, looking at the cloud's centre, without the top CEILING_CUT of its height range.
+    Raises OutputError."""
     check_output_path(path, (".png",))
     if cloud.size == 0:
         raise OutputError("%s: the cloud is empty, there is nothing to draw" % path)
     o3d = _open3d()
     points = cloud.points
+    # A "dollhouse" view from above: the top of the height range is left out, so that a room's ceiling
+    # does not hide what is in it.
+    z_low, z_high = np.percentile(points[:, 2], [1, 99.5])
+    points = points[points[:, 2] <= z_high - CEILING_CUT * (z_high - z_low)]
     if len(points) > max_points:   # a preview needs no more; keeps rendering time bounded
         points = points[np.linspace(0, len(points) - 1, max_points).astype(np.int64)]
     legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
@@ -154,10 +160,10 @@ def render_preview(path, cloud, width=1280, height=960, max_points=400000):
     low, high = np.percentile(points, [1, 99], axis=0)
     centre = 0.5 * (low + high)
     extent = float(np.linalg.norm(high - low))
-    yaw, elevation = math.radians(-150.0), math.radians(35.0)
-    eye = centre + 0.9 * extent * np.array([math.cos(elevation) * math.cos(yaw),
+    yaw, elevation = math.radians(-150.0), math.radians(40.0)
+    eye = centre + 1.0 * extent * np.array([math.cos(elevation) * math.cos(yaw),
                                             math.cos(elevation) * math.sin(yaw), math.sin(elevation)])
-    renderer.setup_camera(55.0, centre, eye, [0.0, 0.0, 1.0])
+    renderer.setup_camera(50.0, centre, eye, [0.0, 0.0, 1.0])
     with _quiet_native_output():
         image = renderer.render_to_image()
     with AtomicPath(path) as out:
