@@ -1,26 +1,22 @@
 """The firmware's own builds: host unit tests of the shared ServoSweep library, and the AVR build's size."""
 import re
-import shutil
-import subprocess
 from pathlib import Path
 
 import pytest
 
 from lidar_sweep.servo_link import FrameDecoder, Sample
+from lidar_sweep.servo_simcheck import make_firmware
 
 FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
 UNO_FLASH = 32256  # 32 KiB less the 512-byte optiboot bootloader
 UNO_RAM = 2048
 
 
-def make(*targets, timeout=300):
-    for tool in ("make", "g++", "avr-gcc", "avr-size"):
-        if shutil.which(tool) is None:
-            pytest.fail(f"{tool} is not installed (see apt-packages.txt: build-essential, gcc-avr, avr-libc)")
-    proc = subprocess.run(["make", "-C", str(FIRMWARE), *targets], stdout=subprocess.PIPE,
-                          stderr=subprocess.STDOUT, text=True, timeout=timeout, check=False)
-    assert proc.returncode == 0, proc.stdout[-4000:]
-    return proc.stdout
+def make(*targets):
+    try:
+        return make_firmware(FIRMWARE, *targets)
+    except RuntimeError as exc:
+        pytest.fail(str(exc))
 
 
 @pytest.fixture(scope="module")

@@ -23,6 +23,7 @@
  *   W <cycle> <value>      firmware wrote OCR1A (Timer1 PWM IRQ); on hardware it is latched at the next BOTTOM
  *   X <cycle> <byte>       a byte left the device (end of its stop bit)
  *   I <cycle> <byte>       a byte from the host reached the UART
+ *   G <cycle> <lag_ns>     the simulation was more than 2 ms behind the wall clock here (at most 10 a second)
  *   L <max_lag_ns> <dropped_bytes>   once, last line
  * simavr 1.6 does not move the pin 9 falling edge when OCR1A changes at run time, so the commanded width must
  * be taken from the W lines and the frame timing from the R lines.
@@ -147,6 +148,7 @@ int main(int argc, char **argv) {
   }
   if (!elf || !log_path) usage();
   prctl(PR_SET_PDEATHSIG, SIGTERM);  // never outlive the test that started us
+  prctl(PR_SET_TIMERSLACK, 1000UL);   // wake within ~1 µs of the pacing deadline, not the default 50 µs
   signal(SIGTERM, on_stop);
   signal(SIGINT, on_stop);
 
@@ -214,6 +216,7 @@ int main(int argc, char **argv) {
   const int64_t t0_mono = mono_ns(), t0_real = real_ns();
   fprintf(log_file, "H %" PRId64 " %.3f\n", t0_real, cycles_per_s);
   int64_t max_lag = 0;
+  avr_cycle_count_t next_lag_report = 0;
   int status = 0;
 
   while (!stop_requested && avr->cycle < end) {
@@ -232,7 +235,13 @@ int main(int argc, char **argv) {
     int64_t due = t0_mono + (int64_t)((double)avr->cycle / cycles_per_s * 1e9);
     int64_t now = mono_ns();
     if (now < due) sleep_until_mono(due);
-    else if (now - due > max_lag) max_lag = now - due;
+    else {
+      if (now - due > max_lag) max_lag = now - due;
+      if (now - due > 2000000 && avr->cycle >= next_lag_report) {
+        fprintf(log_file, "G %" PRIu64 " %" PRId64 "\n", (uint64_t)avr->cycle, now - due);
+        next_lag_report = avr->cycle + (avr_cycle_count_t)(F_CPU / 10);
+      }
+    }
 
     while (tx.head != tx.tail && tx.finish[tx.tail % TX_QUEUE] <= avr->cycle) {
       uint8_t b = tx.byte[tx.tail % TX_QUEUE];

@@ -130,8 +130,19 @@ class DeviceClock:
         return (self.base + self.last + delta) * 1e-6
 
 
+def _line(xs, ys):
+    """Least-squares line: (mean x, mean y, slope)."""
+    mx = sum(xs) / len(xs)
+    my = sum(ys) / len(ys)
+    sxx = sum((x - mx) ** 2 for x in xs)
+    slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sxx if sxx > 0 else 0.0
+    return mx, my, slope
+
+
 class ClockEstimator:
     """host_time ~= offset + (1 + drift) * device_time, fitted under the (device, host upper bound) points."""
+
+    OUTLIER_MIN = 2e-4  # s above the line below which a bucket minimum is never called an outlier
 
     def __init__(self, window=30.0, bucket=0.5, min_span=1.0):
         self.window = float(window)   # s of history used; long enough to average, short enough to follow drift
@@ -174,12 +185,17 @@ class ClockEstimator:
         if len(done) >= 3 and done[-1][1] - done[0][1] >= self.min_span:
             xs = [b[1] for b in done]
             ys = [b[2] for b in done]
-            mx = sum(xs) / len(xs)
-            my = sum(ys) / len(ys)
-            sxx = sum((x - mx) ** 2 for x in xs)
-            self.drift = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sxx
+            mx, my, drift = _line(xs, ys)
+            # A stall that delayed every frame of a bucket (a busy host) leaves a minimum far above the line:
+            # drop those and fit again. Delays only add, so only points above the line are suspect.
+            res = [y - my - drift * (x - mx) for x, y in zip(xs, ys)]
+            limit = max(self.OUTLIER_MIN, 3.0 * sorted(abs(r) for r in res)[len(res) // 2])
+            keep = [(x, y) for x, y, r in zip(xs, ys, res) if r <= limit]
+            if len(keep) >= 3 and len(keep) < len(xs):
+                mx, my, drift = _line([k[0] for k in keep], [k[1] for k in keep])
             # The least-squares line through the minima: each is nearly undelayed, and averaging many of them
             # beats taking the lowest, which would follow the noise of the fit.
+            self.drift = drift
             self.offset = my
             self.origin = mx
         else:

@@ -13,6 +13,7 @@ import bisect
 import collections
 import math
 import os
+import shutil
 import signal
 import subprocess
 import time
@@ -24,6 +25,20 @@ Truth = collections.namedtuple("Truth", "times widths cycles commands max_lag_s 
 Truth.__doc__ = """times: host time (s) of each frame's rising edge; widths: pulse width (µs) of that frame;
 cycles: the edges' CPU cycles; commands: host times at which each command line's newline reached the device;
 max_lag_s: how far the simulation fell behind the wall clock at worst; dropped: bytes the pty refused."""
+
+
+def make_firmware(firmware_dir, *targets, timeout=300):
+    """Run make in firmware/ (host tests, the AVR build, the simulator); returns its output, raises on failure
+    with the tail of it, and says which tool is missing if one is."""
+    for tool in ("make", "g++", "gcc", "avr-gcc", "avr-size"):
+        if shutil.which(tool) is None:
+            raise RuntimeError(f"{tool} is not installed (apt-packages.txt lists build-essential, gcc-avr, "
+                               "avr-libc, arduino-core-avr, simavr, libsimavr-dev, libgtest-dev)")
+    proc = subprocess.run(["make", "-j2", "-C", str(firmware_dir), *targets], stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, timeout=timeout, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"make -C {firmware_dir} {' '.join(targets)} failed:\n{proc.stdout[-4000:]}")
+    return proc.stdout
 
 
 def width_to_deg(width_us):

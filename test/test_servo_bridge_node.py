@@ -1,0 +1,117 @@
+"""The servo_bridge process on a pty driven from Python: it survives the device going away and coming back
+(rebooted, its clock restarted), and refuses bad parameters with a clear message."""
+import os
+import signal
+import subprocess
+import threading
+import time
+import tty
+
+from lidar_sweep.servo_link import encode_sample
+from lidar_sweep.servo_simcheck import read_echo
+
+
+class FakeDevice:
+    """A pty with frames at 50 Hz whose device clock starts at 0 when the device 'boots'."""
+
+    def __init__(self, link):
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        if os.path.lexists(link):
+            os.unlink(link)
+        os.symlink(os.ttyname(self.slave), link)
+        self.link = link
+        self.stop_event = threading.Event()
+        self.sent = []  # (host time of the edge, angle)
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        boot = time.time()
+        seq = 0
+        while not self.stop_event.is_set():
+            edge = time.time()
+            angle_e4 = (seq * 37) % 10000 - 5000
+            try:
+                os.write(self.master, encode_sample(seq, int((edge - boot) * 1e6), 0, 3000, angle_e4))
+            except OSError:
+                break
+            self.sent.append((edge, angle_e4 * 1e-4))
+            seq = (seq + 1) % 256
+            time.sleep(0.02)
+
+    def unplug(self):
+        self.stop_event.set()
+        self.thread.join(5)
+        os.unlink(self.link)
+        os.close(self.master)
+        os.close(self.slave)
+
+
+def wait_for(path, text, proc, timeout=30.0):
+    deadline = time.monotonic() + timeout
+    while True:
+        with open(path) as f:
+            out = f.read()
+        if out.count(text) >= 1:
+            return out
+        assert proc.poll() is None, f"servo_bridge exited:\n{out[-2000:]}"
+        assert time.monotonic() < deadline, f"servo_bridge never logged {text!r}:\n{out[-2000:]}"
+        time.sleep(0.1)
+
+
+def stop(procs):
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+
+
+def start(args, out):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(out, "w") as f:
+        return subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+
+
+def test_bridge_survives_unplug_and_device_restart(roscore, tmp_path):
+    link = str(tmp_path / "servo.pty")
+    log, echo = str(tmp_path / "bridge.log"), str(tmp_path / "angle.csv")
+    procs = [start(["rosrun", "lidar_sweep", "servo_bridge", f"_port:={link}", "_reconnect_max:=0.5",
+                    "__name:=servo_bridge_unplug"], log)]
+    try:
+        procs.append(start(["rostopic", "echo", "-p", "/servo/angle"], echo))
+        wait_for(log, "cannot open serial port", procs[0])
+        first = FakeDevice(link)
+        wait_for(log, "servo_bridge: reading", procs[0])
+        time.sleep(3.0)
+        first.unplug()
+        time.sleep(1.5)  # the bridge notices (read error or silence) and retries
+        second = FakeDevice(link)
+        time.sleep(3.0)
+        second.unplug()
+        time.sleep(0.5)
+        assert procs[0].poll() is None, "servo_bridge died with the device"
+    finally:
+        stop(procs)
+    stamps, angles = read_echo(echo)
+    out = open(log).read()
+    assert "lost" in out or "no frames" in out, out[-2000:]
+    for device in (first, second):
+        got = [(s, a) for s, a in zip(stamps, angles) if device.sent[0][0] - 0.1 <= s <= device.sent[-1][0] + 0.1]
+        assert len(got) >= 0.8 * len(device.sent) - 25, f"{len(got)} published of {len(device.sent)} sent"
+        # Stamps follow the edges (the writer's own jitter included), angles are carried unchanged.
+        sent = dict((round(a, 4), t) for t, a in device.sent)
+        for s, a in got:
+            assert abs(s - sent[round(a, 4)]) < 0.02
+
+
+def test_bad_parameter_is_refused_clearly(roscore, tmp_path):
+    proc = subprocess.run(["rosrun", "lidar_sweep", "servo_bridge", "_baud:=-5", "__name:=servo_bridge_bad"],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=60, check=False)
+    assert proc.returncode == 2
+    assert "~baud must be a number >= 300" in proc.stdout
