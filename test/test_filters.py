@@ -1,7 +1,7 @@
 """Which ranges make points, bearing windows, voxel downsampling."""
 import numpy as np
 
-from lidar_sweep.filters import bearing_mask, valid_ranges, voxel_downsample
+from lidar_sweep.filters import VoxelGrid, bearing_mask, valid_ranges, voxel_downsample
 
 
 def test_invalid_ranges_never_make_points():
@@ -43,3 +43,24 @@ def test_voxel_size_zero_is_identity():
     points = np.random.default_rng(0).random((10, 3))
     out, _, _ = voxel_downsample(points, 0.0)
     assert out is points or np.array_equal(out, points)
+
+
+def test_voxel_grid_fed_in_parts_equals_fed_at_once():
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-3, 3, (5000, 3))
+    intensity = rng.uniform(0, 255, 5000)
+    times = rng.uniform(0, 10, 5000)
+    whole = VoxelGrid(0.25)
+    whole.add(points, intensity, times)
+    parts = VoxelGrid(0.25)
+    for chunk in np.array_split(np.arange(5000), 7):
+        parts.add(points[chunk], intensity[chunk], times[chunk])
+    assert parts.occupied == whole.occupied < 5000
+    for a, b in zip(whole.result(), parts.result()):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+
+
+def test_voxel_grid_refuses_points_beyond_its_keys():
+    import pytest
+    with pytest.raises(ValueError, match="do not fit"):
+        VoxelGrid(0.001).add(np.array([[5000.0, 0, 0]]), [0.0], [0.0])

@@ -184,6 +184,16 @@ class BagReader:
         if any(c[0] >= index_pos for c in self.chunks):
             raise BagError("corrupt index (a chunk lies past the index)")
 
+    def time_ordered(self, slack):
+        """True when, in file order, no chunk starts more than ``slack`` seconds before an earlier chunk
+        ended: a recording made by one recorder. Then it can be processed as a stream."""
+        latest_end = -float("inf")
+        for _, start, end in sorted(self.chunks):
+            if start < latest_end - slack:
+                return False
+            latest_end = max(latest_end, end)
+        return True
+
     def topics(self):
         """{topic: type} of every connection."""
         return {c.topic: c.type for c in self.connections.values()}

@@ -31,36 +31,71 @@ def bearing_mask(bearings, windows_deg):
     return keep
 
 
-def voxel_groups(points, voxel_size):
-    """Group points by voxel: returns (inverse, count), where ``inverse[i]`` is point i's voxel number in
-    0 … count−1 (voxels numbered by first occurrence order is not promised)."""
-    keys = np.floor(np.asarray(points, dtype=np.float64) / voxel_size).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    if np.prod(span.astype(np.float64)) < 2.0 ** 62:
-        # One int64 per voxel sorts far faster than rows of three.
-        flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-        _, inverse = np.unique(flat, return_inverse=True)
-    else:
-        _, inverse = np.unique(keys, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    return inverse, int(inverse.max()) + 1 if inverse.size else 0
+class VoxelGrid:
+    """Voxel downsampling that can be fed in parts (one sweep pass at a time), keeping per occupied voxel
+    only the sums it needs: the memory is that of the output cloud, not of everything fed.
+
+    Each voxel of edge ``size`` yields the centroid of its points, their mean intensity and their earliest
+    time.
+    """
+
+    _BITS = 21                       # per axis in the packed key: ±2^20 voxels (±10 km at 1 cm)
+
+    def __init__(self, size):
+        if size <= 0:
+            raise ValueError("voxel size must be positive")
+        self.size = float(size)
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._sums = np.zeros((0, 3))
+        self._intensity = np.zeros(0)
+        self._count = np.zeros(0)
+        self._earliest = np.zeros(0)
+
+    def add(self, points, intensity, times):
+        points = np.asarray(points, dtype=np.float64)
+        if not len(points):
+            return
+        cells = np.floor(points / self.size).astype(np.int64)
+        half = 1 << (self._BITS - 1)
+        if cells.min() < -half or cells.max() >= half:
+            raise ValueError("points more than %.0f m from the origin do not fit voxels of %g m"
+                             % (half * self.size, self.size))
+        cells += half
+        keys = (cells[:, 0] << (2 * self._BITS)) | (cells[:, 1] << self._BITS) | cells[:, 2]
+        keys = np.concatenate([self._keys, keys])
+        unique, inverse = np.unique(keys, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        count = unique.size
+
+        def reduce(previous, new, weights=None):
+            return np.bincount(inverse, np.concatenate([previous, new if weights is None else weights]), count)
+
+        self._sums = np.stack([reduce(self._sums[:, k], points[:, k]) for k in range(3)], axis=1)
+        self._intensity = reduce(self._intensity, np.asarray(intensity, dtype=np.float64))
+        self._count = reduce(self._count, np.ones(len(points)))
+        earliest = np.full(count, np.inf)
+        np.minimum.at(earliest, inverse, np.concatenate([self._earliest, np.asarray(times, dtype=np.float64)]))
+        self._earliest = earliest
+        self._keys = unique
+
+    @property
+    def occupied(self):
+        return int(self._keys.size)
+
+    def result(self):
+        """(centroids N×3, mean intensity (float32), earliest time) of every occupied voxel."""
+        return (self._sums / self._count[:, None], (self._intensity / self._count).astype(np.float32),
+                self._earliest.copy())
 
 
 def voxel_downsample(points, voxel_size, intensity=None, times=None):
-    """One point per occupied voxel of edge ``voxel_size``: the centroid of its points, their mean
-    intensity and their earliest time. Returns (points, intensity, times) (None stays None)."""
+    """One point per occupied voxel of edge ``voxel_size`` (see VoxelGrid). Returns (points, intensity,
+    times); a voxel size of 0 returns the input unchanged."""
     points = np.asarray(points, dtype=np.float64)
     if voxel_size <= 0 or len(points) == 0:
         return points, intensity, times
-    inverse, count = voxel_groups(points, voxel_size)
-    members = np.bincount(inverse, minlength=count).astype(np.float64)
-    centroids = np.stack([np.bincount(inverse, points[:, k], count) for k in range(3)], axis=1)
-    centroids /= members[:, None]
-    if intensity is not None:
-        intensity = (np.bincount(inverse, intensity, count) / members).astype(np.float32)
-    if times is not None:
-        earliest = np.full(count, np.inf)
-        np.minimum.at(earliest, inverse, times)
-        times = earliest
-    return centroids, intensity, times
+    grid = VoxelGrid(voxel_size)
+    grid.add(points, np.zeros(len(points)) if intensity is None else intensity,
+             np.zeros(len(points)) if times is None else times)
+    centroids, mean_intensity, earliest = grid.result()
+    return centroids, None if intensity is None else mean_intensity, None if times is None else earliest

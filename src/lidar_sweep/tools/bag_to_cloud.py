@@ -16,10 +16,14 @@ from lidar_sweep import config as configuration
 from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.cloud import Cloud
 from lidar_sweep.cloud_io import CLOUD_SUFFIXES, AtomicPath, OutputError, check_output_path, render_preview, write_cloud
-from lidar_sweep.filters import voxel_downsample
+from lidar_sweep.filters import VoxelGrid
 from lidar_sweep.progress import Progress
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+# Offline stream settings: how far (s) scans may come out of order in a recording, and how long (s of newer
+# scans) a scan waits for angles that may never come (a recording whose angles stop).
+REORDER_WINDOW = 1.0
+HOLD_TIME = 5.0
 
 
 class InputError(Exception):
@@ -117,10 +121,12 @@ class Outputs:
     """Everything bag_to_cloud writes, staged under temporary names and committed together at the end, so
     a failure leaves no file half-written (and no partial set of per-sweep files)."""
 
-    def __init__(self, args):
+    def __init__(self, args, voxel_size):
         self.args = args
         self.staged = []       # AtomicPath objects to commit
         self.merged = []       # clouds for the merged output / preview
+        # With voxels the merged cloud is reduced as passes come, so memory follows the output's size.
+        self.voxels = VoxelGrid(voxel_size) if voxel_size > 0 else None
         self.bag = None
         self.bag_path = None
         self.files = []
@@ -146,13 +152,17 @@ class Outputs:
             end = float(cloud.times.max())
             self.bag.write("/sweep/cloud", cloud_to_msg(cloud, seq=self.messages), to_ros_time(end))
             self.messages += 1
-        self.merged.append(cloud)
+        if self.voxels is not None:
+            self.voxels.add(cloud.points, cloud.intensity, cloud.times)
+            self.frame_id = cloud.frame_id
+        else:
+            self.merged.append(cloud)
 
-    def finish(self, voxel_size):
-        merged = Cloud.concatenate(self.merged)
-        if voxel_size > 0 and merged.size:
-            merged = Cloud(*voxel_downsample(merged.points, voxel_size, merged.intensity, merged.times),
-                           merged.frame_id)
+    def finish(self):
+        if self.voxels is not None:
+            merged = Cloud(*self.voxels.result(), self.frame_id)
+        else:
+            merged = Cloud.concatenate(self.merged)
         if not self.args.per_sweep:
             staged = AtomicPath(self.args.output)
             self.staged.append(staged)
@@ -187,9 +197,13 @@ def convert(args, config, progress):
         scan_ids, angle_ids, angle_type = check_topics(reader, args)
         units = config["angle_units"] or ("rad" if bagread.ANGLE_TYPES[angle_type][1] else "deg")
         to_radians = math.pi / 180.0 if units == "deg" else 1.0
-        # A recording is read whole before it is projected: its chunks need not come in time order.
-        assembler = SweepAssembler(config, streaming=False)
-        outputs = Outputs(args)
+        # A recording made by one recorder is processed as it is read, like the live node does, so memory
+        # follows the output. One whose chunks are not in time order (topics written one after the other)
+        # is read whole first.
+        streaming = reader.time_ordered(REORDER_WINDOW)
+        assembler = SweepAssembler(config, streaming=streaming, hold_time=HOLD_TIME,
+                                   reorder_window=REORDER_WINDOW)
+        outputs = Outputs(args, config["voxel_size"])
         angle_count = skipped_angles = 0
         passes = []
         try:
@@ -206,6 +220,9 @@ def convert(args, config, progress):
                     for reason, count in chunk.dropped.items():
                         assembler.count_dropped(reason, count)
                     assembler.add_scans(chunk.batch)
+                for sweep_pass in assembler.process():
+                    outputs.add(sweep_pass)
+                    passes.append(sweep_pass)
                 progress.update(chunks_done)
             for sweep_pass in assembler.process(final=True):
                 outputs.add(sweep_pass)
@@ -213,7 +230,7 @@ def convert(args, config, progress):
             progress.done()
             if not passes:
                 raise InputError(no_points_reason(args, assembler, angle_count))
-            merged = outputs.finish(config["voxel_size"])
+            merged = outputs.finish()
         except BaseException:
             progress.done()
             outputs.abandon()
@@ -222,7 +239,7 @@ def convert(args, config, progress):
         reader.close()
     elapsed = time.perf_counter() - started
     return summary(args, config, assembler, passes, merged, outputs.files, angle_type, units, angle_count,
-                   skipped_angles, elapsed)
+                   skipped_angles, elapsed, streaming)
 
 
 def no_points_reason(args, assembler, angle_count):
@@ -241,7 +258,7 @@ def format_reasons(counts, exclude):
 
 
 def summary(args, config, assembler, passes, merged, files, angle_type, units, angle_count, skipped_angles,
-            elapsed):
+            elapsed, streaming):
     scans, beams = assembler.scans, assembler.beams
     read = scans.get("read", 0)
     used = scans.get("used", 0)
@@ -264,7 +281,8 @@ def summary(args, config, assembler, passes, merged, files, angle_type, units, a
         "  points: %d%s" % (merged.size, " after %.3f m voxels" % config["voxel_size"]
                             if config["voxel_size"] > 0 else ""),
         "  time span: %.3f s (%.3f to %.3f)" % (last - first, first, last),
-        "  took %.2f s (%.0f scans/s)" % (elapsed, read / elapsed if elapsed > 0 else float("nan")),
+        "  took %.2f s, %s" % (elapsed, "read as a stream" if streaming else
+                               "read whole first (its chunks are not in time order)"),
     ]
     return lines
 
