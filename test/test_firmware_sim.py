@@ -76,8 +76,11 @@ def test_timestamps_match_the_pulse_edges(run):
     _, truth, stamps, angles = run
     c = compare(truth, stamps, angles, start=stamps[0] + 3.0)
     errs = [abs(e) for e in c["stamp_err"]]
-    assert statistics.median(errs) <= 0.7e-3, f"median {statistics.median(errs) * 1e3:.3f} ms"
-    assert percentile(errs, 99) <= 2e-3, f"p99 {percentile(errs, 99) * 1e3:.3f} ms"
+    # (If these fail, see how far the simulation fell behind the wall clock: a host too busy to run it in real
+    # time delays every frame, which no clock fit can tell from a clock offset.)
+    lag = f"; simulation behind wall clock by {truth.max_lag_s * 1e3:.1f} ms at worst"
+    assert statistics.median(errs) <= 0.7e-3, f"median {statistics.median(errs) * 1e3:.3f} ms" + lag
+    assert percentile(errs, 99) <= 2e-3, f"p99 {percentile(errs, 99) * 1e3:.3f} ms" + lag
 
 
 def test_default_limits_and_speed_until_a_valid_command(run):

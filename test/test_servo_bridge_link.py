@@ -1,5 +1,6 @@
 """lidar_sweep.servo_link (ROS-free): frame codec, device clock, clock estimate, stamping."""
 import random
+import struct
 
 import pytest
 
@@ -21,7 +22,6 @@ def test_crc_check_value():
 
 
 def log_frame(level, text):
-    import struct
     body = bytes([2, len(text) + 1, level]) + text.encode()
     return b"\xa5\x5a" + body + struct.pack("<H", crc16_ccitt(body))
 
@@ -30,7 +30,8 @@ def test_decoder_survives_noise_corruption_and_split_reads():
     good = [encode_sample(i, 1000 * i, 50, 3000 + i, 10 * i) for i in range(5)]
     bad = bytearray(good[2])
     bad[8] ^= 0x40  # corrupt a payload byte: CRC must catch it
-    stream = b"\x5a\xa5\xff" + good[0] + good[1] + bytes(bad) + b"\xa5\x5a\x01\x0b" + good[3] \
+    empty_log = b"\xa5\x5a\x02\x00" + struct.pack("<H", crc16_ccitt(b"\x02\x00"))  # no level byte: invalid
+    stream = b"\x5a\xa5\xff" + empty_log + good[0] + good[1] + bytes(bad) + b"\xa5\x5a\x01\x0b" + good[3] \
         + log_frame(1, "clamped") + good[4]
     decoder = FrameDecoder(byte_time=1e-4)
     out = []

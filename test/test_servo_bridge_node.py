@@ -1,5 +1,6 @@
 """The servo_bridge process on a pty driven from Python: it survives the device going away and coming back
-(rebooted, its clock restarted), and refuses bad parameters with a clear message."""
+(rebooted, its clock restarted), sends its sweep parameters on every connect, and refuses bad parameters with a
+clear message."""
 import os
 import signal
 import subprocess
@@ -23,6 +24,8 @@ class FakeDevice:
         self.link = link
         self.stop_event = threading.Event()
         self.sent = []  # (host time of the edge, angle)
+        self.received = b""  # what the bridge wrote to the device
+        os.set_blocking(self.master, False)
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
@@ -37,6 +40,10 @@ class FakeDevice:
             except OSError:
                 break
             self.sent.append((edge, angle_e4 * 1e-4))
+            try:
+                self.received += os.read(self.master, 1024)
+            except BlockingIOError:
+                pass
             seq = (seq + 1) % 256
             time.sleep(0.02)
 
@@ -82,7 +89,7 @@ def test_bridge_survives_unplug_and_device_restart(roscore, tmp_path):
     link = str(tmp_path / "servo.pty")
     log, echo = str(tmp_path / "bridge.log"), str(tmp_path / "angle.csv")
     procs = [start(["rosrun", "lidar_sweep", "servo_bridge", f"_port:={link}", "_reconnect_max:=0.5",
-                    "__name:=servo_bridge_unplug"], log)]
+                    "_max_deg:=30", "_speed_dps:=20.5", "__name:=servo_bridge_unplug"], log)]
     try:
         procs.append(start(["rostopic", "echo", "-p", "/servo/angle"], echo))
         wait_for(log, "cannot open serial port", procs[0])
@@ -101,6 +108,8 @@ def test_bridge_survives_unplug_and_device_restart(roscore, tmp_path):
     stamps, angles = read_echo(echo)
     out = open(log).read()
     assert "lost" in out or "no frames" in out, out[-2000:]
+    # The sweep parameters given to the bridge go to the device on every connect.
+    assert first.received == second.received == b"max_deg=30 speed_dps=20.5\n"
     for device in (first, second):
         got = [(s, a) for s, a in zip(stamps, angles) if device.sent[0][0] - 0.1 <= s <= device.sent[-1][0] + 0.1]
         assert len(got) >= 0.8 * len(device.sent) - 25, f"{len(got)} published of {len(device.sent)} sent"

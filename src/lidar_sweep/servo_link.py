@@ -72,7 +72,8 @@ class FrameDecoder:
                 pos = start
                 break
             ftype, length = buf[start + 2], buf[start + 3]
-            if length > MAX_PAYLOAD or (ftype == TYPE_SAMPLE and length != SAMPLE_LEN) or ftype not in (1, 2):
+            if (ftype not in (TYPE_SAMPLE, TYPE_LOG) or length > MAX_PAYLOAD
+                    or (ftype == TYPE_SAMPLE and length != SAMPLE_LEN) or (ftype == TYPE_LOG and length < 1)):
                 self.bad_frames += 1
                 pos = start + 1
                 continue
