@@ -43,6 +43,23 @@ def _crc_table():
 CRC_TABLE = _crc_table()
 _CRC_TABLE_LIST = CRC_TABLE.tolist()
 
+
+def _crc_position_table():
+    """(47, 256) table: row j < 46 is the CRC of a packet body holding byte v at position j and zeros elsewhere;
+    row 46 is v itself. With initial value 0 the CRC is linear (XOR), so the XOR of a packet's 47 entries is 0
+    exactly when its CRC byte is right: one gather and one reduction check any number of packets."""
+    table = np.zeros((PACKET_LEN, 256), dtype=np.uint8)
+    crc = CRC_TABLE.copy()                       # byte v followed by no zero bytes: position 45
+    for j in range(PACKET_LEN - 2, -1, -1):
+        table[j] = crc
+        crc = CRC_TABLE[crc]                     # one more zero byte after it: one position earlier
+    table[PACKET_LEN - 1] = np.arange(256)
+    return table
+
+
+CRC_POSITION_TABLE = _crc_position_table()
+_PACKET_OFFSETS = np.arange(PACKET_LEN)
+
 PACKET_DTYPE = np.dtype([
     ("header", "u1"), ("ver_len", "u1"), ("speed", "<u2"), ("start_angle", "<u2"),
     ("points", [("distance", "<u2"), ("intensity", "u1")], (POINTS_PER_PACKET,)),
@@ -138,48 +155,40 @@ class Ld19Parser:
         self.bytes_in += len(data)
         buf = self._buf + bytes(data) if self._buf else bytes(data)
         n = len(buf)
-        raw = np.frombuffer(buf, dtype=np.uint8)
         if n < 2:
             self._buf = buf
-            return self._batch(np.zeros(0, PACKET_DTYPE), np.zeros(0), t_recv, n)
+            return self._batch(np.zeros(0, PACKET_DTYPE), np.zeros(0, dtype=np.int64), t_recv, n)
+        raw = np.frombuffer(buf, dtype=np.uint8)
         starts = np.flatnonzero((raw[:-1] == HEADER) & (raw[1:] == VER_LEN))
-        complete = starts[starts + PACKET_LEN <= n]
-        if complete.size:
-            rows = raw[complete[:, None] + np.arange(PACKET_LEN)]
-            packets = rows.view(PACKET_DTYPE).ravel()
-            ok = ((crc8_rows(rows[:, :PACKET_LEN - 1]) == rows[:, PACKET_LEN - 1])
-                  & (packets["start_angle"] < self.MAX_ANGLE) & (packets["end_angle"] < self.MAX_ANGLE))
-            valid = complete[ok]
-        else:
-            valid = complete
-        accepted = self._non_overlapping(valid)
+        complete = starts[starts <= n - PACKET_LEN]
+        rows = raw[complete[:, None] + _PACKET_OFFSETS]
+        packets = rows.view(PACKET_DTYPE).reshape(-1)
+        ok = ((np.bitwise_xor.reduce(CRC_POSITION_TABLE[_PACKET_OFFSETS, rows], axis=1) == 0)
+              & (packets["start_angle"] < self.MAX_ANGLE) & (packets["end_angle"] < self.MAX_ANGLE))
+        chosen = self._non_overlapping(complete, ok)
+        accepted = complete[chosen]
         # Where parsing resumes next time: the first header candidate that is neither inside an accepted packet
         # nor complete, or a trailing 0x54 that may be the start of a header.
         consumed_to = int(accepted[-1]) + PACKET_LEN if accepted.size else 0
-        pending = starts[(starts >= consumed_to) & (starts + PACKET_LEN > n)]
+        pending = starts[(starts >= consumed_to) & (starts > n - PACKET_LEN)]
         if pending.size:
             keep_from = int(pending[0])
         elif raw[-1] == HEADER and n - 1 >= consumed_to:
             keep_from = n - 1
         else:
             keep_from = n
-        # Failed candidates outside accepted packets and before the kept tail are CRC errors; a header inside
-        # an accepted packet is just data.
-        failed = np.setdiff1d(complete, accepted)
+        # Failed candidates outside accepted packets are CRC errors; a header inside an accepted packet is data.
+        failed = complete[~chosen]
         if failed.size:
             inside = np.zeros(failed.shape, dtype=bool)
             if accepted.size:
                 pos = np.searchsorted(accepted, failed, side="right") - 1
                 inside = (pos >= 0) & (failed < accepted[np.maximum(pos, 0)] + PACKET_LEN)
-            self.crc_errors += int(np.count_nonzero(~inside & (failed < keep_from)))
-        self.skipped_bytes += keep_from - PACKET_LEN * int(np.count_nonzero(accepted < keep_from))
+            self.crc_errors += int(np.count_nonzero(~inside))
+        self.skipped_bytes += keep_from - PACKET_LEN * accepted.size
         self._buf = buf[keep_from:]
         self.packets += accepted.size
-        if accepted.size:
-            packets = raw[accepted[:, None] + np.arange(PACKET_LEN)].view(PACKET_DTYPE).ravel()
-        else:
-            packets = np.zeros(0, PACKET_DTYPE)
-        return self._batch(packets, accepted, t_recv, n)
+        return self._batch(packets[chosen], accepted, t_recv, n)
 
     @staticmethod
     def _batch(packets, offsets, t_recv, n):
@@ -188,17 +197,18 @@ class Ld19Parser:
         return PacketBatch(packets, arrival)
 
     @staticmethod
-    def _non_overlapping(valid):
-        """Greedy earliest-first choice of CRC-valid packets that do not overlap (the usual case is all of them)."""
-        if valid.size < 2 or np.all(np.diff(valid) >= PACKET_LEN):
-            return valid
-        chosen = []
+    def _non_overlapping(starts, ok):
+        """Mask of the CRC-valid packets to accept: greedy earliest first, none overlapping (usually all)."""
+        valid = starts[ok]
+        if valid.size < 2 or np.all(valid[1:] - valid[:-1] >= PACKET_LEN):
+            return ok
+        chosen = np.zeros(ok.shape, dtype=bool)
         next_free = -1
-        for pos in valid.tolist():  # only reached when a false header inside data passed the CRC: rare
-            if pos >= next_free:
-                chosen.append(pos)
-                next_free = pos + PACKET_LEN
-        return np.asarray(chosen, dtype=valid.dtype)
+        for index in np.flatnonzero(ok).tolist():  # only when a false header in data passed the CRC: rare
+            if starts[index] >= next_free:
+                chosen[index] = True
+                next_free = starts[index] + PACKET_LEN
+        return chosen
 
 
 class SensorClock:
@@ -235,11 +245,15 @@ class SensorClock:
         ts = np.asarray(timestamp_ms, dtype=np.int64)
         if ts.size == 0:
             return np.zeros(0)
-        prev = ts[0] if self._last_ms is None else self._last_ms
-        steps = np.mod(np.diff(np.concatenate(([prev], ts))), TIMESTAMP_WRAP_MS)
-        moved = np.flatnonzero(steps != 0)
-        self._stuck = (self._stuck + ts.size) if moved.size == 0 else (ts.size - 1 - int(moved[-1]))
-        sensor_s = self._sensor_s + np.cumsum(steps) / 1000.0
+        steps = np.empty(ts.size, dtype=np.int64)
+        steps[0] = 0 if self._last_ms is None else ts[0] - self._last_ms
+        steps[1:] = ts[1:] - ts[:-1]
+        steps %= TIMESTAMP_WRAP_MS
+        if steps.any():
+            self._stuck = ts.size - 1 - int(np.flatnonzero(steps)[-1])
+        else:
+            self._stuck += ts.size
+        sensor_s = self._sensor_s + np.cumsum(steps) * 0.001
         self._last_ms = int(ts[-1])
         self._sensor_s = float(sensor_s[-1])
         return sensor_s
@@ -298,15 +312,14 @@ class RevolutionAssembler:
         self._prev_start = None  # unwrapped start angle of the last packet
         self._rev = None         # index of the revolution being collected
         self._last_theta = None  # unwrapped angle of the last point before the current revolution
-        self._theta = np.zeros(0)
-        self._dist = np.zeros(0)
-        self._inten = np.zeros(0)
-        self._pkt_first = np.zeros(0)
-        self._pkt_last = np.zeros(0)
-        self._pkt_sensor = np.zeros(0)
-        self._pkt_host = np.zeros(0)
-        self._pkt_step = np.zeros(0)
-        self._pkt_speed = np.zeros(0)
+        self._max_theta = -math.inf
+        # Pending points and packets, as lists of per-batch arrays: joined only when a revolution ends.
+        self._points = {name: [] for name in self.POINT_FIELDS}
+        self._packets = {name: [] for name in self.PACKET_FIELDS}
+
+    POINT_FIELDS = ("theta", "dist", "inten")
+    PACKET_FIELDS = ("first", "last", "sensor", "host", "step", "speed")
+    _FRACTIONS = np.arange(POINTS_PER_PACKET) / (POINTS_PER_PACKET - 1.0)
 
     def push(self, batch, sensor_s, tx_host, use_sensor=True):
         """Add a PacketBatch; returns the revolutions it completed.
@@ -314,35 +327,47 @@ class RevolutionAssembler:
         sensor_s: each packet's continuous sensor time (s, from self.clock.unwrap); tx_host: the host's upper
         bound for its transmit start; use_sensor False times packets by tx_host alone."""
         self._use_sensor = use_sensor
-        if len(batch) == 0:
+        k = len(batch)
+        if k == 0:
             return []
-        span = np.mod(batch.end_angle - batch.start_angle, 360.0)
-        prev = batch.start_angle[0] if self._prev_start is None else self._prev_start
+        raw_start = batch.start_angle
+        span = np.mod(batch.end_angle - raw_start, 360.0)
         # Unwrap start angles: a step is taken as forward unless it goes back by more than half a turn.
-        steps = np.mod(np.diff(np.concatenate(([prev], batch.start_angle))) + 180.0, 360.0) - 180.0
-        if self._prev_start is None:
-            start = batch.start_angle[0] + np.cumsum(steps)
-        else:
-            start = self._prev_start + np.cumsum(steps)
+        steps = np.empty(k)
+        steps[0] = 0.0 if self._prev_start is None else raw_start[0] - self._prev_start
+        steps[1:] = raw_start[1:] - raw_start[:-1]
+        steps = np.mod(steps + 180.0, 360.0) - 180.0
+        start = (raw_start[0] if self._prev_start is None else self._prev_start) + np.cumsum(steps)
+        last = start + span
         self._prev_start = float(start[-1])
-        frac = np.arange(POINTS_PER_PACKET) / (POINTS_PER_PACKET - 1.0)
-        theta = (start[:, None] + span[:, None] * frac).ravel()
-        self._theta = np.concatenate((self._theta, theta))
-        self._dist = np.concatenate((self._dist, batch.distance.ravel()))
-        self._inten = np.concatenate((self._inten, batch.intensity.ravel()))
-        self._pkt_first = np.concatenate((self._pkt_first, start))
-        self._pkt_last = np.concatenate((self._pkt_last, start + span))
-        self._pkt_sensor = np.concatenate((self._pkt_sensor, sensor_s))
-        self._pkt_host = np.concatenate((self._pkt_host, tx_host))
-        self._pkt_step = np.concatenate((self._pkt_step, span / (POINTS_PER_PACKET - 1.0)))
-        self._pkt_speed = np.concatenate((self._pkt_speed, batch.speed))
+        self._max_theta = float(last[-1])
         if self._rev is None:
-            self._rev = math.floor(self._theta[0] / 360.0)
+            self._rev = math.floor(start[0] / 360.0)
+        points, packets = self._points, self._packets
+        points["theta"].append((start[:, None] + span[:, None] * self._FRACTIONS).reshape(-1))
+        points["dist"].append(batch.distance.reshape(-1))
+        points["inten"].append(batch.intensity.reshape(-1))
+        for name, values in zip(self.PACKET_FIELDS, (start, last, sensor_s, tx_host,
+                                                     span / (POINTS_PER_PACKET - 1.0), batch.speed)):
+            packets[name].append(values)
+        if self._max_theta < 360.0 * (self._rev + 1):
+            return []
+        for table in (points, packets):
+            for name, parts in table.items():
+                table[name] = [np.concatenate(parts)] if len(parts) > 1 else parts
+        self._theta, self._dist, self._inten = (points[name][0] for name in self.POINT_FIELDS)
+        (self._pkt_first, self._pkt_last, self._pkt_sensor, self._pkt_host, self._pkt_step,
+         self._pkt_speed) = (packets[name][0] for name in self.PACKET_FIELDS)
         done = []
         while self._theta.size and self._theta[-1] >= 360.0 * (self._rev + 1):
             rev = self._cut()
             if rev is not None:
                 done.append(rev)
+        for name, values in zip(self.POINT_FIELDS, (self._theta, self._dist, self._inten)):
+            points[name] = [values]
+        for name, values in zip(self.PACKET_FIELDS, (self._pkt_first, self._pkt_last, self._pkt_sensor,
+                                                     self._pkt_host, self._pkt_step, self._pkt_speed)):
+            packets[name] = [values]
         return done
 
     def _cut(self):
@@ -354,7 +379,7 @@ class RevolutionAssembler:
         result = None
         if self._last_theta is not None and theta.size:
             edges = np.concatenate(([self._last_theta], theta, [self._theta[after][0]]))
-            if np.max(np.diff(edges)) <= self.max_hole and np.count_nonzero(pkts) >= 3:
+            if np.max(edges[1:] - edges[:-1]) <= self.max_hole and np.count_nonzero(pkts) >= 3:
                 result = self._make(theta - lo, self._dist[in_rev], self._inten[in_rev], pkts, lo)
         if result is None:
             self.dropped += 1
@@ -376,10 +401,12 @@ class RevolutionAssembler:
         angle = self._pkt_last[pkts] - lo
         host = self._pkt_host[pkts]
         times = self._pkt_sensor[pkts] if self._use_sensor else host
-        speed = float(np.median(self._pkt_speed[pkts]))
+        count = angle.size
+        speed = float(self._pkt_speed[pkts].sum()) / count
         # Least squares over the revolution's packets averages out the timestamps' millisecond quantisation.
-        a = angle - angle.mean()
-        slope = float(np.dot(a, times - times.mean()) / max(np.dot(a, a), 1e-12))
+        angle_mean, time_mean = float(angle.sum()) / count, float(times.sum()) / count
+        a = angle - angle_mean
+        slope = float(np.dot(a, times - time_mean) / max(np.dot(a, a), 1e-12))
         nominal = 1.0 / speed if speed > 0 else slope
         if not (slope > 0 and 0.8 < slope / nominal < 1.25):
             slope = nominal  # timing too disturbed to fit: trust the sensor's own speed
@@ -387,13 +414,14 @@ class RevolutionAssembler:
             return None      # not a plausible rotation rate: not a revolution of a real sensor
         if self._use_sensor:
             # Timestamps are whole milliseconds, truncated: the true line runs half a millisecond above theirs.
-            line0 = float(times.mean() - slope * angle.mean()) + 0.0005
-            offset = self.clock.settle(float(np.min(host - (line0 + slope * angle))), float(host.max()))
+            line0 = time_mean - slope * angle_mean + 0.0005
+            offset = self.clock.settle(float((host - (line0 + slope * angle)).min()), float(host.max()))
             t0 = line0 + offset
         else:
             # Host times only: each is an upper bound, so the line under all of them is the best estimate.
-            t0 = float(np.min(times - slope * angle))
-        step = float(np.median(self._pkt_step[pkts]))
+            t0 = float((times - slope * angle).min())
+        # The mean of 0.01-degree-quantised packet spans is a finer step than any one of them.
+        step = float(self._pkt_step[pkts].sum()) / count
         return Revolution(theta, dist, inten, t0, slope, step, int(np.count_nonzero(pkts)))
 
 
@@ -429,6 +457,10 @@ def _best_per_slot(slot, ranges, intensities, n):
     out_r = np.full(n, np.nan, dtype=np.float32)
     out_i = np.zeros(n, dtype=np.float32)
     if slot.size == 0:
+        return out_r, out_i
+    if slot.size == 1 or (slot[1:] > slot[:-1]).all():
+        out_r[slot] = ranges    # one point a slot (the native layout, usually): nothing to choose
+        out_i[slot] = intensities
         return out_r, out_i
     key = np.where(np.isnan(ranges), 3e9, np.where(ranges <= 0, 2e9, ranges))
     order = np.lexsort((key, slot))
@@ -547,10 +579,8 @@ class Ld19Driver:
         batch = self.parser.feed(data, t_recv)
         if len(batch) == 0:
             return []
-        # A silence longer than max_gap between packets breaks the revolution in progress.
-        gaps = np.diff(np.concatenate(([batch.arrival[0] if self.last_packet_time is None
-                                        else self.last_packet_time], batch.arrival)))
-        if self.last_packet_time is not None and gaps.size and gaps.max() > self.max_gap + 0.05:
+        # A silence longer than max_gap between reads with packets breaks the revolution in progress.
+        if self.last_packet_time is not None and batch.arrival[0] - self.last_packet_time > self.max_gap + 0.05:
             self.assembler.reset()
             self.clock.reset()
         self.last_packet_time = float(batch.arrival[-1])

@@ -19,7 +19,8 @@ from sensor_msgs.msg import LaserScan
 
 from lidar_sweep.ld19 import BAUD, Ld19Driver
 
-READ_TIMEOUT = 0.02       # s: each read returns after this, so ~50 reads/s, cheap and prompt
+READ_PERIOD = 0.02        # s between reads: ~7 packets a read, 50 wake-ups a second rather than one a packet
+READ_TIMEOUT = 0.1        # s: how long a read of an empty port waits for its first byte
 STALE_AFTER = 0.5         # s: a revolution whose last beam is older than this on arrival is not published
 REOPEN_AFTER_SILENCE = 3.0  # s without a single byte: close and reopen the port (a wedged adapter)
 
@@ -133,7 +134,10 @@ class Ld19Node:
         silent = False
         packets = self.driver.parser.packets
         while not rospy.is_shutdown():
-            data = port.read(4096)
+            time.sleep(READ_PERIOD)
+            waiting = port.in_waiting
+            # With nothing waiting, read one byte: it blocks until data comes, and a lost device raises here.
+            data = port.read(waiting if waiting else 1)
             now = time.time()
             if data:
                 last_byte = now
