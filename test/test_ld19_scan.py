@@ -269,3 +269,26 @@ def test_bad_options_are_refused():
         ld19.Ld19Driver(direction="up")
     with pytest.raises(ValueError, match="bins"):
         ld19.Ld19Driver(bins=-1)
+
+
+def test_valid_packets_with_absurd_fields_never_raise():
+    """Packets that pass the CRC but carry nonsense (any angles, speeds, timestamps), mixed with a good stream:
+    the driver neither raises nor publishes a scan that is not a whole, plausible revolution."""
+    rng = np.random.RandomState(11)
+    k = 3000
+    nonsense = ld19.encode_packets(rng.randint(0, 65536, k), rng.randint(0, 36000, k),
+                                   rng.randint(0, 65536, (k, 12)), rng.randint(0, 256, (k, 12)),
+                                   rng.randint(0, 36000, k), rng.randint(0, 30000, k))
+    good = [p for _, p in stream.packets_from_revolutions(revolutions(1.0))]
+    pieces = [nonsense[47 * i:47 * (i + 1)] for i in range(k)]
+    mixed = b"".join(pieces[:1000]) + b"".join(good) + b"".join(pieces[1000:])
+    for seed, data in enumerate((nonsense, mixed)):
+        driver = ld19.Ld19Driver(bins=seed * 360)
+        t = 0.0
+        scans = []
+        for i in range(0, len(data), 300):
+            t += 300 / 17600.0
+            scans += driver.feed(data[i:i + 300], t)
+        assert driver.parser.packets == len(data) // 47
+        for scan in scans:
+            assert 0.025 < scan.scan_time < 1.0 and len(scan.ranges) > 0

@@ -407,11 +407,10 @@ class RevolutionAssembler:
         angle_mean, time_mean = float(angle.sum()) / count, float(times.sum()) / count
         a = angle - angle_mean
         slope = float(np.dot(a, times - time_mean) / max(np.dot(a, a), 1e-12))
-        nominal = 1.0 / speed if speed > 0 else slope
-        if not (slope > 0 and 0.8 < slope / nominal < 1.25):
-            slope = nominal  # timing too disturbed to fit: trust the sensor's own speed
-        if not (1.0 < 1.0 / (360.0 * slope) < 40.0):
-            return None      # not a plausible rotation rate: not a revolution of a real sensor
+        if speed > 0 and not (0.8 < slope * speed < 1.25):
+            slope = 1.0 / speed  # timing too disturbed to fit: trust the sensor's own speed
+        if not (1.0 / 40.0 < 360.0 * slope < 1.0):
+            return None          # not a plausible rotation rate (1-40 Hz): not a revolution of a real sensor
         if self._use_sensor:
             # Timestamps are whole milliseconds, truncated: the true line runs half a millisecond above theirs.
             line0 = time_mean - slope * angle_mean + 0.0005

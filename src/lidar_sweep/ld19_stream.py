@@ -248,3 +248,50 @@ def clockwise_revolutions(rig, duration, t0=None):
         rev = SweptRevolution(times, bearings, ranges, intensities, t_start=start)
         rev.scan_time, rev.shaft_angles, rev.exact_ranges = end - start, shaft, exact
         yield rev
+
+
+def main(argv=None):
+    """python3 -m lidar_sweep.ld19_stream: a simulated LD19 on a pty, for running ld19_driver without hardware."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(
+        prog="python3 -m lidar_sweep.ld19_stream",
+        description="Stream the LD19 byte stream of a simulated rig (or of a plain room) into a pty, in real "
+                    "time, for: rosrun lidar_sweep ld19_driver _port:=LINK")
+    parser.add_argument("--link", default="/tmp/ttyLD19", help="path of the pty's link (default %(default)s)")
+    parser.add_argument("--scene", default=None,
+                        help="rig simulator scene (room, corridor, ... or a YAML file); default: a plain room, "
+                             "sensor standing still")
+    parser.add_argument("--mount", default="perpendicular", help="mount preset with --scene (default %(default)s)")
+    parser.add_argument("--duration", type=float, default=600.0, help="seconds to stream (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=1, help="random seed (default %(default)s)")
+    args = parser.parse_args(argv)
+    t0 = time.time() + 0.5
+    if args.scene is None:
+        revolutions = synthetic_revolutions(t0, duration=args.duration, seed=args.seed)
+    else:
+        from lidar_sweep import geometry, scene, sim
+        try:
+            rig = sim.RigSimulator(scene.load_scene(args.scene), geometry.Mount.preset(args.mount), seed=args.seed)
+        except ValueError as error:
+            parser.exit(2, f"{parser.prog}: error: {error}\n")
+        revolutions = clockwise_revolutions(rig, args.duration, t0=t0)
+    port = Ld19PtyPort(args.link)
+    try:
+        port.plug()
+    except OSError as error:
+        parser.exit(2, f"{parser.prog}: error: cannot create the pty link {args.link}: {error.strerror}\n")
+    print(f"LD19 stream on {args.link} -> {port.slave_name}; run: rosrun lidar_sweep ld19_driver _port:={args.link}",
+          file=sys.stderr)
+    try:
+        stream_to_pty(revolutions, port)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        port.unplug()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

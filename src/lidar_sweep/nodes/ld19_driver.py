@@ -141,7 +141,7 @@ class Ld19Node:
             now = time.time()
             if data:
                 last_byte = now
-                for scan in self.driver.feed(data, now):
+                for scan in self._feed(data, now):
                     self._publish(scan, now)
             if self.driver.parser.packets != packets:
                 packets = self.driver.parser.packets
@@ -167,6 +167,15 @@ class Ld19Node:
                     rospy.logwarn("LD19 on %s: still silent, reopening the port", self.params["port"])
                     return
             self.updater.update()
+
+    def _feed(self, data, now):
+        try:
+            return self.driver.feed(data, now)
+        except Exception as exc:  # noqa: BLE001 - whatever the bytes were, the node keeps running
+            self.driver.reset()
+            self._complain("feed", f"LD19 on {self.params['port']}: dropped data that broke the decoder "
+                                   f"({type(exc).__name__}: {exc}); please report this", rospy.logerr)
+            return []
 
     def _publish(self, scan, now):
         last_beam = max(scan.stamp, scan.stamp + (len(scan.ranges) - 1) * scan.time_increment)
