@@ -1,0 +1,28 @@
+<!-- The whole system without hardware: the live rig simulator, the assembler, RViz.
+     roslaunch lidar_sweep sim.launch [mount:=parallel] [scene:=corridor] [speed:=45] [rviz:=false] -->
+<launch>
+  <arg name="mount" default="perpendicular" doc="perpendicular | parallel"/>
+  <arg name="scene" default="room" doc="bundled scene name (config/scenes) or a scene YAML file"/>
+  <arg name="speed" default="30" doc="servo speed, deg/s"/>
+  <arg name="lag" default="0.05" doc="s by which the simulated shaft trails its reported angle"/>
+  <arg name="seed" default="1"/>
+  <arg name="rolling_window" default="2.0" doc="s of newest points on sweep/cloud_live (0: off)"/>
+  <arg name="rviz" default="true"/>
+
+  <node pkg="lidar_sweep" type="sweep_sim" name="sweep_sim" output="screen">
+    <param name="scene" value="$(arg scene)"/>
+    <param name="mount" value="$(arg mount)"/>
+    <param name="speed" type="double" value="$(arg speed)"/>
+    <param name="lag" type="double" value="$(arg lag)"/>
+    <param name="seed" type="int" value="$(arg seed)"/>
+    <param name="scan_stamp" value="start"/>
+  </node>
+
+  <node pkg="lidar_sweep" type="sweep_assembler" name="sweep_assembler" output="screen">
+    <rosparam command="load" file="$(find lidar_sweep)/config/$(arg mount).yaml"/>
+    <param name="servo_lag" type="double" value="$(arg lag)"/>
+    <param name="rolling_window" type="double" value="$(arg rolling_window)"/>
+  </node>
+
+  <node if="$(arg rviz)" pkg="rviz" type="rviz" name="rviz" args="-d $(find lidar_sweep)/config/lidar_sweep.rviz"/>
+</launch>

@@ -1,0 +1,179 @@
+"""ROS-free parts of the live pipeline: the streaming assembler as the node drives it, a rolling window of the
+newest points, rate meters and the detection of time jumping backwards. Nothing here imports ROS, so it is
+tested and benchmarked without a master.
+"""
+import collections
+import math
+
+import numpy as np
+
+from lidar_sweep.assembler import SweepAssembler
+from lidar_sweep.cloud import Cloud, empty_cloud
+
+# Scans from one driver come in time order; the window only has to absorb a swap at a pass boundary, which
+# costs this much latency. Angles that come late or out of order are handled by holding the scans instead.
+DEFAULT_REORDER_WINDOW = 0.0
+DEFAULT_HOLD_TIME = 1.0        # s of newer scans after which a scan still without angles is given up
+DEFAULT_JUMP_BACK = 1.0        # s a stamp must go back by to count as a time jump (a looping bag, a restart)
+
+
+class LiveAssembler(SweepAssembler):
+    """SweepAssembler as the live node runs it (streaming, the one implementation of timing and geometry).
+
+    Two live-only behaviours, both on top of the core's own code:
+
+    - ``on_piece(cloud)`` is called with the points of every scan batch as they are projected, for the
+      rolling window (the core itself only hands out whole passes).
+    - A pass is published once a scan whose *last* beam lies ``reorder_window`` past its end has arrived
+      (the core counts from a scan's first beam, right for a recording; live, that would hold every cloud one
+      more scan period). Scans still waiting for their angles hold the pass back as before.
+    """
+
+    def __init__(self, config, on_piece=None, reorder_window=DEFAULT_REORDER_WINDOW,
+                 hold_time=DEFAULT_HOLD_TIME, angle_history=30.0):
+        super().__init__(config, hold_time=hold_time, angle_history=angle_history, reorder_window=reorder_window)
+        self.on_piece = on_piece
+
+    def add_scans(self, batch):
+        super().add_scans(batch)
+        # Scans arrive after their last beam: the arrival front is the newest scan's end, not its start.
+        self._newest_scan_start = self._newest_scan_end
+
+    def _project(self, batch):
+        if self.on_piece is None:
+            return super()._project(batch)
+        before = {index: len(pieces) for index, pieces in self._pieces.items()}
+        super()._project(batch)
+        for index, pieces in self._pieces.items():
+            for piece in pieces[before.get(index, 0):]:
+                self.on_piece(piece)
+        return None
+
+    def unpublished_since(self):
+        """Time of the reversal that opened the pass being collected (−inf before the first)."""
+        reversals = self.reversals
+        index = self._next_pass
+        return reversals[index - 1] if 0 < index <= len(reversals) else -math.inf
+
+
+class RollingWindow:
+    """The points of the last ``seconds`` (by their own beam times), kept as the pieces they came in."""
+
+    def __init__(self, seconds, frame_id="sweep_base"):
+        self.seconds = float(seconds)
+        self.frame_id = frame_id
+        self._pieces = collections.deque()
+        self.newest = -math.inf
+
+    def clear(self):
+        self._pieces.clear()
+        self.newest = -math.inf
+
+    def add(self, cloud):
+        if not cloud.size:
+            return
+        self._pieces.append(cloud)
+        self.newest = max(self.newest, float(cloud.times.max()))
+        self._trim()
+
+    def _trim(self):
+        oldest_kept = self.newest - self.seconds
+        while self._pieces and float(self._pieces[0].times.max()) < oldest_kept:
+            self._pieces.popleft()
+
+    def cloud(self):
+        """The window's points (points older than the window inside a boundary piece are cut off)."""
+        if not self._pieces:
+            return empty_cloud(self.frame_id)
+        cloud = Cloud.concatenate(list(self._pieces), self.frame_id)
+        keep = cloud.times >= self.newest - self.seconds
+        if keep.all():
+            return cloud
+        return Cloud(cloud.points[keep], cloud.intensity[keep], cloud.times[keep], self.frame_id)
+
+    @property
+    def size(self):
+        return sum(p.size for p in self._pieces)
+
+
+class RateMeter:
+    """Messages per second over the last ``window`` arrivals (by a clock the caller gives)."""
+
+    def __init__(self, window=50):
+        self._times = collections.deque(maxlen=window)
+        self.count = 0
+
+    def tick(self, now):
+        self._times.append(now)
+        self.count += 1
+
+    def clear(self):
+        self._times.clear()
+
+    def rate(self, now=None):
+        """Rate in Hz (0 when fewer than two arrivals; decays when arrivals stop and ``now`` is given)."""
+        if len(self._times) < 2:
+            return 0.0
+        span = self._times[-1] - self._times[0]
+        if now is not None:
+            span = max(span, now - self._times[0] - (span / (len(self._times) - 1)))
+        return (len(self._times) - 1) / span if span > 0 else 0.0
+
+    def last(self):
+        return self._times[-1] if self._times else None
+
+
+class JumpDetector:
+    """Watches the stamps of all input streams together for time jumping backwards by more than ``threshold``
+    seconds from the newest stamp (a looping bag, a restarted simulator).
+
+    ``check`` says ``"jump"`` for the first stamp of the new timeline (the caller clears its state) and
+    ``"stale"`` for a message of the old timeline still in flight on another topic shortly after a jump
+    (within ``grace`` seconds of the caller's clock), which the caller drops; otherwise None.
+    """
+
+    JUMP, STALE = "jump", "stale"
+
+    def __init__(self, threshold=DEFAULT_JUMP_BACK, grace=2.0):
+        self.threshold = float(threshold)
+        self.grace = float(grace)
+        self.newest = -math.inf
+        self._old_front = None       # newest stamp of the timeline left behind, during the grace
+        self._jumped_at = -math.inf
+
+    def check(self, stamp, now):
+        if self._old_front is not None:
+            if now - self._jumped_at > self.grace or self.newest >= self._old_front - self.threshold:
+                self._old_front = None
+            elif stamp >= self._old_front - self.threshold:
+                return self.STALE
+        if stamp < self.newest - self.threshold:
+            self._old_front, self._jumped_at = self.newest, now
+            self.newest = stamp
+            return self.JUMP
+        self.newest = max(self.newest, stamp)
+        return None
+
+
+class PeriodMeter:
+    """Sweep period from the reversal times: the time of the last two passes (one full servo cycle)."""
+
+    @staticmethod
+    def period(reversals):
+        if len(reversals) >= 3:
+            return float(reversals[-1] - reversals[-3])
+        if len(reversals) == 2:
+            return 2.0 * float(reversals[-1] - reversals[-2])
+        return None
+
+
+def timing_summary(samples):
+    """(mean, p95, max) of a sequence of durations in seconds, or Nones when empty."""
+    if not len(samples):
+        return None, None, None
+    values = np.asarray(samples, dtype=np.float64)
+    return float(values.mean()), float(np.percentile(values, 95)), float(values.max())
+
+
+__all__ = ("LiveAssembler", "RollingWindow", "RateMeter", "JumpDetector", "PeriodMeter", "timing_summary",
+           "DEFAULT_REORDER_WINDOW", "DEFAULT_HOLD_TIME", "DEFAULT_JUMP_BACK")

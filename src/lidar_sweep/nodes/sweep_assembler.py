@@ -1,0 +1,391 @@
+"""sweep_assembler: the live front end. `scan` + `servo/angle` in, `sweep/cloud` (one PointCloud2 per sweep pass),
+`sweep/obstacle_scan`, optionally `sweep/cloud_live`, TF of the moving laser frame and diagnostics out.
+
+It runs the same core as bag_to_cloud (lidar_sweep.assembler, through lidar_sweep.live.LiveAssembler): each scan
+is held until the angle samples cover its last beam (or given up after ``~hold_time`` s of newer scans and
+counted), projected beam by beam at the interpolated servo angle, and a pass's cloud is published as soon as
+the reversal that ends it is known and a scan past it has come.
+
+Private parameters: every configuration key of DESIGN.md (mount, servo_axis, frame_id, servo_lag, servo_zero,
+servo_direction, mount_xyz, mount_rpy, scan_stamp, max_angle_gap, range_min, range_max, keep_bearings,
+voxel_size, reversal_hysteresis, angle_units, min_height, max_height: `rosparam load config/perpendicular.yaml`
+into the node's namespace) and, for the node only:
+
+  ~rolling_window (s, 0 = off)   publish the points of the last this many seconds on sweep/cloud_live
+  ~live_rate (Hz, 5)             how often the rolling cloud (and the obstacle scan from it) is published
+  ~obstacle_bins (360)           beams of sweep/obstacle_scan over the full circle
+  ~publish_tf (true)             broadcast sweep base -> laser frame from the servo angle
+  ~laser_frame ("laser")         child frame of that transform until a scan names its own frame
+  ~reorder_window (s, 0)         how far scans may arrive out of order (adds as much latency)
+  ~hold_time (s, 1)              newer scans after which a scan still lacking angles is given up
+  ~jump_threshold (s, 1)         how far a stamp must go back to count as time jumping backwards
+  ~max_pass_time (s, 120)        a pass still open after this long (servo stopped) is published and restarted
+  ~diagnostic_period (s, 1)
+"""
+import math
+import sys
+import threading
+import time
+
+import numpy as np
+
+from lidar_sweep import config as configuration
+from lidar_sweep.live import JumpDetector, LiveAssembler, PeriodMeter, RateMeter, RollingWindow
+from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
+
+# Per-message timings kept for diagnostics (and the bench).
+TIMING_WINDOW = 200
+
+
+def quaternion_from_matrix(matrix):
+    """(x, y, z, w) of a proper rotation matrix (Shepperd's method, numerically safe)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = (0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = ((m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
+    norm = math.sqrt(sum(v * v for v in q))
+    return tuple(v / norm for v in q)
+
+
+def read_config(get, has):
+    """The validated configuration from the node's private parameters (ConfigError names a bad one)."""
+    overrides = {}
+    for key in configuration.DEFAULTS:
+        if has("~" + key):
+            overrides[key] = get("~" + key)
+    return configuration.validate(overrides)
+
+
+class NodeParams:
+    def __init__(self, get):
+        def number(name, default, low=None):
+            value = get("~" + name, default)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise configuration.ConfigError("~%s must be a number, not %r" % (name, value))
+            if low is not None and value < low:
+                raise configuration.ConfigError("~%s must be at least %g, not %r" % (name, low, value))
+            return float(value)
+        self.rolling_window = number("rolling_window", 0.0, 0.0)
+        self.live_rate = number("live_rate", 5.0, 0.01)
+        self.obstacle_bins = int(number("obstacle_bins", 360, 1))
+        self.publish_tf = bool(get("~publish_tf", True))
+        self.laser_frame = str(get("~laser_frame", "laser"))
+        self.reorder_window = number("reorder_window", 0.0, 0.0)
+        self.hold_time = number("hold_time", 1.0, 0.0)
+        self.jump_threshold = number("jump_threshold", 1.0, 0.01)
+        self.max_pass_time = number("max_pass_time", 120.0, 1.0)
+        self.diagnostic_period = number("diagnostic_period", 1.0, 0.05)
+
+
+class SweepAssemblerNode:
+    """The node's state; every callback takes ``self.lock`` (rospy runs each subscription in its thread)."""
+
+    def __init__(self, config, params):
+        import rospy
+        import tf2_ros
+        from sensor_msgs.msg import LaserScan, PointCloud2
+
+        from lidar_sweep.msg import ServoAngle
+
+        self.rospy = rospy
+        self.config = config
+        self.params = params
+        self.lock = threading.RLock()
+        self.frame_id = config["frame_id"]
+        self.laser_frame = params.laser_frame
+        self.to_radians = math.pi / 180.0 if config["angle_units"] == "deg" else 1.0
+        self.rolling = RollingWindow(params.rolling_window, self.frame_id) if params.rolling_window > 0 else None
+        self.assembler = LiveAssembler(config, on_piece=self.rolling.add if self.rolling else None,
+                                       reorder_window=params.reorder_window, hold_time=params.hold_time)
+        self.mount = self.assembler.mount
+        self.obstacle_geometry = ObstacleScanGeometry.full_circle(params.obstacle_bins, config["range_min"],
+                                                                  config["range_max"])
+        self.jumps = JumpDetector(params.jump_threshold)
+        self.scan_rate, self.angle_rate = RateMeter(), RateMeter(250)
+        self.scan_seconds = []       # per-scan processing time (s), newest TIMING_WINDOW
+        self.pass_seconds = []       # per-pass publishing time (s)
+        self.latencies = []          # pass's last beam to its cloud published (s, ROS clock)
+        self.passes_published = 0
+        self.time_jumps = 0
+        self.stale_after_jump = 0    # messages of the old timeline dropped just after a jump
+        self.node_drops = {}         # scans dropped before the assembler, by reason
+        self.last_pass = None        # (index, start, end, points) of the newest published pass
+        self.last_pass_cloud = None
+        self.last_live_publish = -math.inf
+        self.last_tf_stamp = -math.inf
+        self.tf_sent = 0
+        self.seq = 0
+
+        self.cloud_pub = rospy.Publisher("sweep/cloud", PointCloud2, queue_size=2)
+        self.live_pub = rospy.Publisher("sweep/cloud_live", PointCloud2, queue_size=2) if self.rolling else None
+        self.obstacle_pub = rospy.Publisher("sweep/obstacle_scan", LaserScan, queue_size=5)
+        self.tf = tf2_ros.TransformBroadcaster() if params.publish_tf else None
+        self._setup_diagnostics()
+        # Large buffers: the callbacks are quick, but a busy machine must not make rospy drop messages.
+        self.angle_sub = rospy.Subscriber("servo/angle", ServoAngle, self.on_angle, queue_size=500,
+                                          tcp_nodelay=True)
+        self.scan_sub = rospy.Subscriber("scan", LaserScan, self.on_scan, queue_size=50, buff_size=1 << 20,
+                                         tcp_nodelay=True)
+
+    # --- input -------------------------------------------------------------------------------------------
+    def on_angle(self, msg):
+        stamp = msg.header.stamp.to_sec()
+        angle = float(msg.angle) * self.to_radians
+        with self.lock:
+            now = time.monotonic()
+            self.angle_rate.tick(now)
+            if not self._check_time("servo/angle", stamp, now):
+                return
+            self.assembler.add_angles(np.array([stamp]), np.array([angle]))
+            if self.tf is not None and stamp > self.last_tf_stamp and math.isfinite(angle):
+                self._broadcast_tf(stamp, angle)
+            if self.assembler.pending_scans:
+                self._process()
+
+    def on_scan(self, msg):
+        from lidar_sweep.rosmsg import batch_from_scan
+        started = time.perf_counter()
+        with self.lock:
+            now = time.monotonic()
+            self.scan_rate.tick(now)
+            if not self._check_time("scan", msg.header.stamp.to_sec(), now):
+                return
+            batch = batch_from_scan(msg)
+            if isinstance(batch, str):
+                self.assembler.count_dropped(batch)
+                self.node_drops[batch] = self.node_drops.get(batch, 0) + 1
+                return
+            if msg.header.frame_id and msg.header.frame_id != self.laser_frame:
+                self.rospy.loginfo("laser frame is %s (from the scans)", msg.header.frame_id)
+                self.laser_frame = msg.header.frame_id
+            self.assembler.add_scans(batch)
+            published = self._process()
+            elapsed = time.perf_counter() - started - published
+            _keep(self.scan_seconds, elapsed)
+
+    # --- processing --------------------------------------------------------------------------------------
+    def _process(self):
+        """Project what is ready and publish what completed; returns the seconds spent publishing."""
+        spent = 0.0
+        passes = self.assembler.process()
+        if not passes and self._pass_too_long():
+            self.rospy.logwarn("sweep pass open for more than %.0f s (servo stopped?): publishing it and "
+                               "starting over", self.params.max_pass_time)
+            passes = self.assembler.process(final=True)
+            self.assembler.reset()
+        for sweep_pass in passes:
+            started = time.perf_counter()
+            self._publish_pass(sweep_pass)
+            seconds = time.perf_counter() - started
+            _keep(self.pass_seconds, seconds)
+            spent += seconds
+        if self.rolling is not None and self.rolling.size:
+            now = self.rolling.newest
+            if now - self.last_live_publish >= 1.0 / self.params.live_rate or now < self.last_live_publish:
+                started = time.perf_counter()
+                self.last_live_publish = now
+                self._publish_live()
+                spent += time.perf_counter() - started
+        return spent
+
+    def _pass_too_long(self):
+        opened = self.assembler.unpublished_since()
+        newest = self.assembler._newest_scan_end
+        return math.isfinite(opened) and newest - opened > self.params.max_pass_time
+
+    def _publish_pass(self, sweep_pass):
+        from lidar_sweep.rosmsg import cloud_to_msg
+        cloud = sweep_pass.cloud
+        msg = cloud_to_msg(cloud, seq=self.seq)
+        self.seq += 1
+        self.cloud_pub.publish(msg)
+        self.passes_published += 1
+        last_beam = float(cloud.times.max()) if cloud.size else None
+        if last_beam is not None:
+            _keep(self.latencies, self.rospy.get_time() - last_beam)
+        self.last_pass = (sweep_pass.index, sweep_pass.start, sweep_pass.end, cloud.size)
+        self.last_pass_cloud = cloud
+        self._publish_obstacles()
+
+    def _publish_live(self):
+        from lidar_sweep.rosmsg import cloud_to_msg
+        cloud = self.rolling.cloud()
+        if cloud.size:
+            self.live_pub.publish(cloud_to_msg(cloud))
+        self._publish_obstacles()
+
+    def _publish_obstacles(self):
+        """The obstacle scan from the newest pass and the rolling window together: the pass covers every
+        bearing, the window brings what moved since."""
+        from sensor_msgs.msg import LaserScan
+
+        from lidar_sweep.rosmsg import to_ros_time
+        clouds = [c for c in (self.last_pass_cloud, self.rolling.cloud() if self.rolling else None)
+                  if c is not None and c.size]
+        if not clouds:
+            return
+        points = np.concatenate([c.points for c in clouds])
+        newest = max(float(c.times.max()) for c in clouds)
+        geometry = self.obstacle_geometry
+        ranges = nearest_per_bearing(points, geometry, self.config["min_height"], self.config["max_height"])
+        msg = LaserScan()
+        msg.header.stamp = to_ros_time(newest)
+        msg.header.frame_id = self.frame_id
+        msg.angle_min = geometry.angle_min
+        msg.angle_max = geometry.angle_max
+        msg.angle_increment = geometry.angle_increment
+        msg.time_increment = 0.0
+        msg.scan_time = 1.0 / self.params.live_rate if self.rolling else 0.0
+        msg.range_min = geometry.range_min
+        msg.range_max = geometry.range_max
+        msg.ranges = ranges.tolist()
+        self.obstacle_pub.publish(msg)
+
+    def _broadcast_tf(self, stamp, angle):
+        """sweep base -> laser at the instant the shaft is at ``angle`` (the sample's time + lag); tf's
+        interpolation between consecutive samples is then the interpolated servo angle."""
+        from geometry_msgs.msg import TransformStamped
+
+        from lidar_sweep.rosmsg import to_ros_time
+        rotation, origin = self.mount.laser_pose(angle)
+        qx, qy, qz, qw = quaternion_from_matrix(rotation)
+        t = TransformStamped()
+        t.header.stamp = to_ros_time(stamp + self.config["servo_lag"])
+        t.header.frame_id = self.frame_id
+        t.child_frame_id = self.laser_frame
+        t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = (float(v) for v in origin)
+        t.transform.rotation.x, t.transform.rotation.y = qx, qy
+        t.transform.rotation.z, t.transform.rotation.w = qz, qw
+        self.tf.sendTransform(t)
+        self.last_tf_stamp = stamp
+        self.tf_sent += 1
+
+    def _check_time(self, topic, stamp, now):
+        """False for a message to drop: one of the old timeline still in flight after a jump back."""
+        verdict = self.jumps.check(stamp, now)
+        if verdict == JumpDetector.STALE:
+            self.stale_after_jump += 1
+            return False
+        if verdict == JumpDetector.JUMP:
+            self._time_jump(topic, stamp)
+        return True
+
+    def _time_jump(self, topic, stamp):
+        self.time_jumps += 1
+        self.rospy.logwarn("time jumped backwards (a %s stamped %.3f, more than %.3f s before the newest): "
+                           "clearing the sweep state and going on", topic, stamp, self.jumps.threshold)
+        self.assembler.reset()
+        if self.rolling is not None:
+            self.rolling.clear()
+        self.last_pass_cloud = None
+        self.last_live_publish = -math.inf
+        self.last_tf_stamp = -math.inf
+        self.scan_rate.clear()
+        self.angle_rate.clear()
+
+    # --- diagnostics -------------------------------------------------------------------------------------
+    def _setup_diagnostics(self):
+        import diagnostic_updater
+        self.updater = diagnostic_updater.Updater()
+        self.updater.setHardwareID("sweep assembler (%s mount)" % self.config["mount"])
+        self.updater.add("Sweep assembler", self._diagnose)
+
+    def _diagnose(self, stat):
+        from diagnostic_msgs.msg import DiagnosticStatus
+        with self.lock:
+            now = time.monotonic()
+            scans = dict(self.assembler.scans)
+            beams = dict(self.assembler.beams)
+            scan_hz, angle_hz = self.scan_rate.rate(now), self.angle_rate.rate(now)
+            dropped = {k: v for k, v in scans.items() if k not in ("read", "used") and v}
+            period = PeriodMeter.period(self.assembler.reversals)
+            last_scan, last_angle = self.scan_rate.last(), self.angle_rate.last()
+            level, message = DiagnosticStatus.OK, "assembling"
+            if last_scan is None or now - last_scan > 1.0:
+                level, message = DiagnosticStatus.WARN, "no scans"
+            elif last_angle is None or now - last_angle > 1.0:
+                level, message = DiagnosticStatus.WARN, "no servo angles"
+            elif not self.passes_published:
+                message = "waiting for the first sweep pass"
+            stat.summary(level, message)
+            stat.add("scan rate (Hz)", "%.2f" % scan_hz)
+            stat.add("angle rate (Hz)", "%.2f" % angle_hz)
+            stat.add("sweep period (s)", "%.3f" % period if period else "unknown")
+            stat.add("scans read", str(scans.get("read", 0)))
+            stat.add("scans used", str(scans.get("used", 0)))
+            stat.add("scans dropped", str(sum(dropped.values())))
+            for reason, count in sorted(dropped.items()):
+                stat.add("scans dropped: %s" % reason, str(count))
+            stat.add("beams used", str(beams.get("used", 0)))
+            stat.add("beams without servo angle", str(beams.get("no servo angle", 0)))
+            stat.add("scans waiting for angles", str(self.assembler.pending_scans))
+            stat.add("passes published", str(self.passes_published))
+            stat.add("time jumps", str(self.time_jumps))
+            stat.add("messages dropped after a time jump", str(self.stale_after_jump))
+            for name, values in (("scan processing (ms)", self.scan_seconds),
+                                 ("pass publishing (ms)", self.pass_seconds),
+                                 ("pass latency (ms)", self.latencies)):
+                if values:
+                    stat.add(name + " mean", "%.3f" % (1000.0 * float(np.mean(values))))
+                    stat.add(name + " max", "%.3f" % (1000.0 * float(np.max(values))))
+        return stat
+
+    def spin(self):
+        """Publish diagnostics on a wall-clock period until shutdown (sim time may stop or jump)."""
+        period = self.params.diagnostic_period
+        next_time = time.monotonic()
+        while not self.rospy.is_shutdown():
+            now = time.monotonic()
+            if now >= next_time:
+                try:
+                    self.updater.force_update()
+                except Exception as error:   # a publisher closing at shutdown
+                    if self.rospy.is_shutdown():
+                        break
+                    self.rospy.logwarn_throttle(10, "diagnostics: %s" % error)
+                next_time = now + period
+            time.sleep(min(0.1, max(0.0, next_time - now)))
+
+
+def _keep(values, value):
+    values.append(value)
+    if len(values) > TIMING_WINDOW:
+        del values[: len(values) - TIMING_WINDOW]
+
+
+def main(argv=None):
+    import rospy
+    argv = rospy.myargv(sys.argv if argv is None else ["sweep_assembler"] + list(argv))
+    if len(argv) > 1:
+        sys.stderr.write("sweep_assembler: takes no arguments but ROS remappings and _param:=value, not %s\n"
+                         % " ".join(argv[1:]))
+        return 2
+    rospy.init_node("sweep_assembler")
+    try:
+        config = read_config(rospy.get_param, rospy.has_param)
+        params = NodeParams(rospy.get_param)
+    except configuration.ConfigError as error:
+        rospy.logfatal("sweep_assembler: %s" % error)
+        sys.stderr.write("sweep_assembler: error: %s\n" % error)
+        return 2
+    node = SweepAssemblerNode(config, params)
+    rospy.loginfo("sweep_assembler: %s mount, frame %s, lag %.3f s, scans stamped at their %s; publishing "
+                  "sweep/cloud%s", config["mount"], config["frame_id"], config["servo_lag"],
+                  config["scan_stamp"], " and sweep/cloud_live (%.1f s)" % params.rolling_window
+                  if params.rolling_window else "")
+    node.spin()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
