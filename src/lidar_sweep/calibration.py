@@ -280,21 +280,38 @@ def find_correspondences(recording, rig, query, candidates, k=16, radius=0.25, m
     return Correspondences(query[good], neighbours[good], normals[good])
 
 
+class PreparedPairs(NamedTuple):
+    """Correspondences laid out for repeated evaluation: the beams involved (once each), the query's and
+    the neighbours' rows among them, and each neighbour's weight in its centroid (0 for none)."""
+    beams: np.ndarray
+    query_rows: np.ndarray
+    neighbour_rows: np.ndarray
+    weights: np.ndarray
+    normals: np.ndarray
+
+
+def prepare_pairs(corr):
+    present = corr.neighbours >= 0
+    beams, inverse = np.unique(np.concatenate([corr.query, corr.neighbours[present]]), return_inverse=True)
+    rows = np.zeros(corr.neighbours.shape, dtype=np.int64)
+    rows[present] = inverse[corr.query.size:]
+    weights = present / np.maximum(present.sum(axis=1), 1)[:, None]
+    return PreparedPairs(beams, inverse[:corr.query.size], rows, weights, corr.normals)
+
+
 def correspondence_residuals(recording, rig, corr):
-    """n·(p_query − centroid of its neighbours), both re-projected with ``rig`` (normals held fixed)."""
-    if corr.query.size == 0:
+    """n·(p_query − centroid of its neighbours), both re-projected with ``rig`` (normals held fixed).
+    ``corr``: Correspondences or PreparedPairs."""
+    if not isinstance(corr, PreparedPairs):
+        if corr.query.size == 0:
+            return np.zeros(0)
+        corr = prepare_pairs(corr)
+    if corr.query_rows.size == 0:
         return np.zeros(0)
-    beams = np.concatenate([corr.query, corr.neighbours[corr.neighbours >= 0]])
-    unique, inverse = np.unique(beams, return_inverse=True)
-    points, _ = project(recording, rig, unique)
-    q = points[inverse[:corr.query.size]]
-    neighbour_points = np.full(corr.neighbours.shape + (3,), np.nan)
-    neighbour_points[corr.neighbours >= 0] = points[inverse[corr.query.size:]]
-    valid = np.isfinite(neighbour_points[..., 0])
-    centroid = (np.where(valid[..., None], neighbour_points, 0.0).sum(axis=1)
-                / np.maximum(valid.sum(axis=1), 1)[:, None])
-    residual = np.einsum("mi,mi->m", q - centroid, corr.normals)
-    return np.nan_to_num(residual, nan=0.0)
+    points, _ = project(recording, rig, corr.beams)
+    points = np.nan_to_num(points, nan=0.0)
+    centroid = np.einsum("mk,mki->mi", corr.weights, points[corr.neighbour_rows])
+    return np.einsum("mi,mi->m", points[corr.query_rows] - centroid, corr.normals)
 
 
 def find_planes(points, max_planes=8, threshold=0.03, min_fraction=0.03, seed=0):
@@ -312,7 +329,7 @@ def find_planes(points, max_planes=8, threshold=0.03, min_fraction=0.03, seed=0)
         if remaining.size < minimum:
             break
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
-        _, inliers = cloud.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=400)
+        _, inliers = cloud.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=250)
         inliers = np.asarray(inliers, dtype=np.int64)
         if inliers.size < minimum:
             break
@@ -447,7 +464,7 @@ class Calibrator:
     def plane_members(self, rig):
         points, _ = project(self.recording, rig, self.work)
         rng = np.random.default_rng(self.seed + 7)
-        sample = rng.choice(self.work.size, min(40000, self.work.size), replace=False)
+        sample = rng.choice(self.work.size, min(25000, self.work.size), replace=False)
         planes = find_planes(points[sample], seed=self.seed)
         members = []
         for plane in planes:
@@ -509,40 +526,56 @@ class Calibrator:
         sigma = {}
         m = 0
         rms = math.nan
+        members = []
         for iteration in range(outer):
             rig = param.rig(param.values(x))
             corr = self.consistency_pairs(rig)
-            members = self.plane_members(rig) if use_planes else []
+            if use_planes and iteration < 2:
+                # Planes are found again once the first solve has straightened the cloud, then kept.
+                members = self.plane_members(rig)
             if corr.query.size + sum(g.size for g in members) < 10 * max(1, len(param.free)):
                 break
             # Trim outliers at the current parameters: three robust sigmas, and never beyond 10 cm.
             r_c = correspondence_residuals(self.recording, rig, corr)
             cut = min(0.1, 3.0 * max(robust_sigma(r_c), 0.002))
             keep = np.abs(r_c) < cut
-            corr = Correspondences(corr.query[keep], corr.neighbours[keep], corr.normals[keep])
-            if use_planes and members:
+            pairs = prepare_pairs(Correspondences(corr.query[keep], corr.neighbours[keep], corr.normals[keep]))
+            kept = []
+            if members:
                 r_p = plane_residuals(self.recording, rig, members)
                 cut_p = min(0.1, 3.0 * max(robust_sigma(r_p), 0.002))
-                start, kept = 0, []
+                start = 0
                 for group in members:
                     part = r_p[start:start + group.size]
                     start += group.size
                     group = group[np.abs(part) < cut_p]
                     if group.size >= 50:
                         kept.append(group)
-                members = kept
 
-            def residuals(xv, corr=corr, members=members):
-                r = param.rig(param.values(xv))
-                blocks = [correspondence_residuals(self.recording, r, corr)]
-                if members:
-                    blocks.append(plane_residuals(self.recording, r, members))
+            # The solver starts from zero, a step from the current x: least_squares sizes its first trust
+            # region from |x0|, so a start that is tiny but not zero would freeze it.
+            def residuals(xv, pairs=pairs, kept=kept, base=x):
+                r = param.rig(param.values(base + xv))
+                blocks = [correspondence_residuals(self.recording, r, pairs)]
+                if kept:
+                    blocks.append(plane_residuals(self.recording, r, kept))
                 return np.concatenate(blocks)
 
-            solution = least_squares(residuals, x, method="trf", diff_step=0.5 / np.maximum(1.0, np.abs(x)),
-                                     x_scale=1.0, max_nfev=60)
-            change = np.abs(solution.x - x)
-            x = solution.x
+            def jacobian(xv, residuals=residuals):
+                # Forward differences with a fixed step of half a unit (0.5 ms, 0.5 mm, 0.005 deg): far
+                # above the float32 trigonometry's noise in Mount.project, far below the curvature.
+                here = residuals(xv)
+                columns = []
+                for i in range(xv.size):
+                    step = np.zeros(xv.size)
+                    step[i] = 0.5
+                    columns.append((residuals(xv + step) - here) / 0.5)
+                return np.stack(columns, axis=1)
+
+            solution = least_squares(residuals, np.zeros(x.size), jac=jacobian, method="trf", x_scale=1.0,
+                                     max_nfev=30)
+            change = np.abs(solution.x)
+            x = x + solution.x
             r = solution.fun
             m, n = r.size, x.size
             rms = float(np.sqrt(np.mean(r ** 2))) if m else math.nan
@@ -553,10 +586,12 @@ class Calibrator:
             except np.linalg.LinAlgError:
                 diag = np.full(n, np.inf)
             sigma = {name: float(s) * SCALE[name] * INFLATION for name, s in zip(param.free, diag)}
+            formal = diag
             self.log("  solve %d: %s, %d residuals, rms %.2f mm" % (
                 iteration + 1, ", ".join("%s %s" % (name, format_value(name, v)) for name, v in
                                          param.values(x).items() if name in param.free), m, 1e3 * rms))
-            if np.all(change < 0.05):
+            # Converged when no parameter moved by more than its formal sigma (or a tenth of a unit).
+            if np.all(change < np.maximum(formal, 0.1)):
                 break
         return param.values(x), sigma, m, rms
 
@@ -632,9 +667,20 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
             log("coarse lag search %.3f..%.3f s: best %.4f s" % (lags[0], lags[-1], coarse))
             values["lag"] = coarse
             param = Parametrisation(config, ["lag"])
-            values, sigma, count, _ = calibrator.solve(param, values, use_planes=False)
-            estimates["lag"] = sigma.get("lag", math.inf)
-            if count < 200:
+            trial, sigma, count, _ = calibrator.solve(param, values, use_planes=False)
+            lag_sigma = sigma.get("lag", math.inf)
+            if not lag_sigma <= OBSERVABLE_SIGMA["lag"]:
+                lag_observable = False
+                values["lag"] = float(config["servo_lag"])
+                warnings.append("servo lag is not observable: the best fit (%.4f s) has a one-sigma of %s, "
+                                "more than %s; the forward and backward passes look alike at any lag "
+                                "(a featureless scene, or one symmetric about the servo axis?). Kept at "
+                                "%.4f s" % (trial["lag"], format_sigma("lag", lag_sigma),
+                                            format_value("lag", OBSERVABLE_SIGMA["lag"]), values["lag"]))
+            else:
+                values = trial
+                estimates["lag"] = lag_sigma
+            if lag_observable and count < 200:
                 warnings.append("servo lag rests on only %d point-to-plane residuals: few surfaces are seen by "
                                 "both passes" % count)
 
@@ -645,8 +691,7 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
         free_mount = [name for name in estimate if name in MOUNT_PARAMETERS]
     if free_mount:
         free = (["lag"] if lag_observable else []) + free_mount
-        param = Parametrisation(config, free)
-        trial, sigma, count, _ = calibrator.solve(param, values, use_planes=True)
+        trial, sigma, count, _ = calibrator.solve(Parametrisation(config, free), values, use_planes=True)
         unobservable = [name for name in free_mount if not sigma.get(name, math.inf) <= OBSERVABLE_SIGMA[name]]
         if unobservable and estimate == "auto":
             for name in unobservable:
@@ -654,12 +699,12 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
                                 "starting value" % (DESCRIPTION[name], format_sigma(name, sigma.get(name)),
                                                     format_value(name, OBSERVABLE_SIGMA[name])))
             free_mount = [name for name in free_mount if name not in unobservable]
+            free = (["lag"] if lag_observable else []) + free_mount
             if free_mount:
-                free = (["lag"] if lag_observable else []) + free_mount
-                param = Parametrisation(config, free)
-                trial, sigma, count, _ = calibrator.solve(param, values, use_planes=True)
+                trial, sigma, count, _ = calibrator.solve(Parametrisation(config, free), values,
+                                                          use_planes=True)
             else:
-                trial, sigma = values, {k: v for k, v in estimates.items()}
+                trial, sigma, free = values, {}, []
         elif unobservable:
             for name in unobservable:
                 warnings.append("%s is poorly constrained by this recording (one-sigma %s)"
