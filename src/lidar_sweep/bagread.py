@@ -241,40 +241,50 @@ class BagReader:
         return bytes(raw)
 
 
+# A message record's header as rosbag writes it: op, conn, time in this order; one unpack reads it all.
+_MESSAGE_HEADER = struct.Struct("<I I3sB I5sI I5sII I")
+_MESSAGE_HEADER_LENGTH = 38
+_MESSAGE_PREFIX = (b"op=", 2, b"conn=", b"time=")
+
+
 def _chunk_messages(raw, wanted):
     """{connection: [(receive time, data bytes), …]} of the message records in a decompressed chunk.
 
-    The hot loop of reading a bag: it parses a record header's fields only as far as a message needs
-    (op, conn, time) without building a dict per record.
+    The hot loop of reading a bag. A record laid out as rosbag writes message records is read with one
+    unpack; any other record has its header fields parsed one by one.
     """
     messages = {conn: [] for conn in wanted}
     unpack_u32 = _U32.unpack_from
-    unpack_time = _TIME.unpack_from
+    unpack_message = _MESSAGE_HEADER.unpack_from
     offset, end = 0, len(raw)
     while offset < end:
         (header_length,) = unpack_u32(raw, offset)
+        if header_length == _MESSAGE_HEADER_LENGTH and offset + 46 <= end:
+            (_, _, op_name, op, _, conn_name, conn, _, time_name, secs, nsecs,
+             data_length) = unpack_message(raw, offset)
+            if (op_name, op, conn_name, time_name) == _MESSAGE_PREFIX:
+                data_start = offset + 46
+                data_end = data_start + data_length
+                if data_end > end:
+                    raise BagError("record overruns its chunk")
+                if conn in wanted:
+                    messages[conn].append((secs + 1e-9 * nsecs, raw[data_start:data_end]))
+                offset = data_end
+                continue
         header_end = offset + 4 + header_length
         (data_length,) = unpack_u32(raw, header_end)
         data_start = header_end + 4
         data_end = data_start + data_length
         if data_end > end:
             raise BagError("record overruns its chunk")
-        op = conn = stamp = None
-        field = offset + 4
-        while field < header_end:
-            (length,) = unpack_u32(raw, field)
-            field += 4
-            if raw.startswith(b"op=", field):
-                op = raw[field + 3]
-            elif raw.startswith(b"conn=", field):
-                (conn,) = unpack_u32(raw, field + 5)
-            elif raw.startswith(b"time=", field):
-                stamp = unpack_time(raw, field + 5)
-            field += length
-        if op == OP_MESSAGE and conn in wanted:
-            if stamp is None:
-                raise BagError("message record without a time")
-            messages[conn].append((stamp[0] + 1e-9 * stamp[1], raw[data_start:data_end]))
+        fields = _fields(raw[offset + 4:header_end])
+        if fields.get("op", b"\0")[0] == OP_MESSAGE:
+            (conn,) = _U32.unpack(fields["conn"])
+            if conn in wanted:
+                if "time" not in fields:
+                    raise BagError("message record without a time")
+                secs, nsecs = _TIME.unpack(fields["time"])
+                messages[conn].append((secs + 1e-9 * nsecs, raw[data_start:data_end]))
         offset = data_end
     return messages
 
@@ -324,7 +334,19 @@ def decode_angles(messages, type_name):
     skipped; returns (times, values, skipped)."""
     times, values = [], []
     skipped = 0
-    if ANGLE_TYPES[type_name][1]:
+    stamped = ANGLE_TYPES[type_name][1]
+    if stamped and messages and len({len(data) for _, data in messages}) == 1:
+        # One frame_id throughout (the usual case): all messages decode as one NumPy record array.
+        size = len(messages[0][1])
+        frame_length = size - 20
+        if frame_length >= 0 and all(_U32.unpack_from(data, 12)[0] == frame_length for _, data in messages):
+            fields = [("seq", "<u4"), ("secs", "<u4"), ("nsecs", "<u4"), ("length", "<u4")]
+            fields += [("frame", "V%d" % frame_length)] if frame_length else []
+            rows = np.frombuffer(b"".join(data for _, data in messages), dtype=np.dtype(
+                fields + [("angle", "<f4")]))
+            return (rows["secs"] + 1e-9 * rows["nsecs"].astype(np.float64), rows["angle"].astype(np.float64),
+                    0)
+    if stamped:
         for _, data in messages:
             try:
                 _, secs, nsecs, frame_length = _HEADER_START.unpack_from(data, 0)

@@ -89,11 +89,10 @@ def write_cloud(path, cloud):
     intensity, t. Raises OutputError."""
     check_output_path(path, CLOUD_SUFFIXES)
     o3d = _open3d()
-    rows = cloud.structured()
     tensor_cloud = o3d.t.geometry.PointCloud()
-    tensor_cloud.point.positions = o3d.core.Tensor(np.stack([rows["x"], rows["y"], rows["z"]], axis=1))
-    tensor_cloud.point.intensity = o3d.core.Tensor(rows["intensity"].reshape(-1, 1))
-    tensor_cloud.point.t = o3d.core.Tensor(rows["t"].reshape(-1, 1))
+    tensor_cloud.point.positions = o3d.core.Tensor(np.ascontiguousarray(cloud.points, dtype=np.float32))
+    tensor_cloud.point.intensity = o3d.core.Tensor(np.asarray(cloud.intensity, dtype=np.float32).reshape(-1, 1))
+    tensor_cloud.point.t = o3d.core.Tensor((cloud.times - cloud.stamp).astype(np.float32).reshape(-1, 1))
     with AtomicPath(path) as out:
         if not o3d.t.io.write_point_cloud(out.temp, tensor_cloud, write_ascii=False):
             raise OutputError("%s: Open3D could not write the cloud" % path)
