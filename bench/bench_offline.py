@@ -6,7 +6,6 @@ Every figure is printed from this run; nothing is asserted. Usage: bench/bench_o
 import argparse
 import math
 import os
-import resource
 import subprocess
 import sys
 import tempfile
