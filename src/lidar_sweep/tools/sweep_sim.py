@@ -52,7 +52,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser():
-    parser = _Parser(prog="sweep_sim", description=__doc__.split("\n\n")[0])
+    parser = _Parser(prog="sweep_sim", description=__doc__.split("\n\n")[0],
+                     epilog="Without -o, sweep_sim runs live instead: a ROS node publishing scan and servo/angle "
+                            "in real time (options: python3 -m lidar_sweep.nodes.sweep_sim_node --help).")
     add = parser.add_argument
     add("-o", "--output", required=True, metavar="OUT.bag", help="bag to write")
     add("--scene", default="room", metavar="NAME|FILE",
@@ -292,8 +294,17 @@ def _summary(args, scene, config, simulator, scans, angle_messages, passes, stat
             f"Wrote {output} and {truth_path}.")
 
 
+def _writes_a_bag(argv):
+    """True when the command line names an output bag (-o/--output): otherwise sweep_sim runs live."""
+    return any(a in ("-o", "--output") or a.startswith(("--output=", "-o")) for a in argv) or any(
+        a in ("-h", "--help") for a in argv)
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
+    if not _writes_a_bag(argv):
+        from lidar_sweep.nodes import sweep_sim_node
+        return sweep_sim_node.main(argv)
     parser = _parser()
     args = parser.parse_args(argv)
     try:
