@@ -162,3 +162,16 @@ def test_parametrisation_round_trip():
     roll, pitch, yaw = 0.1, -0.2, 0.3
     assert calibration.rpy_of_matrix(rpy_matrix(roll, pitch, yaw)) == pytest.approx((roll, pitch, yaw))
     assert isinstance(rig.mount, Mount)
+
+
+def test_student_recording_zero_from_sweep_centre(tmp_path):
+    # Unstamped whole-degree angles 0-180 (90 = centre): the zero comes from the middle of the sweep.
+    bag, truth = simulate(tmp_path, "student", {"mount": "perpendicular"}, 20, 0.06,
+                          extra=("--format", "student", "--limits", "-80", "80"))
+    out = tmp_path / "out.yaml"
+    run("calibrate_sweep", bag, "--config", start_config(tmp_path, "perpendicular"), "--estimate", "lag",
+        "--servo-zero-from", "sweep-centre", "-o", out)
+    calibrated = configuration.validate(yaml.safe_load(out.read_text()))
+    assert calibrated["angle_units"] == "deg"
+    assert calibrated["servo_zero"] == pytest.approx(-90.0, abs=0.5)
+    assert abs(calibrated["servo_lag"] - truth["config"]["servo_lag"]) < 3e-3

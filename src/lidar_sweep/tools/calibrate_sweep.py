@@ -194,7 +194,7 @@ def yaml_text(result, config, overrides, args, recording):
         data[key] = calibrated[key]
     for key, value in overrides.items():
         if key not in data:
-            data[key] = calibrated[key] if key in calibrated else value
+            data[key] = value
     text = "\n".join(lines) + "\n" + yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
     return text
 
@@ -243,7 +243,10 @@ def main(argv=None):
             raise InputError("%s: the output name must end in .yaml or .yml" % args.output)
         if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
             raise InputError("%s: folder %s does not exist or is not writable" % (args.output, folder))
-        recording, _, _ = read_recording(args.bag, config, args.scan_topic, args.angle_topic)
+        recording, angle_type, units = read_recording(args.bag, config, args.scan_topic, args.angle_topic)
+        if not bagread.ANGLE_TYPES[angle_type][1]:
+            # Unstamped angles: write the units the angles were read in, so the YAML reads them alike.
+            overrides["angle_units"] = units
         log = print if args.verbose else None
         result = calibration.calibrate(recording, config, estimate=estimate, zero_mode=args.servo_zero_from,
                                        lag_range=tuple(args.lag_range), seed=args.seed, log=log)
