@@ -2,11 +2,13 @@
 fast like a ceramic resonator), servo_bridge on its pty under a real roscore, servo/angle recorded, and
 everything checked against the PWM pulses the simulated Timer1 produced.
 
-One 30 s run, with commands sent through `servo/sweep_command` on the way:
-    0-12 s   defaults: -45..45 deg, 30 deg/s, 120 deg/s^2, 50 Hz
-    12 s     "speed_dps=-5"                                 nonsense: rejected, nothing changes
-    14 s     "min_deg=-20 max_deg=150 speed_dps=60 accel_dps2=300"   max_deg clamped to the servo's 100 deg
-    22 s     "rate_hz=100"                                  frames (and reports) at 100 Hz
+One 23 s run, with commands sent through `servo/sweep_command` on the way (each reaches the device about a
+second later, rostopic's start-up; the checks use the instant the harness saw it arrive):
+    0-9 s    defaults: -45..45 deg, 30 deg/s, 120 deg/s^2, 50 Hz (both limits reached by 5 s)
+    9 s      "speed_dps=-5"                                 nonsense: rejected, nothing changes
+    10 s     "min_deg=-20 max_deg=150 speed_dps=60 accel_dps2=300"   max_deg clamped to the servo's 100 deg;
+             a pass takes 2.2 s, so 2.5 s after it the shaft is inside and the next 5.5 s see both limits
+    18 s     "rate_hz=100"                                  frames (and reports) at 100 Hz
 
 Bounds, and why:
   * angle: published angle minus the angle of the pulse measured at that instant, |err| <= 1e-4 rad. The frame
@@ -35,11 +37,11 @@ from lidar_sweep.servo_simcheck import (
 REPO = Path(__file__).resolve().parents[1]
 
 PPM = 2500.0
-SECONDS = 30.0
+SECONDS = 23.0
 COMMANDS = [
-    (12.0, "speed_dps=-5"),
-    (14.0, "min_deg=-20 max_deg=150 speed_dps=60 accel_dps2=300"),
-    (22.0, "rate_hz=100"),
+    (9.0, "speed_dps=-5"),
+    (10.0, "min_deg=-20 max_deg=150 speed_dps=60 accel_dps2=300"),
+    (18.0, "rate_hz=100"),
 ]
 QUANTUM_DEG = 0.05  # one 0.5 µs timer tick at 10 µs/deg
 
@@ -68,7 +70,7 @@ def test_published_angles_match_the_measured_pulses(run):
     _, truth, stamps, angles = run
     c = compare(truth, stamps, angles, start=stamps[0] + 3.0)
     assert c["unmatched"] == 0
-    assert c["matched"] > 1000
+    assert c["matched"] > 800
     assert max(abs(e) for e in c["angle_err"]) <= 1e-4
 
 
@@ -103,7 +105,7 @@ def test_command_changes_limits_and_speed_clamped_to_the_servo(run):
     # Speed is obeyed from the command on; the new limits once the shaft has come inside them.
     m = motion(truth, truth.commands[1], truth.commands[2])
     assert m["max_speed"] <= 60.0 + QUANTUM_DEG / 0.1
-    m = motion(truth, truth.commands[1] + 3.0, truth.commands[2])
+    m = motion(truth, truth.commands[1] + 2.5, truth.commands[2])
     assert m["min_deg"] == pytest.approx(-20.0, abs=QUANTUM_DEG)
     assert m["max_deg"] == pytest.approx(100.0, abs=QUANTUM_DEG)  # 2500 µs, the servo's end
     assert m["max_speed"] >= 59.0

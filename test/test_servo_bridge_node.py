@@ -95,11 +95,11 @@ def test_bridge_survives_unplug_and_device_restart(roscore, tmp_path):
         wait_for(log, "cannot open serial port", procs[0])
         first = FakeDevice(link)
         wait_for(log, "servo_bridge: reading", procs[0])
-        time.sleep(3.0)
+        time.sleep(2.0)
         first.unplug()
         time.sleep(1.5)  # the bridge notices (read error or silence) and retries
         second = FakeDevice(link)
-        time.sleep(3.0)
+        time.sleep(2.0)
         second.unplug()
         time.sleep(0.5)
         assert procs[0].poll() is None, "servo_bridge died with the device"

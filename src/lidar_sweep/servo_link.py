@@ -10,8 +10,8 @@ positive and variable), and the Uno's clock is a ceramic resonator that can be t
 frame gives one point (device send time, host send time bound), the bound corrected for the frame's own
 transmit time; the host time of a device instant is then read off a line fitted under those points: slope from
 a least-squares line through per-bucket minima (each bucket holds many frames, so its minimum is nearly
-undelayed: delays only ever add). That is the device-to-host offset and drift, estimated rather than trusting
-arrival times.
+undelayed: delays only ever add), leaving out minima that a stall lifted above the lower hull. That is the
+device-to-host offset and drift, estimated rather than trusting arrival times.
 """
 import collections
 import struct
@@ -131,6 +131,31 @@ class DeviceClock:
         return (self.base + self.last + delta) * 1e-6
 
 
+def _lower_hull(xs, ys):
+    """Lower convex hull of points sorted by x (monotone chain)."""
+    hull = []
+    for p in zip(xs, ys):
+        while len(hull) >= 2:
+            (x1, y1), (x2, y2) = hull[-2], hull[-1]
+            if (x2 - x1) * (p[1] - y1) - (y2 - y1) * (p[0] - x1) <= 0:  # hull[-1] is not below the chord
+                hull.pop()
+            else:
+                break
+        hull.append(p)
+    return hull
+
+
+def _support_line(hull, x):
+    """(slope, intercept) of the hull edge under x: the highest line below every point, there."""
+    if len(hull) < 2:
+        return 0.0, hull[0][1]
+    for (x1, y1), (x2, y2) in zip(hull, hull[1:]):
+        if x <= x2 or (x2, y2) == hull[-1]:
+            slope = (y2 - y1) / (x2 - x1) if x2 > x1 else 0.0
+            return slope, y1 - slope * x1
+    return 0.0, hull[-1][1]  # not reached
+
+
 def _line(xs, ys):
     """Least-squares line: (mean x, mean y, slope)."""
     mx = sum(xs) / len(xs)
@@ -143,7 +168,7 @@ def _line(xs, ys):
 class ClockEstimator:
     """host_time ~= offset + (1 + drift) * device_time, fitted under the (device, host upper bound) points."""
 
-    OUTLIER_MIN = 2e-4  # s above the line below which a bucket minimum is never called an outlier
+    INLIER = 5e-4  # s: bucket minima this close above the floor line count for the fit
 
     def __init__(self, window=30.0, bucket=0.5, min_span=1.0):
         self.window = float(window)   # s of history used; long enough to average, short enough to follow drift
@@ -186,19 +211,18 @@ class ClockEstimator:
         if len(done) >= 3 and done[-1][1] - done[0][1] >= self.min_span:
             xs = [b[1] for b in done]
             ys = [b[2] for b in done]
-            mx, my, drift = _line(xs, ys)
-            # A stall that delayed every frame of a bucket (a busy host) leaves a minimum far above the line:
-            # drop those and fit again. Delays only add, so only points above the line are suspect.
-            res = [y - my - drift * (x - mx) for x, y in zip(xs, ys)]
-            limit = max(self.OUTLIER_MIN, 3.0 * sorted(abs(r) for r in res)[len(res) // 2])
-            keep = [(x, y) for x, y, r in zip(xs, ys, res) if r <= limit]
-            if len(keep) >= 3 and len(keep) < len(xs):
-                mx, my, drift = _line([k[0] for k in keep], [k[1] for k in keep])
-            # The least-squares line through the minima: each is nearly undelayed, and averaging many of them
-            # beats taking the lowest, which would follow the noise of the fit.
-            self.drift = drift
-            self.offset = my
-            self.origin = mx
+            # A stall that delayed every frame of some buckets (a busy host) leaves their minima above the
+            # floor. The lower hull's support line under the middle of the window ignores any number of those;
+            # the minima near it are the inliers, and the least-squares line through them averages their noise.
+            mx = sum(xs) / len(xs)
+            slope, icpt = _support_line(_lower_hull(xs, ys), mx)
+            keep = [(x, y) for x, y in zip(xs, ys) if y - (icpt + slope * x) <= self.INLIER]
+            if len(keep) >= 3 and keep[-1][0] - keep[0][0] >= self.min_span:
+                mx, my, slope = _line([k[0] for k in keep], [k[1] for k in keep])
+                icpt = my - slope * mx
+            self.drift = slope
+            self.origin = newest[1]
+            self.offset = icpt + slope * self.origin
         else:
             # Too short to see the drift (which can be thousands of ppm): trust only the newest minima.
             self.drift = 0.0
