@@ -82,6 +82,23 @@ def test_estimator_recovers_offset_and_drift_under_positive_delays(ppm):
     assert max(abs(e) for e in errors[50:250]) < 3e-3
 
 
+def test_estimator_ignores_host_stalls():
+    # A busy host delays every frame for 0.6 s and later for 1.5 s, then delivers them in a burst.
+    rng = random.Random(7)
+    est = ClockEstimator()
+    errors = []
+    for k in range(3000):
+        dev = k * 0.02
+        host = 5000.0 + dev * (1 + 3000e-6)
+        delay = rng.expovariate(1 / 0.0003)
+        for start, length in ((10.0, 0.6), (30.0, 1.5)):
+            if start <= dev < start + length:
+                delay += start + length - dev
+        est.add(dev, host + delay)
+        errors.append(est.host_time(dev) - host)
+    assert max(abs(e) for e in errors[250:]) < 0.1e-3  # stamps follow device time, not the late arrivals
+
+
 def test_stamper_takes_off_transmit_time():
     baud = 115200
     stamper = SampleStamper(baud)
