@@ -102,6 +102,28 @@ TEST(Trajectory, PeriodMatchesTrapezoidProfile) {
   EXPECT_NEAR((second - first) * 0.001, 3.25, 0.005);
 }
 
+TEST(Trajectory, StartOutsideTheLimitsMovesInWithoutAJump) {
+  SweepParams p = default_params();
+  p.min_deg = 10.0f;
+  p.max_deg = 60.0f;  // the servo holds the centre, 0, when the sweep starts
+  SweepTrajectory t;
+  t.reset(p, 0.0f);
+  Trace first = run(t, 100, 0.02f);
+  EXPECT_LE(first.max_speed, 30.0f * 1.0001f);
+  EXPECT_LE(first.max_accel, 120.0f * 1.001f);
+  EXPECT_GE(first.min_pos, 0.0f);
+  Trace tr = run(t, 2000, 0.02f);
+  EXPECT_NEAR(tr.min_pos, 10.0f, 0.01f);
+  EXPECT_NEAR(tr.max_pos, 60.0f, 0.01f);
+  p.min_deg = -60.0f;
+  p.max_deg = -10.0f;
+  t.reset(p, 0.0f);  // above max_deg this time: it turns and comes down
+  run(t, 200, 0.02f);
+  tr = run(t, 2000, 0.02f);
+  EXPECT_NEAR(tr.min_pos, -60.0f, 0.01f);
+  EXPECT_NEAR(tr.max_pos, -10.0f, 0.01f);
+}
+
 TEST(Trajectory, ShortSpanNeverReachesCruiseSpeed) {
   SweepParams p = default_params();
   p.min_deg = -1.0f;

@@ -49,7 +49,7 @@ SweepTrajectory::SweepTrajectory() : p_(default_params()), pos_(0), vel_(0), dir
 
 void SweepTrajectory::reset(const SweepParams& p, float start_deg) {
   p_ = p;
-  pos_ = start_deg < p.min_deg ? p.min_deg : (start_deg > p.max_deg ? p.max_deg : start_deg);
+  pos_ = start_deg;  // not clamped: from outside the limits step() brings the shaft in, without a jump
   vel_ = 0;
   dir_ = 1;
 }

@@ -58,7 +58,7 @@ uint32_t frame_period_us(const SweepParams& p);
 class SweepTrajectory {
  public:
   SweepTrajectory();
-  // Start at rest at start_deg (clamped into the limits), heading for max_deg.
+  // Start at rest at start_deg (where the servo is; it may lie outside the limits), heading for max_deg.
   void reset(const SweepParams& p, float start_deg);
   // New parameters take effect from the current position and velocity: no jump. If the shaft is outside the
   // new limits it brakes and comes back in at the new acceleration.
