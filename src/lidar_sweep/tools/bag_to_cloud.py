@@ -10,6 +10,7 @@ import math
 import os
 import sys
 import time
+from typing import NamedTuple
 
 from lidar_sweep import bagread
 from lidar_sweep import config as configuration
@@ -117,6 +118,21 @@ def check_topics(reader, args):
     return [c.id for c in scans], [c.id for c in angles], angle_type
 
 
+class PassRecord(NamedTuple):
+    """What the summary needs of a pass, without its points (kept for every pass of a long recording)."""
+    index: int
+    complete: bool
+    first: float
+    last: float
+    points: int
+
+
+def pass_record(sweep_pass):
+    cloud = sweep_pass.cloud
+    return PassRecord(sweep_pass.index, sweep_pass.complete, float(cloud.times.min()), float(cloud.times.max()),
+                      cloud.size)
+
+
 class Outputs:
     """Everything bag_to_cloud writes, staged under temporary names and committed together at the end, so
     a failure leaves no file half-written (and no partial set of per-sweep files)."""
@@ -152,6 +168,8 @@ class Outputs:
             end = float(cloud.times.max())
             self.bag.write("/sweep/cloud", cloud_to_msg(cloud, seq=self.messages), to_ros_time(end))
             self.messages += 1
+        if self.args.per_sweep and not self.args.preview:
+            return      # nothing needs the merged cloud
         if self.voxels is not None:
             self.voxels.add(cloud.points, cloud.intensity, cloud.times)
             self.frame_id = cloud.frame_id
@@ -159,7 +177,7 @@ class Outputs:
             self.merged.append(cloud)
 
     def finish(self):
-        if self.voxels is not None:
+        if self.voxels is not None and self.voxels.occupied:
             merged = Cloud(*self.voxels.result(), self.frame_id)
         else:
             merged = Cloud.concatenate(self.merged)
@@ -222,11 +240,11 @@ def convert(args, config, progress):
                     assembler.add_scans(chunk.batch)
                 for sweep_pass in assembler.process():
                     outputs.add(sweep_pass)
-                    passes.append(sweep_pass)
+                    passes.append(pass_record(sweep_pass))
                 progress.update(chunks_done)
             for sweep_pass in assembler.process(final=True):
                 outputs.add(sweep_pass)
-                passes.append(sweep_pass)
+                passes.append(pass_record(sweep_pass))
             progress.done()
             if not passes:
                 raise InputError(no_points_reason(args, assembler, angle_count))
@@ -263,8 +281,9 @@ def summary(args, config, assembler, passes, merged, files, angle_type, units, a
     read = scans.get("read", 0)
     used = scans.get("used", 0)
     complete = sum(1 for p in passes if p.complete)
-    first = min(float(p.cloud.times.min()) for p in passes)
-    last = max(float(p.cloud.times.max()) for p in passes)
+    voxels = " after %.3f m voxels" % config["voxel_size"] if config["voxel_size"] > 0 else ""
+    first = min(p.first for p in passes)
+    last = max(p.last for p in passes)
     lines = [
         "bag_to_cloud: %s -> %s" % (args.bag, ", ".join(files) if len(files) < 6 else
                                     "%s ... (%d files)" % (files[0], len(files))),
@@ -278,8 +297,8 @@ def summary(args, config, assembler, passes, merged, files, angle_type, units, a
                                    if skipped_angles else ""),
         "  sweeps: %d passes (%d complete between two reversals), %d reversals" % (
             len(passes), complete, len(assembler.reversals)),
-        "  points: %d%s" % (merged.size, " after %.3f m voxels" % config["voxel_size"]
-                            if config["voxel_size"] > 0 else ""),
+        ("  points: %d in %d per-sweep files%s" % (sum(p.points for p in passes), len(passes), voxels)
+         if args.per_sweep else "  points: %d%s" % (merged.size, voxels)),
         "  time span: %.3f s (%.3f to %.3f)" % (last - first, first, last),
         "  took %.2f s, %s" % (elapsed, "read as a stream" if streaming else
                                "read whole first (its chunks are not in time order)"),
