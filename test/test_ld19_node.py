@@ -161,6 +161,7 @@ def test_scans_match_the_rig_simulators_truth(rig):
     rig.start_node()
     emitter = rig.emit(revs)
     wait_for(lambda: not emitter.is_alive(), 15.0)
+    streamed = time.time()
     scans = wait_for(lambda: len(rig.scans()) >= len(revs) - 2 and rig.scans(), 3.0) or rig.scans()
     assert rig.node.poll() is None
     assert len(scans) >= 40, rig.node_log()  # 60 revolutions: allow for a slow node start
@@ -170,7 +171,8 @@ def test_scans_match_the_rig_simulators_truth(rig):
     for s in scans:
         assert s.angle_increment > 0 > s.time_increment and s.recv > s.stamp
         assert s.scan_time == pytest.approx(0.1, abs=0.002)
-    diags = wait_for(lambda: [d for d in rig.diagnostics() if d["level"] == 0], 3.0)
+    # A status from while the stream ran (one per second; rates are over the second before it).
+    diags = [d for d in rig.diagnostics() if d["level"] == 0 and d["recv"] < streamed - 1.2]
     assert diags, rig.diagnostics()[-3:]
     values = diags[-1]["values"]
     assert 9.5 < float(values["Rotation rate (Hz)"]) < 10.5

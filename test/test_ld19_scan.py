@@ -82,9 +82,8 @@ def test_stamps_reject_heavy_scheduling_jitter():
     revs = revolutions(4.0)
     scans = deliver(list(stream.packets_from_revolutions(revs)), ld19.Ld19Driver(), seed=5, latency=0.004,
                     stalls=0.1)
-    assert len(scans) == 39
-    check_native_scans(scans[:5], Truth(revs), time_tol=0.004)
-    check_native_scans(scans[5:], Truth(revs), time_tol=0.002)
+    assert len(scans) == 37  # the first (seen from its middle) and those while the clock settles are dropped
+    check_native_scans(scans, Truth(revs), time_tol=0.002)
     # Prompt reads: the envelope settles on the truth within the timestamps' averaged-out quantisation.
     scans = deliver(list(stream.packets_from_revolutions(revs)), ld19.Ld19Driver(), seed=5, latency=0.0)
     check_native_scans(scans[5:], Truth(revs), time_tol=0.0003)
@@ -95,10 +94,10 @@ def test_native_scans_match_truth_under_read_jitter(direction):
     revs = revolutions(3.05)
     driver = ld19.Ld19Driver(direction=direction)
     scans = deliver(list(stream.packets_from_revolutions(revs)), driver, seed=1)
-    # A partial revolution (from 123.4 deg), then whole ones: each is published once, except the last, whose
-    # end (the next wrap) never comes.
+    # A partial revolution (from 123.4 deg), then whole ones: each is published once, except two while the
+    # clock's envelope settles (SensorClock.SETTLE) and the last, whose end (the next wrap) never comes.
     assert [len(r.times) for r in revs[1:]] == [450] * 30
-    assert len(scans) == 29
+    assert len(scans) == 27
     check_native_scans(scans, Truth(revs), time_tol=0.002)
     for scan in scans:
         assert len(scan.ranges) == 450
@@ -184,20 +183,21 @@ def test_lost_packet_leaves_a_hole_and_a_long_gap_drops_the_revolution():
     packets = list(stream.packets_from_revolutions(revs))
     truth = Truth(revs)
     whole = deliver(packets, ld19.Ld19Driver())
-    one_lost = packets[:100] + packets[101:]
+    one_lost = packets[:200] + packets[201:]
     scans = deliver(one_lost, ld19.Ld19Driver())
     assert len(scans) == len(whole)
     holed = [s for s in scans if np.count_nonzero(np.isnan(s.ranges)) >= 12 + 0]
     assert all(len(s.ranges) == 450 for s in scans)
-    lost_time = packets[100][0]
+    lost_time = packets[200][0]
     hit = [s for s in holed if min(s.stamp, s.beam_times()[-1]) < lost_time < max(s.stamp, s.beam_times()[-1])]
     assert len(hit) == 1
     _best, angle_err, _ = truth.match(hit[0])
     assert angle_err.max() < ANGLE_TOL   # beams after the hole are still where they were measured
     # Five packets in a row (48 deg) is more than max_hole: that revolution is not published at all.
     driver = ld19.Ld19Driver()
-    scans = deliver(packets[:100] + packets[105:], driver)
-    assert len(scans) == len(whole) - 1 and driver.assembler.dropped == 2
+    scans = deliver(packets[:200] + packets[205:], driver)
+    assert len(scans) == len(whole) - 1
+    assert driver.assembler.dropped == len(revs) - 1 - len(scans)  # all but the last, never ended, are counted
 
 
 def test_silence_breaks_the_revolution_in_progress():
@@ -207,7 +207,8 @@ def test_silence_breaks_the_revolution_in_progress():
     driver = ld19.Ld19Driver()
     scans = deliver(packets[:300] + late, driver)
     whole = deliver(packets, ld19.Ld19Driver())
-    assert len(scans) == len(whole) - 1  # the revolution the silence broke, neither before nor after it
+    # The revolution the silence broke, and two while the clock settles again after it.
+    assert len(scans) == len(whole) - 3
     truth_late = Truth(revs)
     truth_late.times[truth_late.times > packets[300][0] - 0.01] += 0.5
     for scan in scans:
@@ -258,7 +259,7 @@ def test_rig_simulator_stream_matches_its_truth():
     rig = sim.RigSimulator(scene.load_scene("room"), geometry.Mount.preset("perpendicular"))
     revs = list(stream.clockwise_revolutions(rig, 2.0, t0=1000.0))
     scans = deliver(list(stream.packets_from_revolutions(revs)), ld19.Ld19Driver(), seed=3)
-    assert len(scans) >= len(revs) - 2
+    assert len(scans) >= len(revs) - 6  # the first and those while the clock settles are not published
     check_native_scans(scans, Truth(revs), time_tol=0.002)
     counts = {len(s.ranges) for s in scans}
     assert len(counts) > 1   # the native beam count follows the sensor, revolution by revolution

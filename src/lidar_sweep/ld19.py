@@ -222,6 +222,7 @@ class SensorClock:
     advance (some firmware sends none) the clock reports itself unusable and the driver uses host times alone."""
 
     WINDOW = 3.0        # s of history in the envelope: long enough to catch a prompt read, short for drift
+    SETTLE = 0.3        # s of history before the envelope is trusted: the first revolutions are not published
     MAX_LATE = 0.5      # s: a gap this far above the envelope means the clocks lost each other: restart
     MAX_EARLY = 0.05    # s: a gap this far below it means the sensor clock jumped: restart
 
@@ -257,6 +258,10 @@ class SensorClock:
         self._last_ms = int(ts[-1])
         self._sensor_s = float(sensor_s[-1])
         return sensor_s
+
+    @property
+    def settled(self):
+        return bool(self._hosts) and self._hosts[-1] - self._hosts[0] >= self.SETTLE
 
     def settle(self, gap, host_time):
         """Add one revolution's gap (host bound minus sensor line, s) seen at host_time; returns the offset."""
@@ -377,10 +382,13 @@ class RevolutionAssembler:
         theta = self._theta[in_rev]
         pkts = (self._pkt_last >= lo) & (self._pkt_first < hi)
         result = None
-        if self._last_theta is not None and theta.size:
-            edges = np.concatenate(([self._last_theta], theta, [self._theta[after][0]]))
-            if np.max(edges[1:] - edges[:-1]) <= self.max_hole and np.count_nonzero(pkts) >= 3:
-                result = self._make(theta - lo, self._dist[in_rev], self._inten[in_rev], pkts, lo)
+        if theta.size and np.count_nonzero(pkts) >= 3:
+            # Timed even when it will be dropped: its packets teach the clock's envelope all the same.
+            result = self._make(theta - lo, self._dist[in_rev], self._inten[in_rev], pkts, lo)
+            edges = np.concatenate(([-math.inf if self._last_theta is None else self._last_theta], theta,
+                                    [self._theta[after][0]]))
+            if np.max(edges[1:] - edges[:-1]) > self.max_hole:
+                result = None  # begun before we saw it, or with a hole too long to leave as NaN
         if result is None:
             self.dropped += 1
         before_next = self._theta[~after]
@@ -415,6 +423,8 @@ class RevolutionAssembler:
             # Timestamps are whole milliseconds, truncated: the true line runs half a millisecond above theirs.
             line0 = time_mean - slope * angle_mean + 0.0005
             offset = self.clock.settle(float((host - (line0 + slope * angle)).min()), float(host.max()))
+            if not self.clock.settled:
+                return None  # too few reads seen yet to know how late they were
             t0 = line0 + offset
         else:
             # Host times only: each is an upper bound, so the line under all of them is the best estimate.
