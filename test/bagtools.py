@@ -9,9 +9,10 @@ import math
 import numpy as np
 import rosbag
 import rospy
-from lidar_sweep.msg import ServoAngle
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32, UInt16
+
+from lidar_sweep.msg import ServoAngle
 
 WALL_X = 2.0
 T0 = 1700000000.0

@@ -3,12 +3,13 @@ import math
 
 import numpy as np
 import pytest
-from bagtools import WALL_X, write_wall_bag
-from test_bagread import read_all
 
 from lidar_sweep import config as configuration
 from lidar_sweep.assembler import NO_ANGLE, SweepAssembler
 from lidar_sweep.cloud import Cloud
+
+from bagtools import WALL_X, write_wall_bag
+from test_bagread import read_all
 
 
 def assemble(batch, times, values, chunks=1, streaming=True, **overrides):

@@ -6,10 +6,11 @@ import sys
 import numpy as np
 import pytest
 import rosbag
-from bagtools import WALL_X, write_wall_bag
 
 from lidar_sweep.cloud_io import read_cloud
 from lidar_sweep.rosmsg import msg_to_cloud
+
+from bagtools import WALL_X, write_wall_bag
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -214,6 +215,7 @@ def test_real_recording_scans_with_synthetic_angles(real_bag, tmp_path):
     import math
 
     import rospy
+
     from lidar_sweep.msg import ServoAngle
     path = tmp_path / "real_swept.bag"
     with rosbag.Bag(str(real_bag)) as source, rosbag.Bag(str(path), "w") as bag:

@@ -2,10 +2,11 @@
 import numpy as np
 import pytest
 import rosbag
-from bagtools import write_wall_bag
 
 from lidar_sweep.bagread import BagError, BagReader, decode_angles, decode_scans
 from lidar_sweep.timing import ScanBatch
+
+from bagtools import write_wall_bag
 
 
 def read_all(path, topic_scans="/scan", topic_angles="/servo/angle", angle_type="lidar_sweep/ServoAngle"):
