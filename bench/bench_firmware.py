@@ -14,10 +14,9 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
+from lidar_sweep.servo_simcheck import SimRun, compare, make_firmware, percentile
 
-from lidar_sweep.servo_simcheck import SimRun, compare, make_firmware, percentile  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 SECONDS = 20.0
 PPM = 2500.0

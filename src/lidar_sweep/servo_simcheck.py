@@ -182,8 +182,8 @@ class SimRun:
                 raise RuntimeError(f"{path} is missing: run make -C firmware avr sim first")
         try:
             # The bridge first, on a port that does not exist yet: it must say so and keep retrying.
-            self._start(["rosrun", "lidar_sweep", "servo_bridge", f"_port:={self.link}", "_reconnect_max:=0.5"]
-                        + self.bridge_args, self.bridge_log)
+            self._start(["rosrun", "lidar_sweep", "servo_bridge", f"_port:={self.link}", "_reconnect_max:=0.5",
+                         "__name:=servo_bridge_sim", *self.bridge_args], self.bridge_log)
             self._start(["rostopic", "echo", "-p", "/servo/angle"], self.echo_out)
             self._wait_for_bridge("cannot open serial port", 30.0)
             sim_proc = self._start([sim, "--elf", elf, "--log", self.sim_log, "--seconds", str(self.seconds),
