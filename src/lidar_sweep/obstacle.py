@@ -32,16 +32,34 @@ class ObstacleScanGeometry(NamedTuple):
         return self.angle_min + (self.bins - 1) * self.angle_increment
 
 
-def nearest_per_bearing(points, geometry, min_height, max_height):
-    """Ranges (float32, one per bin) of the nearest point in each bearing bin whose z lies in
-    [min_height, max_height] and whose horizontal range lies in [range_min, range_max]; +inf where no
-    point falls in a bin (REP 117: nothing within range).
+def _bins(points, geometry):
+    """(bin index, horizontal range) of the points that fall in a bin and in [range_min, range_max]."""
+    x, y = points[:, 0], points[:, 1]
+    ranges = np.hypot(x, y)
+    with np.errstate(invalid="ignore"):
+        keep = (ranges >= geometry.range_min) & (ranges <= geometry.range_max) & np.isfinite(ranges)
+    ranges = ranges[keep]
+    bearings = np.arctan2(y[keep], x[keep])
+    # The beam nearest the bearing: beam k covers bearings within half an increment of its own.
+    index = np.floor((bearings - geometry.angle_min) / geometry.angle_increment + 0.5).astype(np.int64)
+    if abs(2.0 * math.pi / geometry.angle_increment - geometry.bins) < 1e-6:
+        index %= geometry.bins          # a full circle: the last half-bin wraps to beam 0
+    inside = (index >= 0) & (index < geometry.bins)
+    return index[inside], ranges[inside]
 
-    ``points`` N×3 in the frame the scan is about (the sweep base frame). Beam k of the result points along
-    angle_min + k·increment: as LaserScan consumers read it, a point is put in the beam nearest its bearing.
+
+def nearest_per_bearing(points, geometry, min_height, max_height, empty=math.nan):
+    """Ranges (float32, one per beam) of the nearest point in each bearing bin whose z lies in
+    [min_height, max_height] and whose horizontal range lies in [range_min, range_max]; ``empty`` where no
+    such point falls in a bin.
+
+    The default for an empty bin is NaN (REP 117: no measurement, so a costmap clears nothing there): a swept
+    scanner leaves bearings between its scan planes unseen, and points outside the band (floor, ceiling) do
+    not prove the band free. ``empty=inf`` gives pointcloud_to_laserscan's "nothing within range" instead.
+    ``points`` N×3 in the frame the scan is about (the sweep base frame).
     """
-    out = np.full(geometry.bins, np.inf, dtype=np.float32)
-    points = np.asarray(points, dtype=np.float64)
+    out = np.full(geometry.bins, empty, dtype=np.float32)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if not len(points):
         return out
     z = points[:, 2]
@@ -49,21 +67,7 @@ def nearest_per_bearing(points, geometry, min_height, max_height):
         band = (z >= min_height) & (z <= max_height)
     if not band.any():
         return out
-    x, y = points[band, 0], points[band, 1]
-    ranges = np.hypot(x, y)
-    with np.errstate(invalid="ignore"):
-        keep = (ranges >= geometry.range_min) & (ranges <= geometry.range_max) & np.isfinite(ranges)
-    if not keep.any():
-        return out
-    ranges = ranges[keep]
-    bearings = np.arctan2(y[keep], x[keep])
-    # The beam nearest the bearing: beam k covers bearings within half an increment of its own.
-    index = np.floor((bearings - geometry.angle_min) / geometry.angle_increment + 0.5).astype(np.int64)
-    span = 2.0 * math.pi / geometry.angle_increment
-    if abs(span - geometry.bins) < 1e-6:
-        index %= geometry.bins          # a full circle: the last half-bin wraps to beam 0
-    inside = (index >= 0) & (index < geometry.bins)
-    index, ranges = index[inside], ranges[inside]
+    index, ranges = _bins(points[band], geometry)
     if not index.size:
         return out
     # The minimum per bin: sort by range, the first occurrence of each bin is its nearest point.

@@ -14,6 +14,7 @@ into the node's namespace) and, for the node only:
   ~rolling_window (s, 0 = off)   publish the points of the last this many seconds on sweep/cloud_live
   ~live_rate (Hz, 5)             how often the rolling cloud (and the obstacle scan from it) is published
   ~obstacle_bins (360)           beams of sweep/obstacle_scan over the full circle
+  ~obstacle_empty ("nan")        range of a bearing without a point in the band: nan (unknown) or inf (free)
   ~publish_tf (true)             broadcast sweep base -> laser frame from the servo angle
   ~laser_frame ("laser")         child frame of that transform until a scan names its own frame
   ~reorder_window (s, 0)         how far scans may arrive out of order (adds as much latency)
@@ -78,6 +79,9 @@ class NodeParams:
         self.rolling_window = number("rolling_window", 0.0, 0.0)
         self.live_rate = number("live_rate", 5.0, 0.01)
         self.obstacle_bins = int(number("obstacle_bins", 360, 1))
+        self.obstacle_empty = str(get("~obstacle_empty", "nan"))
+        if self.obstacle_empty not in ("nan", "inf"):
+            raise configuration.ConfigError("~obstacle_empty must be nan or inf, not %r" % (self.obstacle_empty,))
         self.publish_tf = bool(get("~publish_tf", True))
         self.laser_frame = str(get("~laser_frame", "laser"))
         self.reorder_window = number("reorder_window", 0.0, 0.0)
@@ -237,7 +241,8 @@ class SweepAssemblerNode:
         points = np.concatenate([c.points for c in clouds])
         newest = max(float(c.times.max()) for c in clouds)
         geometry = self.obstacle_geometry
-        ranges = nearest_per_bearing(points, geometry, self.config["min_height"], self.config["max_height"])
+        ranges = nearest_per_bearing(points, geometry, self.config["min_height"], self.config["max_height"],
+                                     empty=float(self.params.obstacle_empty))
         msg = LaserScan()
         msg.header.stamp = to_ros_time(newest)
         msg.header.frame_id = self.frame_id
