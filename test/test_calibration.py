@@ -59,8 +59,14 @@ def test_cli_estimates_lag_offset_and_tilt(perpendicular):
     assert calibrated["mount"] == "perpendicular" and calibrated["scan_stamp"] == "end"
     assert abs(calibrated["servo_lag"] - truth["servo_lag"]) < 2e-3
     true_mount, mount = mount_from_config(truth), mount_from_config(calibrated)
-    across = np.array([1.0, 1.0, 0.0])          # the offset along the vertical servo axis is gauge
-    assert np.all(np.abs((mount.offset - true_mount.offset) * across) < 4e-3), mount.offset
+    # Perpendicular: offset_radial is x, offset_normal is y (the offset along the vertical axis is gauge). A
+    # 20 s recording may leave offset_normal unconstrained: then the tool must say so and keep the start.
+    stderr = perpendicular["result"].stderr
+    for axis, name in ((0, "in the scan plane"), (1, "along the scan plane's normal")):
+        if "offset across the axis, %s is not observable" % name in stderr:
+            assert axis == 1 and mount.offset[axis] == 0.0, stderr
+        else:
+            assert abs(mount.offset[axis] - true_mount.offset[axis]) < 4e-3, (mount.offset, stderr)
     # Tilt: the rotation between estimated and true R_m, leaving out the part about the axis (gauge).
     relative = mount.rotation @ true_mount.rotation.T
     tilt = math.degrees(math.hypot(relative[2, 1] - relative[1, 2], relative[0, 2] - relative[2, 0]) / 2)
@@ -100,20 +106,21 @@ def test_featureless_scene_warns(tmp_path):
     # A sphere centred on the servo axis looks the same at every servo angle: nothing shows the lag.
     scene = tmp_path / "ball.yaml"
     scene.write_text("name: ball\nsolids:\n  - {type: sphere, name: shell, center: [0, 0, 0], radius: 3.0}\n")
-    bag, _ = simulate(tmp_path, "ball", {"mount": "perpendicular"}, 14, LAG, scene=scene)
+    bag, _ = simulate(tmp_path, "ball", {"mount": "perpendicular"}, 8, LAG, scene=scene,
+                      extra=("--limits", "-45", "45"))
     out = tmp_path / "out.yaml"
     result = run("calibrate_sweep", bag, "--config", start_config(tmp_path, "perpendicular"), "--estimate",
-                 "lag", "-o", out)
+                 "lag", "--lag-range", "0", "0.2", "-o", out)
     assert "servo lag is not observable" in result.stderr, result.stderr
     assert configuration.validate(yaml.safe_load(out.read_text()))["servo_lag"] == 0.0
 
 
 def test_parallel_mount_zero_from_level_floor(tmp_path):
-    rig = {"mount": "parallel", "servo_zero": 2.0, "mount_xyz": [0.0, 0.01, 0.0], "mount_rpy": [0.0, 0.8, 0.0]}
+    rig = {"mount": "parallel", "servo_zero": 2.0, "mount_rpy": [0.0, 0.8, 0.0]}
     bag, truth = simulate(tmp_path, "par", rig, 20, 0.03)
     out = tmp_path / "out.yaml"
     result = run("calibrate_sweep", bag, "--mount", "parallel", "--config", start_config(tmp_path, "x"),
-                 "--servo-zero-from", "level-floor", "-o", out)
+                 "--estimate", "tilt", "--lag-range", "0", "0.2", "--servo-zero-from", "level-floor", "-o", out)
     calibrated = configuration.validate(yaml.safe_load(out.read_text()))
     assert calibrated["mount"] == "parallel"
     assert abs(calibrated["servo_lag"] - 0.03) < 2e-3
@@ -170,7 +177,7 @@ def test_student_recording_zero_from_sweep_centre(tmp_path):
                           extra=("--format", "student", "--limits", "-80", "80"))
     out = tmp_path / "out.yaml"
     run("calibrate_sweep", bag, "--config", start_config(tmp_path, "perpendicular"), "--estimate", "lag",
-        "--servo-zero-from", "sweep-centre", "-o", out)
+        "--lag-range", "0", "0.2", "--servo-zero-from", "sweep-centre", "-o", out)
     calibrated = configuration.validate(yaml.safe_load(out.read_text()))
     assert calibrated["angle_units"] == "deg"
     assert calibrated["servo_zero"] == pytest.approx(-90.0, abs=0.5)

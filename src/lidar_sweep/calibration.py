@@ -444,8 +444,9 @@ class Calibrator:
             moving &= np.minimum(before, after) > 0.25
         return np.where(moving, np.sign(rate).astype(np.int64), 0)
 
-    def consistency_pairs(self, rig, queries=None):
-        """Correspondences forward→backward and backward→forward at ``rig``."""
+    def consistency_pairs(self, rig, queries=None, limit=None):
+        """Correspondences forward→backward and backward→forward at ``rig``; ``limit``: at most this many
+        beams of the other direction to search (the coarse lag search needs fewer)."""
         queries = self.queries if queries is None else queries
         direction = self.directions(rig.lag)
         forward, backward = self.work[direction > 0], self.work[direction < 0]
@@ -455,6 +456,8 @@ class Calibrator:
                 continue
             rng = np.random.default_rng(self.seed + len(parts))
             pick = rng.choice(mine, min(queries, mine.size), replace=False)
+            if limit is not None and other.size > limit:
+                other = np.sort(rng.choice(other, limit, replace=False))
             parts.append(find_correspondences(self.recording, rig, pick, other))
         if not parts:
             return Correspondences(np.zeros(0, dtype=np.int64), np.zeros((0, 16), dtype=np.int64),
@@ -464,7 +467,7 @@ class Calibrator:
     def plane_members(self, rig):
         points, _ = project(self.recording, rig, self.work)
         rng = np.random.default_rng(self.seed + 7)
-        sample = rng.choice(self.work.size, min(25000, self.work.size), replace=False)
+        sample = rng.choice(self.work.size, min(15000, self.work.size), replace=False)
         planes = find_planes(points[sample], seed=self.seed)
         members = []
         for plane in planes:
@@ -488,12 +491,12 @@ class Calibrator:
                        len(members))
 
     # --- lag ---------------------------------------------------------------------------------------------
-    def lag_profile(self, lags, base_rig, queries=800):
+    def lag_profile(self, lags, base_rig, queries=600):
         """Trimmed mean point-to-plane disagreement (m) between the passes at each candidate lag."""
         out = []
         for lag in lags:
             rig = Rig(float(lag), base_rig.mount)
-            corr = self.consistency_pairs(rig, queries=queries)
+            corr = self.consistency_pairs(rig, queries=queries, limit=30000)
             if corr.query.size < 50:
                 out.append(math.nan)
                 continue
@@ -643,7 +646,6 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
     calibrator = Calibrator(recording, config, seed=seed, log=log, lag_range=lag_range, **options)
     warnings, notes = [], []
     start_rig = rig_of_config(config)
-    before = calibrator.metrics(start_rig)
 
     # Is there anything to compare? Both directions need points.
     direction = calibrator.directions(config["servo_lag"])
@@ -714,6 +716,9 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
             estimates[name] = sigma.get(name, math.inf)
 
     final_rig = Parametrisation(config, []).rig(values)
+    # The large planes of the final cloud: planarity before and after is measured on the same points, and
+    # the level-floor reference looks for its floor among them.
+    final_members = calibrator.plane_members(final_rig)
     # The servo zero.
     zero_deg = float(config["servo_zero"])
     zero_estimate = Estimate("servo_zero", math.radians(zero_deg), None, False,
@@ -727,8 +732,7 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
                                  "assumed: the middle of the reported sweep (%.2f deg) points along the base "
                                  "frame's zero" % math.degrees(centre))
     elif zero_mode == "level-floor":
-        members = calibrator.plane_members(final_rig)
-        found = level_floor_zero(recording, final_rig, members)
+        found = level_floor_zero(recording, final_rig, final_members)
         if found is None:
             reason = ("the servo axis is vertical, so turning about it cannot level a floor"
                       if abs(final_rig.mount.axis[2]) > 0.5 else "no floor plane was found below the sensor")
@@ -741,7 +745,8 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
                                      "assumed: the floor is level in the sweep base frame")
     param = Parametrisation(config, [])
     calibrated = param.config_of(values, zero_deg)
-    after = calibrator.metrics(rig_of_config(calibrated))
+    before = calibrator.metrics(start_rig, final_members)
+    after = calibrator.metrics(rig_of_config(calibrated), final_members)
     out = []
     for name in PARAMETERS:
         if name in estimates:

@@ -221,6 +221,10 @@ def report_lines(result, recording, elapsed):
                                                      1e3 * a.consistency_median))
     lines.append("  planarity (RMS to the %d large planes, %d points): %.2f mm before, %.2f mm after" % (
         a.plane_count, a.planarity_count, 1e3 * b.planarity_rms, 1e3 * a.planarity_rms))
+    c = result.config
+    lines.append("  written: servo_lag %.5f s, servo_zero %.4f deg, mount_xyz [%s] m, mount_rpy [%s] deg" % (
+        c["servo_lag"], c["servo_zero"], ", ".join("%.4f" % v for v in c["mount_xyz"]),
+        ", ".join("%.3f" % v for v in c["mount_rpy"])))
     for note in result.notes:
         lines.append("  note: %s" % note)
     lines.append("  took %.1f s" % elapsed)
