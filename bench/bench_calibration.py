@@ -5,13 +5,17 @@ estimates next to the one built with the true values.
     python3 bench/bench_calibration.py [--lags 0 0.05 0.1 0.15] [--duration 60] [--mounts perpendicular parallel]
 
 Each recording: `sweep_sim --scene room --duration D --speed 30 --lag L --config RIG.yaml` (the rig's true
-mounting offset and tilt below), calibrated from a start configuration that knows only the mount preset and
-the scan stamp convention (lag 0, no offset, no tilt). Goals: lag within 2 ms, offsets within 3 mm, tilt within
-0.2 deg, cloud RMS within 5 % of the true-value cloud's, under 30 s for a 60 s recording. Exit status 0.
+mounting offset and tilt below), calibrated by `rosrun lidar_sweep calibrate_sweep` from a start configuration
+that knows only the mount preset and the scan stamp convention (lag 0, no offset, no tilt). Offset error: the
+part across the servo axis (along it is not observable); tilt error: the rotation between estimated and true
+R_m less its part about the axis (not observable; the same as the servo zero). Goals: lag within 2 ms,
+offsets within 3 mm, tilt within 0.2 deg, cloud RMS within 5 % of the true-value cloud's, under 30 s for a
+60 s recording. Exit status 0.
 """
 import argparse
 import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -20,13 +24,12 @@ import time
 import numpy as np
 import yaml
 
-from lidar_sweep import bagread, calibration
+from lidar_sweep import bagread
 from lidar_sweep import config as configuration
 from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.geometry import mount_from_config
 from lidar_sweep.scene import load_scene, surface_error
 from lidar_sweep.timing import ScanBatch
-from lidar_sweep.tools.calibrate_sweep import read_recording
 
 # The simulated rigs: offsets across the servo axis and tilts that are not a rotation about it.
 RIGS = {
@@ -35,12 +38,12 @@ RIGS = {
 }
 
 
-def simulate(folder, mount, lag, duration, seed):
+def simulate(folder, mount, lag, duration, seed, scene):
     rig_path = os.path.join(folder, "rig_%s.yaml" % mount)
     with open(rig_path, "w") as stream:
         yaml.safe_dump(RIGS[mount], stream)
     bag = os.path.join(folder, "%s_%03d.bag" % (mount, int(round(lag * 1000))))
-    subprocess.run(["rosrun", "lidar_sweep", "sweep_sim", "--scene", "room", "--config", rig_path, "--duration",
+    subprocess.run(["rosrun", "lidar_sweep", "sweep_sim", "--scene", scene, "--config", rig_path, "--duration",
                     str(duration), "--speed", "30", "--lag", str(lag), "--seed", str(seed), "-o", bag],
                    check=True, stdout=subprocess.DEVNULL)
     with open(bag[:-4] + ".truth.yaml") as stream:
@@ -87,30 +90,38 @@ def tilt_error(estimated, true, axis):
     return float(np.linalg.norm(w - (w @ axis) * axis))
 
 
-def run_one(folder, mount, lag, duration, seed):
-    bag, truth = simulate(folder, mount, lag, duration, seed)
+def run_one(folder, mount, lag, duration, seed, scene_name):
+    bag, truth = simulate(folder, mount, lag, duration, seed, scene_name)
     true_config = configuration.validate(truth["config"])
+    start_path = os.path.join(folder, "start_%s.yaml" % mount)
+    with open(start_path, "w") as stream:
+        stream.write("mount: %s\nscan_stamp: end\n" % mount)
     start = configuration.validate({"mount": mount, "scan_stamp": "end"})
+    out = bag[:-4] + ".calibrated.yaml"
+    # The real tool, timed as a user would see it (start-up, reading the bag, estimation, writing).
     started = time.perf_counter()
-    recording, _, _ = read_recording(bag, start)
-    result = calibration.calibrate(recording, start)
+    process = subprocess.run(["rosrun", "lidar_sweep", "calibrate_sweep", bag, "--config", start_path, "-o", out],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True)
     elapsed = time.perf_counter() - started
-    estimated = configuration.validate(result.config)
+    if process.returncode != 0:
+        raise SystemExit("calibrate_sweep failed on %s: %s" % (bag, process.stderr.strip()))
+    with open(out) as stream:
+        text = stream.read()
+    estimated = configuration.validate(yaml.safe_load(text))
+    lag_sigma = re.search(r"^#\s+lag\s+\S+ ms \+/- (\S+) ms", text, re.M)
+    kept = re.findall(r"^#\s+(\w+)\s+not estimated", text, re.M)
     true_mount, est_mount = mount_from_config(true_config), mount_from_config(estimated)
     u = true_mount.axis
     d_offset = est_mount.offset - true_mount.offset
     offset_error = float(np.linalg.norm(d_offset - (d_offset @ u) * u))
-    scene = load_scene("room")
+    scene = load_scene(scene_name)
     data = read_all(bag)
-    rms_true = cloud_rms(data, true_config, scene)
-    rms_est = cloud_rms(data, estimated, scene)
-    rms_start = cloud_rms(data, start, scene)
-    kept = [e.name for e in result.estimates if not e.estimated]
     return {"mount": mount, "lag": lag, "lag_error": estimated["servo_lag"] - true_config["servo_lag"],
-            "lag_sigma": next(e.sigma for e in result.estimates if e.name == "lag"),
+            "lag_sigma": float(lag_sigma.group(1)) * 1e-3 if lag_sigma else math.nan,
             "offset_error": offset_error, "tilt_error": tilt_error(est_mount.rotation, true_mount.rotation, u),
-            "runtime": elapsed, "rms_start": rms_start, "rms_true": rms_true, "rms_est": rms_est,
-            "kept": kept, "warnings": len(result.warnings)}
+            "runtime": elapsed, "rms_start": cloud_rms(data, start, scene),
+            "rms_true": cloud_rms(data, true_config, scene), "rms_est": cloud_rms(data, estimated, scene),
+            "kept": kept, "warnings": process.stderr.count("warning:")}
 
 
 def main(argv=None):
@@ -119,18 +130,19 @@ def main(argv=None):
     parser.add_argument("--mounts", nargs="+", default=["perpendicular", "parallel"])
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--seed", type=int, default=3)
+    parser.add_argument("--scene", default="room", help="sweep_sim scene (default %(default)s)")
     args = parser.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_calibration_") as folder:
         for mount in args.mounts:
             for lag in args.lags:
-                rows.append(run_one(folder, mount, lag, args.duration, args.seed))
+                rows.append(run_one(folder, mount, lag, args.duration, args.seed, args.scene))
                 row = rows[-1]
                 print("  done %s lag %.0f ms in %.1f s" % (mount, 1e3 * lag, row["runtime"]), flush=True)
     print()
-    print("calibrate_sweep on %g s sweep_sim recordings of the room at 30 deg/s (seed %d); true rigs: %s" % (
-        args.duration, args.seed, "; ".join("%s xyz %s m rpy %s deg" % (m, RIGS[m]["mount_xyz"], RIGS[m]["mount_rpy"])
-                                            for m in args.mounts)))
+    rigs = "; ".join("%s xyz %s m rpy %s deg" % (m, RIGS[m]["mount_xyz"], RIGS[m]["mount_rpy"]) for m in args.mounts)
+    print("calibrate_sweep (the CLI, wall-clock runtime) on %g s sweep_sim recordings of scene %s at 30 deg/s "
+          "(seed %d); true rigs: %s" % (args.duration, args.scene, args.seed, rigs))
     header = ("mount", "lag ms", "lag err ms", "lag 1σ ms", "offset err mm", "tilt err deg", "runtime s",
               "RMS start mm", "RMS true mm", "RMS est mm", "est/true", "kept")
     print(" | ".join(header))
