@@ -29,16 +29,18 @@ rospy.spin()
 
 
 def throughput(data, chunk, make):
-    """MB/s of feeding data in chunks of `chunk` bytes to make()'s feed, best of three."""
+    """MB/s of feeding data in chunks of `chunk` bytes to make()'s feed, best of three.
+
+    Timed in this process's CPU time, so other work on the machine does not count against it."""
     best = float("inf")
     for _ in range(3):
         target = make()
-        t = time.perf_counter()
+        t = time.process_time()
         now = 0.0
         for i in range(0, len(data), chunk):
             now += chunk / SENSOR_RATE
             target.feed(data[i:i + chunk], now)
-        best = min(best, time.perf_counter() - t)
+        best = min(best, time.process_time() - t)
     return len(data) / best / 1e6
 
 
