@@ -33,4 +33,5 @@
   <test_depend>rostest</test_depend>
   <test_depend condition="$ROS_PYTHON_VERSION == 3">python3-pytest</test_depend>
   <test_depend>laser_geometry</test_depend>
+  <test_depend condition="$ROS_PYTHON_VERSION == 3">python3-pil</test_depend>
 </package>

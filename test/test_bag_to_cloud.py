@@ -257,3 +257,11 @@ def test_python_module_entry_point_matches(wall_bag, tmp_path):
                             stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
     assert result.returncode == 0 and result.stdout == ""
     assert out.exists()
+
+
+def test_progress_bar_on_request(wall_bag, tmp_path):
+    status, stdout, stderr = run(wall_bag, "-o", tmp_path / "p.ply", "--scan-stamp", "end", "--progress", "always")
+    assert status == 0, stderr
+    assert "reading [" in stderr and "%" in stderr
+    status, _, stderr = run(wall_bag, "-o", tmp_path / "q.ply", "--scan-stamp", "end")
+    assert status == 0 and "reading [" not in stderr        # not a terminal: no bar by default
