@@ -21,6 +21,7 @@ Bounds, and why:
     the 10 the bridge assumes (~0.1 ms late). Leaving out the transmit-time correction (1.5 ms at 115200 baud)
     breaks the median bound; trusting arrival times without the drift fit breaks both within seconds.
 """
+import re
 import statistics
 from pathlib import Path
 
@@ -92,6 +93,12 @@ def test_default_limits_and_speed_until_a_valid_command(run):
     assert m["max_deg"] == pytest.approx(45.0, abs=QUANTUM_DEG)
     assert 29.0 <= m["max_speed"] <= 30.0 + QUANTUM_DEG / 0.1  # speed over 5 frames: quantum / 100 ms
     assert m["period_median"] == pytest.approx(0.020, abs=1e-6)
+
+
+def test_bridge_reports_the_device_clock_error(run):
+    m = re.search(r"device clock ([+-]\d+) ppm against the host", run[0].bridge_output())
+    assert m, "servo_bridge logged no clock estimate"
+    assert abs(int(m.group(1)) - PPM) <= 20
 
 
 def test_nonsense_command_rejected_with_a_message(run):

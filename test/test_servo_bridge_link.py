@@ -99,6 +99,20 @@ def test_estimator_ignores_host_stalls():
     assert max(abs(e) for e in errors[250:]) < 0.1e-3  # stamps follow device time, not the late arrivals
 
 
+def test_estimator_rides_out_an_overload_just_after_warm_up():
+    # As seen in simavr on a loaded host: from 1.5 s to 2.9 s every frame is late by 15 ms growing to 110 ms.
+    rng = random.Random(3)
+    est = ClockEstimator()
+    errors = []
+    for k in range(1000):
+        dev = k * 0.02
+        host = 100.0 + dev * (1 - 2500e-6)
+        delay = rng.expovariate(1 / 0.0003) + (0.015 + (dev - 1.5) / 1.4 * 0.095 if 1.5 <= dev < 2.9 else 0.0)
+        est.add(dev, host + delay)
+        errors.append(est.host_time(dev) - host)
+    assert max(abs(e) for e in errors[75:]) < 0.5e-3
+
+
 def test_stamper_takes_off_transmit_time():
     baud = 115200
     stamper = SampleStamper(baud)

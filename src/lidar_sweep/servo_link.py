@@ -168,9 +168,10 @@ def _line(xs, ys):
 class ClockEstimator:
     """host_time ~= offset + (1 + drift) * device_time, fitted under the (device, host upper bound) points."""
 
-    INLIER = 5e-4  # s: bucket minima this close above the floor line count for the fit
+    INLIER = 5e-4       # s: bucket minima this close above the floor line count for the fit
+    DRIFT_TOL = 300e-6  # how far the drift estimate may be off, widening that band away from the newest point
 
-    def __init__(self, window=30.0, bucket=0.5, min_span=1.0):
+    def __init__(self, window=30.0, bucket=0.5, min_span=0.5):
         self.window = float(window)   # s of history used; long enough to average, short enough to follow drift
         self.bucket = float(bucket)   # s per minimum taken; many frames each, so one is nearly undelayed
         self.min_span = float(min_span)  # s of history needed before a drift is fitted
@@ -178,12 +179,14 @@ class ClockEstimator:
         self.origin = None
         self.offset = 0.0   # host - device at device time `origin`
         self.drift = 0.0
+        self.fitted = False  # a line has been fitted (not just the warm-up guess)
 
     def reset(self):
         self.buckets.clear()
         self.origin = None
         self.offset = 0.0
         self.drift = 0.0
+        self.fitted = False
 
     @property
     def ready(self):
@@ -208,21 +211,30 @@ class ClockEstimator:
         # Only whole buckets: the newest one may hold a single, delayed frame so far.
         done = list(self.buckets)[:-1]
         newest = self.buckets[-1]
-        if len(done) >= 3 and done[-1][1] - done[0][1] >= self.min_span:
+        if len(done) >= 2 and done[-1][1] - done[0][1] >= self.min_span:
             xs = [b[1] for b in done]
             ys = [b[2] for b in done]
-            # A stall that delayed every frame of some buckets (a busy host) leaves their minima above the
-            # floor. The lower hull's support line under the middle of the window ignores any number of those;
-            # the minima near it are the inliers, and the least-squares line through them averages their noise.
-            mx = sum(xs) / len(xs)
-            slope, icpt = _support_line(_lower_hull(xs, ys), mx)
-            keep = [(x, y) for x, y in zip(xs, ys) if y - (icpt + slope * x) <= self.INLIER]
-            if len(keep) >= 3 and keep[-1][0] - keep[0][0] >= self.min_span:
+            keep = None
+            if self.fitted:
+                # A busy host can delay every frame for seconds. The drift of a resonator changes slowly, so
+                # minima far from the line so far (allowing DRIFT_TOL for its error) are delays, not news.
+                keep = [(x, y) for x, y in zip(xs, ys)
+                        if y - (self.host_time(x) - x) <= self.INLIER + self.DRIFT_TOL * abs(x - self.origin)]
+                if len(keep) < 2 or keep[-1][0] - keep[0][0] < self.min_span:
+                    keep = None  # the line so far is contradicted: start afresh
+            if keep is None:
+                # The lower hull's support line under the middle of the window ignores minima that a stall
+                # lifted; the minima near it are the inliers.
+                slope, icpt = _support_line(_lower_hull(xs, ys), sum(xs) / len(xs))
+                keep = [(x, y) for x, y in zip(xs, ys) if y - (icpt + slope * x) <= self.INLIER]
+            if len(keep) >= 2:
+                # The least-squares line through the inlying minima averages their noise.
                 mx, my, slope = _line([k[0] for k in keep], [k[1] for k in keep])
                 icpt = my - slope * mx
             self.drift = slope
             self.origin = newest[1]
             self.offset = icpt + slope * self.origin
+            self.fitted = True
         else:
             # Too short to see the drift (which can be thousands of ppm): trust only the newest minima.
             self.drift = 0.0

@@ -24,6 +24,7 @@ from lidar_sweep.servo_link import FrameDecoder, LogLine, SampleStamper, sweep_c
 SWEEP_KEYS = ("min_deg", "max_deg", "speed_dps", "accel_dps2", "rate_hz", "center_us", "us_per_deg")
 READ_TIMEOUT = 0.01       # s: reads return this often at least, so reads are timed closely
 SILENCE_TIMEOUT = 2.0     # s without a frame: the device is gone or wedged; reopen
+STATUS_FIRST, STATUS_EVERY = 10.0, 300.0  # s: when to log the clock estimate and frame losses
 
 
 class ParameterError(ValueError):
@@ -118,8 +119,16 @@ class ServoBridge:
         if self.p["sweep_command"]:
             self.command(self.p["sweep_command"])
         last_frame = time.monotonic()
+        next_status = last_frame + STATUS_FIRST
         got_any = False
         while not is_shutdown():
+            if time.monotonic() > next_status and stamper.estimator.ready:
+                next_status = time.monotonic() + STATUS_EVERY
+                level = "warn" if stamper.missed or decoder.bad_frames else "info"
+                # drift is d(host - device)/d(device): a device clock running fast makes it negative.
+                fast_ppm = (1.0 / (1.0 + stamper.estimator.drift) - 1.0) * 1e6
+                self.log[level](f"servo_bridge: device clock {fast_ppm:+.0f} ppm against the host; "
+                                f"{stamper.missed} frames missed, {decoder.bad_frames} corrupt")
             self._send_pending()
             data = self.port.read(max(1, self.port.in_waiting))
             now = time.time()  # rospy's clock (wall time) in a normal system
