@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from lidar_sweep import timing
 from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.cloud import Cloud, empty_cloud
 
@@ -15,18 +16,23 @@ from lidar_sweep.cloud import Cloud, empty_cloud
 DEFAULT_REORDER_WINDOW = 0.0
 DEFAULT_HOLD_TIME = 1.0        # s of newer scans after which a scan still without angles is given up
 DEFAULT_JUMP_BACK = 1.0        # s a stamp must go back by to count as a time jump (a looping bag, a restart)
+# s of scans projected together when no pass can complete (a pass end is always processed at once): one
+# call for many scans costs a fraction per scan of one call per scan, and holding 2 s of scans costs nothing.
+DEFAULT_PROCESS_PERIOD = 2.0
 
 
 class LiveAssembler(SweepAssembler):
     """SweepAssembler as the live node runs it (streaming, the one implementation of timing and geometry).
 
-    Two live-only behaviours, both on top of the core's own code:
+    Three live-only behaviours, all on top of the core's own code:
 
     - ``on_piece(cloud)`` is called with the points of every scan batch as they are projected, for the
       rolling window (the core itself only hands out whole passes).
     - A pass is published once a scan whose *last* beam lies ``reorder_window`` past its end has arrived
       (the core counts from a scan's first beam, right for a recording; live, that would hold every cloud one
       more scan period). Scans still waiting for their angles hold the pass back as before.
+    - ``add_scans`` only collects; the core gets the scans together at ``process()``, which the node calls
+      when ``should_process`` says so (a pass may complete, or ``period`` s of scans came).
     """
 
     def __init__(self, config, on_piece=None, reorder_window=DEFAULT_REORDER_WINDOW,
@@ -34,10 +40,43 @@ class LiveAssembler(SweepAssembler):
         super().__init__(config, hold_time=hold_time, angle_history=angle_history, reorder_window=reorder_window)
         self.on_piece = on_piece
 
+    def reset(self):
+        super().reset()
+        self._incoming = []          # scans added since the last process(), handed to the core together
+        self._incoming_newest = -math.inf
+        self._last_processed = -math.inf
+
+    def should_process(self, period):
+        """Whether a process() call now is worth it: the pass being collected can complete, or scans ``period``
+        s newer than at the last call came. Projecting many scans at once costs a fraction per scan of
+        projecting them one by one (the per-call overhead of the vectorised code dominates a single scan)."""
+        if self.pass_end_known:
+            return True
+        newest = self._incoming_newest
+        return not newest - period < self._last_processed <= newest
+
     def add_scans(self, batch):
-        super().add_scans(batch)
-        # Scans arrive after their last beam: the arrival front is the newest scan's end, not its start.
-        self._newest_scan_start = self._newest_scan_end
+        """Scans are only collected here; the core sees them, all together, at the next process()."""
+        if batch.size:
+            self._incoming.append(batch)
+            self._incoming_newest = max(self._incoming_newest, float(batch.stamp.max()))
+
+    def _flush(self):
+        if self._incoming:
+            batch = self._incoming[0] if len(self._incoming) == 1 else timing.ScanBatch.concatenate(self._incoming)
+            self._incoming = []
+            super().add_scans(batch)
+            # Scans arrive after their last beam: the arrival front is the newest scan's end, not its start.
+            self._newest_scan_start = self._newest_scan_end
+
+    def process(self, final=False):
+        self._flush()
+        self._last_processed = self._incoming_newest
+        return super().process(final)
+
+    @property
+    def pending_scans(self):
+        return super().pending_scans + sum(b.size for b in self._incoming)
 
     def _project(self, batch):
         if self.on_piece is None:
@@ -48,6 +87,16 @@ class LiveAssembler(SweepAssembler):
             for piece in pieces[before.get(index, 0):]:
                 self.on_piece(piece)
         return None
+
+    @property
+    def newest_scan_end(self):
+        """Time of the newest beam of any scan processed (−inf before the first)."""
+        return self._newest_scan_end
+
+    @property
+    def pass_end_known(self):
+        """The reversal ending the pass being collected has been found: processing now may complete it."""
+        return len(self.reversals) > self._next_pass
 
     def unpublished_since(self):
         """Time of the reversal that opened the pass being collected (−inf before the first)."""
@@ -176,4 +225,4 @@ def timing_summary(samples):
 
 
 __all__ = ("LiveAssembler", "RollingWindow", "RateMeter", "JumpDetector", "PeriodMeter", "timing_summary",
-           "DEFAULT_REORDER_WINDOW", "DEFAULT_HOLD_TIME", "DEFAULT_JUMP_BACK")
+           "DEFAULT_REORDER_WINDOW", "DEFAULT_HOLD_TIME", "DEFAULT_JUMP_BACK", "DEFAULT_PROCESS_PERIOD")

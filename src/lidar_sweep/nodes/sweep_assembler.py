@@ -18,6 +18,9 @@ into the node's namespace) and, for the node only:
   ~publish_tf (true)             broadcast sweep base -> laser frame from the servo angle
   ~laser_frame ("laser")         child frame of that transform until a scan names its own frame
   ~reorder_window (s, 0)         how far scans may arrive out of order (adds as much latency)
+  ~process_period (s, 2)         project held scans at least this often (and whenever a pass can complete,
+                                 and at ~live_rate for the rolling cloud): projecting many scans at once is
+                                 several times cheaper per scan than one by one
   ~hold_time (s, 1)              newer scans after which a scan still lacking angles is given up
   ~jump_threshold (s, 1)         how far a stamp must go back to count as time jumping backwards
   ~max_pass_time (s, 120)        a pass still open after this long (servo stopped) is published and restarted
@@ -31,7 +34,14 @@ import time
 import numpy as np
 
 from lidar_sweep import config as configuration
-from lidar_sweep.live import JumpDetector, LiveAssembler, PeriodMeter, RateMeter, RollingWindow
+from lidar_sweep.live import (
+    DEFAULT_PROCESS_PERIOD,
+    JumpDetector,
+    LiveAssembler,
+    PeriodMeter,
+    RateMeter,
+    RollingWindow,
+)
 from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
 
 # Per-message timings kept for diagnostics (and the bench).
@@ -89,6 +99,7 @@ class NodeParams:
         self.jump_threshold = number("jump_threshold", 1.0, 0.01)
         self.max_pass_time = number("max_pass_time", 120.0, 1.0)
         self.diagnostic_period = number("diagnostic_period", 1.0, 0.05)
+        self.process_period = number("process_period", DEFAULT_PROCESS_PERIOD, 0.0)
 
 
 class SweepAssemblerNode:
@@ -135,11 +146,13 @@ class SweepAssemblerNode:
         self.obstacle_pub = rospy.Publisher("sweep/obstacle_scan", LaserScan, queue_size=5)
         self.tf = tf2_ros.TransformBroadcaster() if params.publish_tf else None
         self._setup_diagnostics()
-        # Large buffers: the callbacks are quick, but a busy machine must not make rospy drop messages.
+        # Large buffers: the callbacks are quick, but a busy machine must not make rospy drop messages. Scans
+        # are deserialised straight into NumPy arrays (rospy.numpy_msg), not into tuples of Python floats.
+        from rospy.numpy_msg import numpy_msg
         self.angle_sub = rospy.Subscriber("servo/angle", ServoAngle, self.on_angle, queue_size=500,
                                           tcp_nodelay=True)
-        self.scan_sub = rospy.Subscriber("scan", LaserScan, self.on_scan, queue_size=50, buff_size=1 << 20,
-                                         tcp_nodelay=True)
+        self.scan_sub = rospy.Subscriber("scan", numpy_msg(LaserScan), self.on_scan, queue_size=50,
+                                         buff_size=1 << 20, tcp_nodelay=True)
 
     # --- input -------------------------------------------------------------------------------------------
     def on_angle(self, msg):
@@ -153,7 +166,7 @@ class SweepAssemblerNode:
             self.assembler.add_angles(np.array([stamp]), np.array([angle]))
             if self.tf is not None and stamp > self.last_tf_stamp and math.isfinite(angle):
                 self._broadcast_tf(stamp, angle)
-            if self.assembler.pending_scans:
+            if self.assembler.pending_scans and self.assembler.pass_end_known:
                 self._process()
 
     def on_scan(self, msg):
@@ -173,11 +186,18 @@ class SweepAssemblerNode:
                 self.rospy.loginfo("laser frame is %s (from the scans)", msg.header.frame_id)
                 self.laser_frame = msg.header.frame_id
             self.assembler.add_scans(batch)
-            published = self._process()
+            published = self._process() if self._due() else 0.0
             elapsed = time.perf_counter() - started - published
             _keep(self.scan_seconds, elapsed)
 
     # --- processing --------------------------------------------------------------------------------------
+    def _due(self):
+        """Whether to project now: a pass may complete, the rolling cloud is due, or ~process_period passed."""
+        period = self.params.process_period
+        if self.rolling is not None:
+            period = min(period, 1.0 / self.params.live_rate)
+        return self.assembler.should_process(period)
+
     def _process(self):
         """Project what is ready and publish what completed; returns the seconds spent publishing."""
         spent = 0.0
@@ -204,7 +224,7 @@ class SweepAssemblerNode:
 
     def _pass_too_long(self):
         opened = self.assembler.unpublished_since()
-        newest = self.assembler._newest_scan_end
+        newest = self.assembler.newest_scan_end
         return math.isfinite(opened) and newest - opened > self.params.max_pass_time
 
     def _publish_pass(self, sweep_pass):
