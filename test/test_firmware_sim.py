@@ -70,9 +70,10 @@ def test_bridge_reported_the_absent_port_then_connected(run):
 def test_published_angles_match_the_measured_pulses(run):
     _, truth, stamps, angles = run
     c = compare(truth, stamps, angles, start=stamps[0] + 3.0)
-    assert c["unmatched"] == 0
+    lag = f"simulation behind wall clock by {truth.max_lag_s * 1e3:.1f} ms at worst"
+    assert c["unmatched"] == 0, lag
     assert c["matched"] > 800
-    assert max(abs(e) for e in c["angle_err"]) <= 1e-4
+    assert max(abs(e) for e in c["angle_err"]) <= 1e-4, lag
 
 
 def test_timestamps_match_the_pulse_edges(run):
