@@ -53,8 +53,8 @@ SCALE = {"lag": 1e-3, "offset_radial": 1e-3, "offset_normal": 1e-3, "plane_tilt"
          "bearing_offset": math.radians(0.01)}
 DESCRIPTION = {
     "lag": "servo lag",
-    "offset_radial": "laser offset across the axis, in the scan plane",
-    "offset_normal": "laser offset across the axis, along the scan plane's normal",
+    "offset_radial": "laser offset across the axis, in the scan plane",  # + along the laser's x axis
+    "offset_normal": "laser offset across the axis, along the scan plane's normal",  # + along laser z
     "plane_tilt": "beam-plane tilt against the servo axis",
     "bearing_offset": "bearing offset (rotation of the scan within its plane)",
 }
@@ -315,27 +315,29 @@ def correspondence_residuals(recording, rig, corr):
 
 
 def find_planes(points, max_planes=8, threshold=0.03, min_fraction=0.03, seed=0):
-    """Index arrays (into ``points``) of the large planes, largest first, by Open3D's RANSAC segmentation
-    applied repeatedly to what is left."""
+    """(index arrays into ``points``, plane models (a, b, c, d) with unit normals) of the large planes,
+    largest first, by Open3D's RANSAC segmentation applied repeatedly to what is left."""
     import open3d as o3d
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     finite = np.flatnonzero(np.isfinite(points[:, 0]))
     remaining = finite
-    planes = []
+    planes, models = [], []
     minimum = max(200, int(min_fraction * finite.size))
     o3d.utility.random.seed(seed)
     for _ in range(max_planes):
         if remaining.size < minimum:
             break
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
-        _, inliers = cloud.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=250)
+        model, inliers = cloud.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=250)
         inliers = np.asarray(inliers, dtype=np.int64)
         if inliers.size < minimum:
             break
+        model = np.asarray(model, dtype=np.float64)
         planes.append(remaining[inliers])
+        models.append(model / np.linalg.norm(model[:3]))
         remaining = np.delete(remaining, inliers)
-    return planes
+    return planes, models
 
 
 def plane_residuals(recording, rig, members):
@@ -355,7 +357,10 @@ def plane_residuals(recording, rig, members):
             continue
         centroid = p[finite].mean(axis=0)
         _, vectors = np.linalg.eigh(np.cov((p[finite] - centroid).T))
-        out.append((p - centroid) @ vectors[:, 0])
+        # eigh's sign is arbitrary: orient the normal away from the sensor, or a residual could flip sign
+        # between two nearby parameter values (and the Jacobian with it).
+        normal = vectors[:, 0] if vectors[:, 0] @ centroid >= 0 else -vectors[:, 0]
+        out.append((p - centroid) @ normal)
     return np.nan_to_num(np.concatenate(out), nan=0.0)
 
 
@@ -400,7 +405,7 @@ class Calibrator:
     """Runs the estimation on one Recording. ``work_beams``: beams sampled for the clouds the neighbourhoods
     come from; ``queries``: residuals per direction per solve."""
 
-    def __init__(self, recording, config, work_beams=120000, queries=3000, plane_points=1500, seed=0,
+    def __init__(self, recording, config, work_beams=120000, queries=3000, plane_points=4000, seed=0,
                  log=None, lag_range=(-0.1, 0.4)):
         self.recording = recording
         self.config = config
@@ -464,14 +469,26 @@ class Calibrator:
                                    np.zeros((0, 3)))
         return Correspondences(*(np.concatenate([p[i] for p in parts]) for i in range(3)))
 
-    def plane_members(self, rig):
+    def plane_members(self, rig, threshold=0.03):
+        """Beams of each large plane of the cloud at ``rig`` (at most ``plane_points`` each, sampled). The
+        planes are found by RANSAC on a sample; their members are then every work beam within
+        ``threshold`` of the plane (each beam in the first plane that takes it)."""
         points, _ = project(self.recording, rig, self.work)
         rng = np.random.default_rng(self.seed + 7)
         sample = rng.choice(self.work.size, min(15000, self.work.size), replace=False)
-        planes = find_planes(points[sample], seed=self.seed)
+        _, models = find_planes(points[sample], threshold=threshold, seed=self.seed)
+        free = np.isfinite(points[:, 0])
         members = []
-        for plane in planes:
-            beams = self.work[sample[plane]]
+        for model in models:
+            near = free & (np.abs(points @ model[:3] + model[3]) < threshold)
+            free &= ~near
+            # A plane must be a plane: spread in two directions (its normal well defined), thin in the third.
+            if near.sum() < 200:
+                continue
+            eigenvalues = np.linalg.eigvalsh(np.cov(points[near].T))
+            if eigenvalues[1] < 0.3 ** 2 or eigenvalues[0] > 0.05 * eigenvalues[1]:
+                continue
+            beams = self.work[near]
             if beams.size > self.plane_points:
                 beams = rng.choice(beams, self.plane_points, replace=False)
             members.append(np.sort(beams))

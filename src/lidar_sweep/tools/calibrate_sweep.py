@@ -178,7 +178,7 @@ def yaml_text(result, config, overrides, args, recording):
     lines.append("#   servo_zero      %s" % (
         "%.4f deg (%s%s)" % (math.degrees(zero.value), zero.note,
                              ", +/- %.4f deg" % math.degrees(zero.sigma) if zero.sigma else "")
-        if zero.estimated else "kept as given: %s" % zero.note))
+        if zero.estimated else "%s (see --servo-zero-from)" % zero.note))
     lines.append("# The offset along the servo axis and any rotation about it cannot be seen in a recording "
                  "(they move the whole cloud): kept from the start configuration.")
     for warning in result.warnings:
