@@ -293,3 +293,13 @@ def test_valid_packets_with_absurd_fields_never_raise():
         assert driver.parser.packets == len(data) // 47
         for scan in scans:
             assert 0.025 < scan.scan_time < 1.0 and len(scan.ranges) > 0
+
+
+def test_emitter_refuses_counter_clockwise_revolutions():
+    """The rig simulator's own Revolution lays beams out counter-clockwise in time (as the manufacturer's
+    driver publishes them); an LD19 cannot send that, so the emitter says so instead of sending nonsense."""
+    from lidar_sweep import geometry, scene, sim
+    rig = sim.RigSimulator(scene.load_scene("room"), geometry.Mount.preset("perpendicular"))
+    with pytest.raises(ValueError, match="clockwise_revolutions"):
+        list(stream.packets_from_revolutions(rig.revolutions(0.5, t0=1000.0)))
+    assert list(stream.packets_from_revolutions(stream.clockwise_revolutions(rig, 0.5, t0=1000.0)))

@@ -60,10 +60,22 @@ def beams_to_packet_fields(times, bearings, ranges, intensities, sensor_clock_of
     return data, times[:, -1] + PACKET_TX_TIME
 
 
+def _check_clockwise(rev):
+    """The LD19 turns clockwise: its REP-103 bearings must decrease with time, or no real stream is possible."""
+    bearings = np.asarray(rev.bearings, dtype=np.float64)
+    if bearings.size > 1:
+        steps = np.mod(bearings[1:] - bearings[:-1] + np.pi, 2 * np.pi) - np.pi
+        if np.median(steps) > 0:
+            raise ValueError("revolution bearings increase with time (counter-clockwise), but the LD19 turns "
+                             "clockwise, so no real byte stream has them; for lidar_sweep.sim.RigSimulator use "
+                             "ld19_stream.clockwise_revolutions(rig, duration)")
+
+
 def packets_from_revolutions(revolutions, sensor_clock_offset=12345.678):
     """Yield (completion time, packet bytes) for a (possibly endless) iterable of revolutions."""
     carry = [np.zeros(0)] * 4
     for rev in revolutions:
+        _check_clockwise(rev)
         fields = [np.concatenate((c, np.asarray(f, dtype=np.float64))) for c, f in
                   zip(carry, (rev.times, rev.bearings, rev.ranges, rev.intensities))]
         usable = (len(fields[0]) // POINTS_PER_PACKET) * POINTS_PER_PACKET
