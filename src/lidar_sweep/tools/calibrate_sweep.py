@@ -26,7 +26,14 @@ What is estimated. The servo lag always (it is what makes the forward and the ba
 with --estimate auto (the default), the laser's offset across the servo axis (two components: in the scan
 plane, and along its normal), the beam plane's tilt against the axis and the bearing offset (the scan turned
 within its plane): each is kept at its starting value, with a warning, when its uncertainty shows the
-recording does not constrain it (too few sweeps, too few planar surfaces).
+recording does not constrain it (too few sweeps, too few planar surfaces): one sigma above 2 ms (lag), 3 mm
+(offsets) or 0.2 deg (tilts).
+
+How. The bag is read once; every estimate re-projects its beams through the package's one geometry and
+timing. Residuals: each sampled forward-pass point against the local plane of the backward passes' points
+around it and vice versa (SciPy cKDTree neighbourhoods, PCA normals), and every sampled point of the large
+planes (walls, floor, ceiling: Open3D RANSAC) against the plane refitted to them; scipy least_squares over the
+parameters, correspondences renewed between solves, outliers trimmed at three robust sigmas.
 
 Not observable. A rotation of the whole cloud about the servo axis (the servo zero, or a mounting yaw about
 the axis) and a shift along the axis leave every sweep consistent with every other, so no recording can
@@ -36,7 +43,8 @@ sweep") or level-floor (the floor is horizontal in the sweep base frame; this co
 the servo axis is horizontal, i.e. the parallel mount).
 
 Uncertainties are one sigma: the formal covariance s^2 (J^T J)^-1 of the point-to-plane least squares at the
-solution (s^2 the residual variance), times 3 because neighbouring residuals share points.
+solution (J by finite differences, s^2 the residual variance), times 3 because neighbouring residuals share
+points and are not independent (on simulated recordings the errors stay within these sigmas).
 
 Exit status: 0 success (also when a parameter had to be kept: see the warnings), 2 bad arguments or
 unreadable input."""
