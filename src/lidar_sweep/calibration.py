@@ -268,7 +268,6 @@ def find_correspondences(recording, rig, query, candidates, k=16, radius=0.25, m
     if query.size == 0 or candidates.size < k:
         return empty
     tree = cKDTree(c_points)
-    # Radius grows with range: beams and scan lines spread apart with distance.
     distance, index = tree.query(q_points, k=k, distance_upper_bound=radius)
     found = np.isfinite(distance)
     index = np.where(found, index, 0)
