@@ -33,7 +33,7 @@ class Processes:
         proc.log_file.flush()
         return proc.log_path.read_text(errors="replace")
 
-    def stop(self, proc, sig=signal.SIGINT, timeout=15):
+    def stop(self, proc, sig=signal.SIGINT, timeout=40):
         """Ask a process group to end (SIGINT lets rosbag record close its bag), then kill it."""
         if proc.poll() is None:
             try:
@@ -131,8 +131,19 @@ def record_argv(path, topics, name):
 
 
 def read_recording(path, topic):
-    """[(receive time s, message)] on ``topic`` of a bag rosbag record wrote."""
+    """[(receive time s, message)] on ``topic`` of a bag rosbag record wrote (a recorder that was killed
+    before it closed its bag leaves it .active: reindexed then)."""
     import rosbag
+    path = Path(path)
+    active = Path(str(path) + ".active")
+    if not path.exists() and active.exists():
+        folder = path.parent / "reindexed"
+        folder.mkdir(exist_ok=True)
+        subprocess.run(["rosbag", "reindex", "--output-dir", str(folder), str(active)], timeout=60,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        reindexed = folder / active.name
+        if reindexed.exists():
+            reindexed.replace(path)
     with rosbag.Bag(str(path)) as bag:
         return [(t.to_sec(), msg) for _, msg, t in bag.read_messages(topics=[topic])]
 
