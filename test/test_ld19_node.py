@@ -13,10 +13,11 @@ import time
 
 import numpy as np
 import pytest
-from conftest import REPO
-from test_ld19_scan import ANGLE_TOL, RANGE_TOL, Truth, check_native_scans
 
 from lidar_sweep import ld19_stream as stream
+
+from conftest import REPO
+from test_ld19_scan import ANGLE_TOL, RANGE_TOL, Truth, check_native_scans
 
 RECORDER = r'''
 import json, sys, time
