@@ -124,6 +124,16 @@ class PacketBatch:
     def __len__(self):
         return self.speed.shape[0]
 
+    @classmethod
+    def concatenate(cls, batches):
+        """One batch of the packets of several, in order."""
+        if len(batches) == 1:
+            return batches[0]
+        joined = cls.__new__(cls)
+        for name in cls.__slots__:
+            setattr(joined, name, np.concatenate([getattr(b, name) for b in batches]))
+        return joined
+
     def point_angles(self):
         """(K, 12) sensor angles of the points, spread evenly from start to end angle, wrapping at 360."""
         span = np.mod(self.end_angle - self.start_angle, 360.0)
@@ -159,7 +169,7 @@ class Ld19Parser:
             self._buf = buf
             return self._batch(np.zeros(0, PACKET_DTYPE), np.zeros(0, dtype=np.int64), t_recv, n)
         raw = np.frombuffer(buf, dtype=np.uint8)
-        starts = np.flatnonzero((raw[:-1] == HEADER) & (raw[1:] == VER_LEN))
+        starts = ((raw[:-1] == HEADER) & (raw[1:] == VER_LEN)).nonzero()[0]
         complete = starts[starts <= n - PACKET_LEN]
         rows = raw[complete[:, None] + _PACKET_OFFSETS]
         packets = rows.view(PACKET_DTYPE).reshape(-1)
@@ -250,11 +260,9 @@ class SensorClock:
         steps[0] = 0 if self._last_ms is None else ts[0] - self._last_ms
         steps[1:] = ts[1:] - ts[:-1]
         steps %= TIMESTAMP_WRAP_MS
-        if steps.any():
-            self._stuck = ts.size - 1 - int(np.flatnonzero(steps)[-1])
-        else:
-            self._stuck += ts.size
-        sensor_s = self._sensor_s + np.cumsum(steps) * 0.001
+        moved = steps.nonzero()[0]
+        self._stuck = ts.size - 1 - int(moved[-1]) if moved.size else self._stuck + ts.size
+        sensor_s = self._sensor_s + steps.cumsum() * 0.001
         self._last_ms = int(ts[-1])
         self._sensor_s = float(sensor_s[-1])
         return sensor_s
@@ -314,6 +322,7 @@ class RevolutionAssembler:
         self.reset()
 
     def reset(self):
+        self._queue, self._queued, self._queue_last = [], 0, None
         self._prev_start = None  # unwrapped start angle of the last packet
         self._rev = None         # index of the revolution being collected
         self._last_theta = None  # unwrapped angle of the last point before the current revolution
@@ -326,15 +335,31 @@ class RevolutionAssembler:
     PACKET_FIELDS = ("first", "last", "sensor", "host", "step", "speed")
     _FRACTIONS = np.arange(POINTS_PER_PACKET) / (POINTS_PER_PACKET - 1.0)
 
+    QUEUE_LIMIT = 64  # packets held back before they are unwrapped anyway (a turn is ~38 at 10 Hz)
+
     def push(self, batch, sensor_s, tx_host, use_sensor=True):
         """Add a PacketBatch; returns the revolutions it completed.
 
         sensor_s: each packet's continuous sensor time (s, from self.clock.unwrap); tx_host: the host's upper
         bound for its transmit start; use_sensor False times packets by tx_host alone."""
         self._use_sensor = use_sensor
-        k = len(batch)
-        if k == 0:
+        if len(batch) == 0:
             return []
+        # Most reads end no revolution: queue them with three cheap checks and do the work once a turn.
+        start, end = batch.start_angle, batch.end_angle
+        wraps = (bool((end < start).any()) or bool((start[1:] < start[:-1]).any())
+                 or (self._queue_last is not None and start[0] < self._queue_last))
+        self._queue_last = float(start[-1])
+        self._queue.append((batch, sensor_s, tx_host))
+        self._queued += len(batch)
+        if not wraps and self._queued < self.QUEUE_LIMIT:
+            return []
+        queue, self._queue, self._queued = self._queue, [], 0
+        return self._add(PacketBatch.concatenate([q[0] for q in queue]),
+                         np.concatenate([q[1] for q in queue]), np.concatenate([q[2] for q in queue]))
+
+    def _add(self, batch, sensor_s, tx_host):
+        k = len(batch)
         raw_start = batch.start_angle
         span = np.mod(batch.end_angle - raw_start, 360.0)
         # Unwrap start angles: a step is taken as forward unless it goes back by more than half a turn.
@@ -342,7 +367,7 @@ class RevolutionAssembler:
         steps[0] = 0.0 if self._prev_start is None else raw_start[0] - self._prev_start
         steps[1:] = raw_start[1:] - raw_start[:-1]
         steps = np.mod(steps + 180.0, 360.0) - 180.0
-        start = (raw_start[0] if self._prev_start is None else self._prev_start) + np.cumsum(steps)
+        start = (raw_start[0] if self._prev_start is None else self._prev_start) + steps.cumsum()
         last = start + span
         self._prev_start = float(start[-1])
         self._max_theta = float(last[-1])
