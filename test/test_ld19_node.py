@@ -332,3 +332,44 @@ def test_real_recording_is_reproduced(rig, real_bag):
         np.testing.assert_array_equal(s.intensities[lit], e["intensities"][lit])
         assert s.scan_time == pytest.approx(e["scan_time"], abs=0.001)
     assert np.mean([np.mean(s.ranges == 0) for s in scans]) > 0.001  # its zero readings survive as 0.0
+
+
+class CorruptingPort:
+    """Passes packets to a port, flipping one bit in every `every`-th (a noisy line)."""
+
+    def __init__(self, port, every):
+        self.port, self.every, self.count = port, every, 0
+
+    def write(self, data):
+        self.count += 1
+        if self.count % self.every == 0:
+            data = bytearray(data)
+            data[10] ^= 0x10
+            data = bytes(data)
+        return self.port.write(data)
+
+
+def test_noisy_line_holes_scans_and_reports_crc_errors(rig):
+    revs = list(stream.synthetic_revolutions(time.time() + 2.0, duration=5.0, seed=7))
+    truth = Truth(revs)
+    rig.start_node()
+    emitter = stream.Ld19Emitter(revs, CorruptingPort(rig.port, 40))
+    emitter.start()
+    rig.emitters.append(emitter)
+    wait_for(lambda: not emitter.is_alive(), 15.0)
+    streamed = time.time()
+    scans = wait_for(lambda: len(rig.scans()) >= len(revs) - 6 and rig.scans(), 3.0) or rig.scans()
+    assert len(scans) >= 30, rig.node_log()
+    # A lost packet is a hole of 12 NaN beams; the beams around it stay where they were measured.
+    check_native_scans_with_holes = [np.count_nonzero(np.isnan(s.ranges) & ~np.isnan(truth.ranges[truth.match(s)[0]]))
+                                     for s in scans]
+    assert sum(n >= 12 for n in check_native_scans_with_holes) >= len(scans) // 2
+    for s in scans:
+        best, angle_err, time_err = truth.match(s)
+        assert len(s.ranges) == 450 and angle_err.max() < ANGLE_TOL and time_err.max() < 0.002
+        got = ~np.isnan(s.ranges)
+        assert np.max(np.abs(s.ranges[got] - truth.ranges[best][got])) <= RANGE_TOL
+    diags = [d for d in rig.diagnostics() if d["recv"] < streamed - 1.2 and d["values"].get("CRC errors (1/s)")]
+    assert diags and float(diags[-1]["values"]["CRC errors (1/s)"]) > 5
+    assert float(diags[-1]["values"]["CRC error share (%)"]) == pytest.approx(2.5, abs=1.0)
+    assert diags[-1]["level"] == 1 and "CRC" in diags[-1]["message"]  # WARN: more than 1 % lost

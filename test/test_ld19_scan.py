@@ -53,8 +53,10 @@ class Truth:
         return best, angle_err, np.abs(self.times[best] - times)
 
 
-def check_native_scans(scans, truth, time_tol):
-    """Every beam of every native scan is one truth beam: right bearing, range and time; none lost."""
+def check_native_scans(scans, truth, time_tol, holes=False):
+    """Every beam of every native scan is one truth beam: right bearing, range and time; none lost.
+
+    holes: packets were lost, so beams may read NaN where the truth has a range (but never the reverse)."""
     assert scans
     used = []
     for scan in scans:
@@ -62,7 +64,10 @@ def check_native_scans(scans, truth, time_tol):
         assert angle_err.max() < ANGLE_TOL
         assert time_err.max() < time_tol
         r, expected = scan.ranges, truth.ranges[best]
-        assert np.array_equal(np.isnan(r), np.isnan(expected))
+        if holes:
+            assert np.all(np.isnan(r)[np.isnan(expected)])
+        else:
+            assert np.array_equal(np.isnan(r), np.isnan(expected))
         finite = ~np.isnan(r)
         assert np.max(np.abs(r[finite] - expected[finite])) <= RANGE_TOL
         used.append(best)
@@ -303,3 +308,18 @@ def test_emitter_refuses_counter_clockwise_revolutions():
     with pytest.raises(ValueError, match="clockwise_revolutions"):
         list(stream.packets_from_revolutions(rig.revolutions(0.5, t0=1000.0)))
     assert list(stream.packets_from_revolutions(stream.clockwise_revolutions(rig, 0.5, t0=1000.0)))
+
+
+def test_packets_lost_at_a_revolutions_edges_keep_the_beam_count():
+    revs = revolutions(1.5)
+    packets = list(stream.packets_from_revolutions(revs))
+    truth = Truth(revs)
+    starts = ld19.Ld19Parser().feed(b"".join(p for _, p in packets)).start_angle
+    wrap = int(np.flatnonzero(np.diff(starts) < 0)[5]) + 1   # a packet starting just after a wrap, mid-stream
+    for lost in (wrap - 2, wrap - 1, wrap, wrap + 1):      # before, straddling (its start before 360), after
+        scans = deliver(packets[:lost] + packets[lost + 1:], ld19.Ld19Driver(), seed=lost)
+        assert all(len(s.ranges) == 450 for s in scans), (lost, [len(s.ranges) for s in scans])
+        check_native_scans(scans, truth, time_tol=0.002, holes=True)
+        lost_beams = sum(np.count_nonzero(np.isnan(s.ranges) & ~np.isnan(truth.ranges[truth.match(s)[0]]))
+                         for s in scans)
+        assert 6 <= lost_beams <= 12  # 12 points a packet, some of which may have been no-returns anyway

@@ -291,13 +291,18 @@ class Revolution:
 
     theta: (n,) sensor angles (deg, clockwise, within [0, 360), increasing); distance (mm), intensity: (n,);
     time_at(theta) = t0 + seconds_per_degree * theta gives the host time at which the sensor pointed at theta;
-    step: the sensor's angular step between points (deg); packets: number of packets it came from."""
+    step: the sensor's angular step between points (deg); packets: number of packets it came from;
+    before, after: angles of the neighbouring revolutions' nearest points on the same scale (< 0 and >= 360),
+    which bound any points lost at its edges."""
 
-    __slots__ = ("distance", "intensity", "packets", "seconds_per_degree", "step", "t0", "theta")
+    __slots__ = ("after", "before", "distance", "intensity", "packets", "seconds_per_degree", "step", "t0",
+                 "theta")
 
-    def __init__(self, theta, distance, intensity, t0, seconds_per_degree, step, packets):
+    def __init__(self, theta, distance, intensity, t0, seconds_per_degree, step, packets, before=-math.inf,
+                 after=math.inf):
         self.theta, self.distance, self.intensity = theta, distance, intensity
         self.t0, self.seconds_per_degree, self.step, self.packets = t0, seconds_per_degree, step, packets
+        self.before, self.after = before, after
 
     def time_at(self, theta):
         return self.t0 + self.seconds_per_degree * np.asarray(theta)
@@ -414,6 +419,8 @@ class RevolutionAssembler:
                                     [self._theta[after][0]]))
             if np.max(edges[1:] - edges[:-1]) > self.max_hole:
                 result = None  # begun before we saw it, or with a hole too long to leave as NaN
+            elif result is not None:
+                result.before, result.after = float(edges[0]) - lo, float(edges[-1]) - lo
         if result is None:
             self.dropped += 1
         before_next = self._theta[~after]
@@ -554,6 +561,12 @@ def revolution_to_scan(rev, bins=0, direction="ccw", crop_windows=(), range_min=
         n = rev.theta.size + int(np.sum(np.rint(gaps[holes] / step) - 1))
         if n > 1:
             step = float(rev.theta[-1] - theta0) / (n - 1)  # the mean spacing keeps the grid on the points
+        # Points lost at the edges: grid places inside this turn, and clear of the neighbours' points.
+        lead = max(0, min(math.floor(theta0 / step + 1e-6), math.floor((theta0 - rev.before) / step - 0.5)))
+        last = float(rev.theta[-1])
+        trail = max(0, min(math.floor((360.0 - last) / step - 1e-6), math.floor((rev.after - last) / step - 0.5)))
+        theta0 -= lead * step
+        n += lead + trail
         slot = np.clip(np.rint((rev.theta - theta0) / step).astype(np.int64), 0, n - 1)
     out_r, out_i = _best_per_slot(slot, ranges, rev.intensity, n)
     # Sensor-order beam k looks at sensor angle theta0 + k*step, i.e. REP-103 bearing 360 - that.
