@@ -373,3 +373,22 @@ def test_noisy_line_holes_scans_and_reports_crc_errors(rig):
     assert diags and float(diags[-1]["values"]["CRC errors (1/s)"]) > 5
     assert float(diags[-1]["values"]["CRC error share (%)"]) == pytest.approx(2.5, abs=1.0)
     assert diags[-1]["level"] == 1 and "CRC" in diags[-1]["message"]  # WARN: more than 1 % lost
+
+
+def test_device_falling_silent_is_reported_and_recovers(rig):
+    rig.start_node()
+    first = rig.emit(stream.synthetic_revolutions(time.time() + 2.0, duration=3.0, seed=8))
+    assert wait_for(lambda: len(rig.scans()) >= 5, 15.0), rig.node_log()
+    wait_for(lambda: not first.is_alive(), 10.0)
+    t_silent = time.time()
+    silent = wait_for(lambda: [d for d in rig.diagnostics() if "silent" in d["message"] and d["level"] == 2], 6.0)
+    assert silent, rig.diagnostics()[-3:]
+    assert wait_for(lambda: "reopening the port" in rig.node_log(), 6.0)  # 3 s without a byte
+    assert not [s for s in rig.scans() if s.recv > t_silent + 0.3]
+    t_back = time.time()
+    revs = list(stream.synthetic_revolutions(t_back + 0.2, duration=3.0, seed=9))
+    rig.emit(revs)
+    back = wait_for(lambda: [s for s in rig.scans() if s.recv > t_back], 10.0)
+    assert back and all(s.stamp > t_back for s in back), rig.node_log()
+    check_native_scans(back, Truth(revs), time_tol=0.002)
+    assert rig.node.poll() is None and "Traceback" not in rig.node_log()

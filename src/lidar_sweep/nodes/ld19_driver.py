@@ -125,7 +125,8 @@ class Ld19Node:
             return None
         self._set_state(DiagnosticStatus.WARN, "port open, waiting for packets")
         rospy.loginfo("opened LD19 port %s at %d baud", self.params["port"], self.params["baud"])
-        self._last_complaint.clear()
+        for key in [k for k in self._last_complaint if k != "reopen"]:
+            del self._last_complaint[key]  # a new connection's troubles are news again
         return port
 
     def _read(self, port):
@@ -148,9 +149,8 @@ class Ld19Node:
                 last_packet = now
                 if silent:
                     rospy.loginfo("LD19 on %s: packets again", self.params["port"])
+                    self._set_state(DiagnosticStatus.WARN, "packets again, waiting for a whole revolution")
                     silent = False
-                if self.published:
-                    self._set_state(DiagnosticStatus.OK, "publishing")
             elif now - last_packet > self.params["silence_timeout"]:
                 if not silent:
                     silent = True
@@ -164,7 +164,8 @@ class Ld19Node:
                     rospy.logwarn("LD19 on %s: %s for %.1f s; publishing nothing until it recovers",
                                   self.params["port"], what, now - last_packet)
                 if now - last_byte > REOPEN_AFTER_SILENCE:
-                    rospy.logwarn("LD19 on %s: still silent, reopening the port", self.params["port"])
+                    self._complain("reopen", f"LD19 on {self.params['port']}: still silent, reopening the port "
+                                             "(and every few seconds while it stays silent)", rospy.logwarn)
                     return
             self.updater.update()
 
@@ -192,6 +193,8 @@ class Ld19Node:
         self.pub.publish(msg)
         self.published += 1
         self.last_beams = len(scan.ranges)
+        if self.state_level != DiagnosticStatus.OK:
+            self._set_state(DiagnosticStatus.OK, "publishing")
 
     def _wait(self, seconds):
         end = time.time() + seconds
