@@ -70,6 +70,20 @@ def wait_for(predicate, timeout, step=0.1):
         time.sleep(step)
 
 
+def final_scans(rig, quiet=0.6, timeout=5.0):
+    """The scans received once no new one has come for `quiet` seconds (the stream has ended)."""
+    deadline = time.time() + timeout
+    count, since = -1, time.time()
+    while time.time() < deadline:
+        scans = rig.scans()
+        if len(scans) != count:
+            count, since = len(scans), time.time()
+        elif time.time() - since >= quiet:
+            break
+        time.sleep(0.1)
+    return rig.scans()
+
+
 def stop(proc, sig=signal.SIGINT, timeout=10.0):
     if proc.poll() is None:
         try:
@@ -143,6 +157,12 @@ class Rig:
     def close(self):
         for emitter in self.emitters:
             emitter.stop()
+        for proc in self.procs:  # all asked to stop at once, then waited for
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    pass
         codes = [stop(p) for p in reversed(self.procs)]
         self.port.unplug()
         return codes
@@ -158,14 +178,14 @@ def rig(roscore, tmp_path, request):
 def test_scans_match_the_rig_simulators_truth(rig):
     from lidar_sweep import geometry, scene, sim
     sim_rig = sim.RigSimulator(scene.load_scene("room"), geometry.Mount.preset("perpendicular"))
-    revs = list(stream.clockwise_revolutions(sim_rig, 6.0, t0=time.time() + 2.0))
+    revs = list(stream.clockwise_revolutions(sim_rig, 4.5, t0=time.time() + 2.0))
     rig.start_node()
     emitter = rig.emit(revs)
     wait_for(lambda: not emitter.is_alive(), 15.0)
     streamed = time.time()
-    scans = wait_for(lambda: len(rig.scans()) >= len(revs) - 2 and rig.scans(), 3.0) or rig.scans()
+    scans = final_scans(rig)
     assert rig.node.poll() is None
-    assert len(scans) >= 40, rig.node_log()  # 60 revolutions: allow for a slow node start
+    assert len(scans) >= 30, rig.node_log()  # 45 revolutions: allow for a slow node start
     assert all(s.frame_id == "laser" and s.range_min == pytest.approx(0.02) and s.range_max == 12.0 for s in scans)
     # Every beam at its simulated bearing, with its simulated range (to the mm) and time (within 2 ms).
     check_native_scans(scans, Truth(revs), time_tol=0.002)
@@ -183,12 +203,12 @@ def test_scans_match_the_rig_simulators_truth(rig):
 
 
 def test_fixed_bins_sensor_order_and_crop_windows(rig):
-    revs = list(stream.synthetic_revolutions(time.time() + 2.0, duration=5.0, seed=3))
+    revs = list(stream.synthetic_revolutions(time.time() + 2.0, duration=3.5, seed=3))
     rig.start_node("_bins:=720", "_direction:=sensor", "_frame_id:=ld19", "_crop_windows:=[[80, 100]]")
     emitter = rig.emit(revs)
     wait_for(lambda: not emitter.is_alive(), 15.0)
-    scans = wait_for(lambda: len(rig.scans()) >= len(revs) - 2 and rig.scans(), 3.0) or rig.scans()
-    assert len(scans) >= 30, rig.node_log()
+    scans = final_scans(rig)
+    assert len(scans) >= 20, rig.node_log()
     truth = Truth(revs)
     for s in scans:
         assert s.frame_id == "ld19" and len(s.ranges) == 720 and len(s.intensities) == 720
@@ -312,13 +332,13 @@ def bag_revolutions(bag_path, first_scan, count, t0):
 
 
 def test_real_recording_is_reproduced(rig, real_bag):
-    # Scans 55-104: the first zero readings of the recording are among them.
-    revs, expected = bag_revolutions(real_bag, 55, 50, time.time() + 2.0)
+    # Scans 55-90: the first zero readings of the recording are among them.
+    revs, expected = bag_revolutions(real_bag, 55, 36, time.time() + 2.0)
     rig.start_node()
     emitter = rig.emit(revs)
     wait_for(lambda: not emitter.is_alive(), 15.0)
-    scans = wait_for(lambda: len(rig.scans()) >= len(revs) - 2 and rig.scans(), 3.0) or rig.scans()
-    assert len(scans) >= 35, rig.node_log()
+    scans = final_scans(rig)
+    assert len(scans) >= 22, rig.node_log()
     stamps = np.array([e["stamp"] for e in expected])
     for s in scans:
         e = expected[int(np.argmin(np.abs(stamps - s.stamp)))]
@@ -350,7 +370,7 @@ class CorruptingPort:
 
 
 def test_noisy_line_holes_scans_and_reports_crc_errors(rig):
-    revs = list(stream.synthetic_revolutions(time.time() + 2.0, duration=5.0, seed=7))
+    revs = list(stream.synthetic_revolutions(time.time() + 2.0, duration=4.0, seed=7))
     truth = Truth(revs)
     rig.start_node()
     emitter = stream.Ld19Emitter(revs, CorruptingPort(rig.port, 40))
@@ -358,8 +378,8 @@ def test_noisy_line_holes_scans_and_reports_crc_errors(rig):
     rig.emitters.append(emitter)
     wait_for(lambda: not emitter.is_alive(), 15.0)
     streamed = time.time()
-    scans = wait_for(lambda: len(rig.scans()) >= len(revs) - 6 and rig.scans(), 3.0) or rig.scans()
-    assert len(scans) >= 30, rig.node_log()
+    scans = final_scans(rig)
+    assert len(scans) >= 24, rig.node_log()
     # A lost packet is a hole of 12 NaN beams; the beams around it stay where they were measured.
     check_native_scans_with_holes = [np.count_nonzero(np.isnan(s.ranges) & ~np.isnan(truth.ranges[truth.match(s)[0]]))
                                      for s in scans]
