@@ -65,3 +65,28 @@ def batch_from_scan(scan):
     return ScanBatch(row(scan.header.stamp.to_sec()), np.array([count], dtype=np.int64), row(scan.angle_min),
                      row(scan.angle_increment), row(scan.time_increment), row(scan.scan_time), ranges,
                      intensities)
+
+
+# What the manufacturer's LD19 driver puts in every LaserScan (and the simulator copies).
+LD19_RANGE_MIN, LD19_RANGE_MAX = 0.02, 12.0
+
+
+def revolution_to_scan(revolution, seq, frame_id, scan_stamp):
+    """A LaserScan of one simulated revolution (lidar_sweep.sim.Revolution) laid out as the manufacturer's
+    driver publishes it: beams 0 … 2π, stamped at the first beam (``start``) or the last (``end``); a beam
+    without a return has NaN range and intensity, as in the real recording."""
+    from sensor_msgs.msg import LaserScan
+    count = len(revolution.ranges)
+    msg = LaserScan()
+    msg.header.seq = seq
+    msg.header.stamp = to_ros_time(revolution.t_start if scan_stamp == "start" else revolution.t_end)
+    msg.header.frame_id = frame_id
+    msg.angle_min, msg.angle_max = 0.0, 2.0 * np.pi
+    msg.angle_increment = 2.0 * np.pi / (count - 1)
+    msg.time_increment = revolution.scan_time / (count - 1)
+    msg.scan_time = revolution.scan_time
+    msg.range_min, msg.range_max = LD19_RANGE_MIN, LD19_RANGE_MAX
+    msg.ranges = revolution.ranges.astype(np.float32).tolist()
+    msg.intensities = np.where(np.isnan(revolution.ranges), np.nan,
+                               revolution.intensities).astype(np.float32).tolist()
+    return msg

@@ -17,8 +17,6 @@ import sys
 import threading
 import time
 
-import numpy as np
-
 from lidar_sweep import config as sweep_config
 from lidar_sweep.geometry import PRESETS, mount_from_config
 from lidar_sweep.scene import load_scene
@@ -27,7 +25,6 @@ from lidar_sweep.sim import DEFAULT_SEED, PROFILES, LD19Model, RigSimulator, Ser
 SEGMENT = 60.0                 # s of data simulated at a time (a new seed each, so noise never repeats)
 SCAN_DELAY = 0.0003            # s from a revolution's last beam to its LaserScan being published
 ANGLE_DELAY = 0.001            # s from an angle's stamp to its message (rosserial's transit)
-RANGE_MIN, RANGE_MAX = 0.02, 12.0
 RIG_KEYS = ("mount", "servo_axis", "servo_direction", "servo_zero", "mount_xyz", "mount_rpy")
 
 
@@ -180,23 +177,8 @@ class LiveStream:
 
 
 def scan_message(revolution, seq, frame_id, scan_stamp):
-    from sensor_msgs.msg import LaserScan
-
-    from lidar_sweep.rosmsg import to_ros_time
-    count = len(revolution.ranges)
-    msg = LaserScan()
-    msg.header.seq = seq
-    msg.header.stamp = to_ros_time(revolution.t_start if scan_stamp == "start" else revolution.t_end)
-    msg.header.frame_id = frame_id
-    msg.angle_min, msg.angle_max = 0.0, 2.0 * math.pi
-    msg.angle_increment = 2.0 * math.pi / (count - 1)
-    msg.time_increment = revolution.scan_time / (count - 1)
-    msg.scan_time = revolution.scan_time
-    msg.range_min, msg.range_max = RANGE_MIN, RANGE_MAX
-    msg.ranges = revolution.ranges.astype(np.float32).tolist()
-    msg.intensities = np.where(np.isnan(revolution.ranges), np.nan,
-                               revolution.intensities).astype(np.float32).tolist()
-    return msg
+    from lidar_sweep.rosmsg import revolution_to_scan
+    return revolution_to_scan(revolution, seq, frame_id, scan_stamp)
 
 
 def main(argv=None):

@@ -34,7 +34,6 @@ SCAN_TOPIC = "/scan"
 ANGLE_TOPIC = "/servo/angle"
 LASER_FRAME = "laser"
 SERVO_FRAME = "servo"
-RANGE_MIN, RANGE_MAX = 0.02, 12.0      # what the manufacturer's driver puts in every LaserScan
 STUDENT_ANGLE_RATE = 20.0              # Hz, the student project's Arduino loop
 # Receive time minus stamp in the bag (s): a fixed part plus an exponential tail. The real recording's scans
 # arrive 0.12–0.9 ms after their stamps; rosserial angle messages take about a millisecond; the student's
@@ -166,7 +165,8 @@ def _write_bag(path, simulator, args, delay_rng):
     """Write the recording to ``path``; returns (scan count, angle message count, beam statistics)."""
     import rosbag
     import rospy
-    from sensor_msgs.msg import LaserScan
+
+    from lidar_sweep.rosmsg import revolution_to_scan
 
     student = args.format == "student"
     duration, t0 = args.duration, args.t0
@@ -174,20 +174,8 @@ def _write_bag(path, simulator, args, delay_rng):
     def scans():
         for seq, revolution in enumerate(simulator.revolutions(duration, t0=t0)):
             count = len(revolution.ranges)
-            msg = LaserScan()
-            msg.header.seq = seq
             # The manufacturer's driver stamps a revolution when it publishes it: at its last beam.
-            msg.header.stamp = rospy.Time.from_sec(revolution.t_end)
-            msg.header.frame_id = LASER_FRAME
-            msg.angle_min, msg.angle_max = 0.0, 2.0 * math.pi
-            msg.angle_increment = 2.0 * math.pi / (count - 1)
-            msg.time_increment = revolution.scan_time / (count - 1)
-            msg.scan_time = revolution.scan_time
-            msg.range_min, msg.range_max = RANGE_MIN, RANGE_MAX
-            msg.ranges = revolution.ranges.astype(np.float32).tolist()
-            # As in the real recording, a beam without a return has a NaN intensity too.
-            msg.intensities = np.where(np.isnan(revolution.ranges), np.nan,
-                                       revolution.intensities).astype(np.float32).tolist()
+            msg = revolution_to_scan(revolution, seq, LASER_FRAME, "end")
             stats["beams"].append(count)
             stats["no_return"] += int(np.isnan(revolution.ranges).sum())
             received = revolution.t_end + float(_delays(delay_rng, 1, SCAN_DELAY)[0])
@@ -224,6 +212,8 @@ def _write_bag(path, simulator, args, delay_rng):
 
 def _truth(args, argv, scene, mount, config, simulator, output, scans, angle_messages, legs):
     servo = simulator.servo
+    from lidar_sweep.rosmsg import LD19_RANGE_MAX, LD19_RANGE_MIN
+
     student = args.format == "student"
     lag = servo.lag
     # A reconstruction config (bag_to_cloud --config) with the true rig. Student angles arrive, unstamped, a
@@ -237,8 +227,8 @@ def _truth(args, argv, scene, mount, config, simulator, output, scans, angle_mes
         "mount_rpy": config["mount_rpy"],
         "servo_lag": lag - (STUDENT_DELAY[0] + STUDENT_DELAY[1] if student else 0.0),
         "scan_stamp": "end",
-        "range_min": RANGE_MIN,
-        "range_max": RANGE_MAX,
+        "range_min": LD19_RANGE_MIN,
+        "range_max": LD19_RANGE_MAX,
     }
     if student:
         reconstruction["angle_units"] = "deg"
