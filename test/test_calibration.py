@@ -109,10 +109,14 @@ def test_featureless_scene_warns(tmp_path):
     bag, _ = simulate(tmp_path, "ball", {"mount": "perpendicular"}, 8, LAG, scene=scene,
                       extra=("--limits", "-45", "45"))
     out = tmp_path / "out.yaml"
-    result = run("calibrate_sweep", bag, "--config", start_config(tmp_path, "perpendicular"), "--estimate",
-                 "lag", "--lag-range", "0", "0.2", "-o", out)
+    result = run("calibrate_sweep", bag, "--config", start_config(tmp_path, "perpendicular"),
+                 "--lag-range", "0", "0.2", "-o", out)
     assert "servo lag is not observable" in result.stderr, result.stderr
-    assert configuration.validate(yaml.safe_load(out.read_text()))["servo_lag"] == 0.0
+    # Nor is anything about the mount: no plane to hold it to, so every parameter is kept.
+    assert "offset and tilt are not observable" in result.stderr, result.stderr
+    calibrated = configuration.validate(yaml.safe_load(out.read_text()))
+    assert calibrated["servo_lag"] == 0.0
+    assert calibrated["mount_xyz"] == [0.0, 0.0, 0.0] and calibrated["mount_rpy"] == [0.0, 0.0, 0.0]
 
 
 def test_parallel_mount_zero_from_level_floor(tmp_path):

@@ -63,6 +63,11 @@ OBSERVABLE_SIGMA = {"lag": 2e-3, "offset_radial": 3e-3, "offset_normal": 3e-3, "
                     "bearing_offset": math.radians(0.2)}
 INFLATION = 3.0
 MOUNT_PARAMETERS = PARAMETERS[1:]
+# How far from the starting configuration the mount parameters are searched (the lag: within --lag-range).
+# A calibration corrects a rig measured roughly; a parameter that runs to this bound is not constrained by
+# the recording (a scene symmetric about the axis, say) and is reported as not observable.
+SEARCH_BOUND = {"offset_radial": 0.1, "offset_normal": 0.1, "plane_tilt": math.radians(5.0),
+                "bearing_offset": math.radians(5.0)}
 
 
 class CalibrationError(ValueError):
@@ -339,6 +344,38 @@ def find_planes(points, max_planes=8, threshold=0.03, min_fraction=0.03, seed=0)
     return planes, models
 
 
+# A large plane's mean curvature (1/m) must stay below this: a wall seen with a wrong mount twists (a saddle,
+# zero mean curvature) or bends slightly, a 3 m sphere's band has 0.33.
+MAX_CURVATURE = 0.05
+
+
+def mean_curvature(points):
+    """Trace of the quadratic form of the surface w = a·u² + b·u·v + c·v² + (linear) fitted to ``points``
+    in their PCA frame (2 × the mean curvature, 1/m): zero for a plane and for a saddle."""
+    centred = points - points.mean(axis=0)
+    _, vectors = np.linalg.eigh(np.cov(centred.T))
+    w, u, v = (centred @ vectors[:, i] for i in range(3))
+    design = np.stack([u * u, u * v, v * v, u, v, np.ones(u.size)], axis=1)
+    coefficients = np.linalg.lstsq(design, w, rcond=None)[0]
+    return float(coefficients[0] + coefficients[2])
+
+
+MIN_FILL = 0.4
+
+
+def fill_fraction(points, cell=0.25):
+    """Fraction of the cells (``cell`` m square) of the central 5–95 % box of ``points`` in their plane that
+    hold a point: near 1 for a wall or floor, low for a ring or a few scan lines."""
+    centred = points - points.mean(axis=0)
+    _, vectors = np.linalg.eigh(np.cov(centred.T))
+    u, v = centred @ vectors[:, 2], centred @ vectors[:, 1]
+    (u0, u1), (v0, v1) = np.percentile(u, [5, 95]), np.percentile(v, [5, 95])
+    nu, nv = int((u1 - u0) // cell) + 1, int((v1 - v0) // cell) + 1
+    inside = (u >= u0) & (u <= u1) & (v >= v0) & (v <= v1)
+    cells = np.unique(((u[inside] - u0) // cell).astype(np.int64) * nv + ((v[inside] - v0) // cell).astype(np.int64))
+    return cells.size / float(nu * nv)
+
+
 def plane_residuals(recording, rig, members):
     """Each member beam's distance to the PCA plane of all members of its plane, re-projected with ``rig``."""
     if not members:
@@ -413,6 +450,8 @@ class Calibrator:
         self.plane_points = plane_points
         self.log = log or (lambda message: None)
         self.seed = seed
+        self.lag_range = tuple(lag_range)
+        self.at_bound = set()     # parameters the last solve pushed to their search bound
         if recording.size == 0:
             raise CalibrationError("the recording has no valid range")
         if recording.angle_times.size < 2:
@@ -487,6 +526,10 @@ class Calibrator:
             eigenvalues = np.linalg.eigvalsh(np.cov(points[near].T))
             if eigenvalues[1] < 0.3 ** 2 or eigenvalues[0] > 0.05 * eigenvalues[1]:
                 continue
+            if abs(mean_curvature(points[near])) > MAX_CURVATURE:
+                continue     # a band of a curved surface (a sphere, a pillar), not a plane
+            if fill_fraction(points[near]) < MIN_FILL:
+                continue     # a ring or a few lines (one scan plane cutting a curved surface), not a plane
             beams = self.work[near]
             if beams.size > self.plane_points:
                 beams = rng.choice(beams, self.plane_points, replace=False)
@@ -536,17 +579,34 @@ class Calibrator:
         return float(lags[best]), lags, profile
 
     # --- solving -----------------------------------------------------------------------------------------
+    def bounds(self, param):
+        """(lower, upper) of the free parameters in the solver's units (relative to the start)."""
+        lower, upper = [], []
+        for name in param.free:
+            if name == "lag":
+                low, high = ((v - param.lag0) / SCALE["lag"] for v in self.lag_range)
+            else:
+                high = SEARCH_BOUND[name] / SCALE[name]
+                low = -high
+            lower.append(low)
+            upper.append(high)
+        return np.array(lower), np.array(upper)
+
     def solve(self, param, values, use_planes, outer=4):
         """Minimise the residual blocks over ``param.free`` from ``values``. Returns (values, sigma dict,
         residual count, rms)."""
         from scipy.optimize import least_squares
 
         x = param.x0(values)
+        lower, upper = self.bounds(param)
         sigma = {}
         m = 0
         rms = math.nan
         members = []
+        self.at_bound = set()
         for iteration in range(outer):
+            margin = 1e-3 * (upper - lower)
+            x = np.clip(x, lower + margin, upper - margin)
             rig = param.rig(param.values(x))
             corr = self.consistency_pairs(rig)
             if use_planes and iteration < 2:
@@ -592,7 +652,7 @@ class Calibrator:
                 return np.stack(columns, axis=1)
 
             solution = least_squares(residuals, np.zeros(x.size), jac=jacobian, method="trf", x_scale=1.0,
-                                     max_nfev=30)
+                                     bounds=(lower - x, upper - x), max_nfev=30)
             change = np.abs(solution.x)
             x = x + solution.x
             r = solution.fun
@@ -606,6 +666,10 @@ class Calibrator:
                 diag = np.full(n, np.inf)
             sigma = {name: float(s) * SCALE[name] * INFLATION for name, s in zip(param.free, diag)}
             formal = diag
+            near = np.minimum(x - lower, upper - x) < 0.01 * (upper - lower)
+            self.at_bound = {name for name, hit in zip(param.free, near) if hit}
+            for name in self.at_bound:
+                sigma[name] = math.inf
             self.log("  solve %d: %s, %d residuals, rms %.2f mm" % (
                 iteration + 1, ", ".join("%s %s" % (name, format_value(name, v)) for name, v in
                                          param.values(x).items() if name in param.free), m, 1e3 * rms))
@@ -707,12 +771,21 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
         free_mount = list(MOUNT_PARAMETERS)
     elif estimate != "lag":
         free_mount = [name for name in estimate if name in MOUNT_PARAMETERS]
+    if free_mount and not calibrator.plane_members(Parametrisation(config, []).rig(values)):
+        warnings.append("no large planar surface (wall, floor, ceiling) was found, so the laser's offset and "
+                        "tilt are not observable from this recording: kept at their starting values")
+        free_mount = []
     if free_mount:
         free = (["lag"] if lag_observable else []) + free_mount
         trial, sigma, count, _ = calibrator.solve(Parametrisation(config, free), values, use_planes=True)
         unobservable = [name for name in free_mount if not sigma.get(name, math.inf) <= OBSERVABLE_SIGMA[name]]
         if unobservable and estimate == "auto":
             for name in unobservable:
+                if name in calibrator.at_bound:
+                    warnings.append("%s is not observable from this recording (the fit ran to the search "
+                                    "bound, %s from the start): kept at its starting value"
+                                    % (DESCRIPTION[name], format_value(name, SEARCH_BOUND[name])))
+                    continue
                 warnings.append("%s is not observable from this recording (one-sigma %s > %s): kept at its "
                                 "starting value" % (DESCRIPTION[name], format_sigma(name, sigma.get(name)),
                                                     format_value(name, OBSERVABLE_SIGMA[name])))

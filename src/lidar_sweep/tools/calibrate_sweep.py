@@ -191,9 +191,10 @@ def yaml_text(result, config, overrides, args, recording):
                  "(they move the whole cloud): kept from the start configuration.")
     for warning in result.warnings:
         lines.append("# warning: %s" % warning)
-    lines.append("# forward/backward consistency %.2f -> %.2f mm RMS; large-plane RMS %.2f -> %.2f mm" % (
+    lines.append("# forward/backward consistency %.2f -> %.2f mm RMS; %s" % (
         1e3 * result.before.consistency_rms, 1e3 * result.after.consistency_rms,
-        1e3 * result.before.planarity_rms, 1e3 * result.after.planarity_rms))
+        "large-plane RMS %.2f -> %.2f mm" % (1e3 * result.before.planarity_rms, 1e3 * result.after.planarity_rms)
+        if result.after.plane_count else "no large plane found"))
     calibrated = result.config
     data = {}
     for key in CALIBRATED_KEYS:
@@ -227,8 +228,11 @@ def report_lines(result, recording, elapsed):
                  "after (median %.2f -> %.2f mm)" % (a.consistency_count, 1e3 * b.consistency_rms,
                                                      1e3 * a.consistency_rms, 1e3 * b.consistency_median,
                                                      1e3 * a.consistency_median))
-    lines.append("  planarity (RMS to the %d large planes, %d points): %.2f mm before, %.2f mm after" % (
-        a.plane_count, a.planarity_count, 1e3 * b.planarity_rms, 1e3 * a.planarity_rms))
+    if a.plane_count:
+        lines.append("  planarity (RMS to the %d large planes, %d points): %.2f mm before, %.2f mm after" % (
+            a.plane_count, a.planarity_count, 1e3 * b.planarity_rms, 1e3 * a.planarity_rms))
+    else:
+        lines.append("  planarity: no large plane found in the cloud")
     c = result.config
     lines.append("  written: servo_lag %.5f s, servo_zero %.4f deg, mount_xyz [%s] m, mount_rpy [%s] deg" % (
         c["servo_lag"], c["servo_zero"], ", ".join("%.4f" % v for v in c["mount_xyz"]),
