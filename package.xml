@@ -21,6 +21,7 @@
   <exec_depend>roslz4</exec_depend>
   <exec_depend>tf2_ros</exec_depend>
   <exec_depend>diagnostic_updater</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosserial_python</exec_depend>
   <exec_depend>rviz</exec_depend>
   <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-numpy</exec_depend>

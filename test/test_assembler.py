@@ -156,3 +156,23 @@ def test_time_jump_reset_starts_over(wall):
     again = assembler.process(final=True)
     assert [p.cloud.size for p in first] == [p.cloud.size for p in again]
     assert math.isclose(assembler.angle_at(times[10] + 0.04), values[10])
+
+
+def test_beams_listed_in_reverse_time_order_give_the_same_points(wall):
+    # The same beams listed last-first, with negative angle and time increments and the stamp at beam 0
+    # (as ld19_driver lists a clockwise sensor's beams counter-clockwise): the same points.
+    from lidar_sweep.timing import ScanBatch, first_beam_times
+    batch, times, values = wall
+    starts = np.cumsum(batch.counts) - batch.counts
+    order = np.concatenate([np.arange(s + c - 1, s - 1, -1) for s, c in zip(starts, batch.counts)])
+    span = (batch.counts - 1)
+    reversed_batch = ScanBatch(first_beam_times(batch, "end") + span * batch.time_increment, batch.counts,
+                               batch.angle_min + span * batch.angle_increment, -batch.angle_increment,
+                               -batch.time_increment, batch.scan_time, batch.ranges[order],
+                               batch.intensities[order])
+    _, forward = assemble(batch, times, values, servo_lag=0.04)
+    _, backward = assemble(reversed_batch, times, values, servo_lag=0.04, scan_stamp="start")
+    assert [p.index for p in forward] == [p.index for p in backward]
+    for a, b in zip(forward, backward):
+        order_a, order_b = np.lexsort(a.cloud.points.T), np.lexsort(b.cloud.points.T)
+        np.testing.assert_allclose(a.cloud.points[order_a], b.cloud.points[order_b], atol=1e-5)

@@ -1,7 +1,14 @@
 """Per-beam timing from each scan's own fields, both stamp conventions, and angle interpolation."""
 import numpy as np
 
-from lidar_sweep.timing import ScanBatch, beam_times, first_beam_times, interpolate_angles, last_beam_times
+from lidar_sweep.timing import (
+    ScanBatch,
+    beam_time_span,
+    beam_times,
+    first_beam_times,
+    interpolate_angles,
+    last_beam_times,
+)
 
 
 def batch_of(counts, stamps, scan_time=0.1):
@@ -50,3 +57,17 @@ def test_interpolation_exact_linear_and_never_extrapolated():
 def test_interpolation_with_no_samples():
     values, ok = interpolate_angles(np.zeros(0), np.zeros(0), np.array([1.0, 2.0]), 0.1)
     assert not ok.any() and np.isnan(values).all()
+
+
+def test_negative_time_increment_beams_listed_against_the_turn():
+    # ld19_driver lists beams counter-clockwise while the LD19 turns clockwise: beam 0 is the latest, and
+    # time_increment is negative; t_i = t_first + i·time_increment still holds.
+    forward = batch_of([451], [30.0])
+    reverse = forward._replace(time_increment=-forward.time_increment)
+    t = beam_times(reverse, "start")
+    assert abs(t[0] - 30.0) < 1e-12 and abs(t[-1] - 29.9) < 1e-12
+    earliest, latest = beam_time_span(reverse, "start")
+    np.testing.assert_allclose([earliest[0], latest[0]], [29.9, 30.0])
+    # Stamped at the end of the revolution: the latest beam, which is beam 0 here.
+    np.testing.assert_allclose(first_beam_times(reverse, "end"), [30.0])
+    np.testing.assert_allclose(beam_time_span(forward, "end"), [[29.9], [30.0]])

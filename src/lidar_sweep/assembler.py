@@ -73,7 +73,7 @@ class SweepAssembler:
         self.detector = ReversalDetector(math.radians(self.config["reversal_hysteresis"]))
         self._angle_times = np.zeros(0)
         self._angle_values = np.zeros(0)
-        self._pending = []         # (batch, first beam times, last beam times) waiting for angles
+        self._pending = []         # (batch, earliest beam times, latest beam times) waiting for angles
         self._pieces = {}          # pass index -> [Cloud, ...] not yet emitted
         self._next_pass = 0        # passes below this were emitted
         self._newest_scan_end = -math.inf
@@ -109,8 +109,7 @@ class SweepAssembler:
         if not batch.size:
             return
         self.scans.add("read", batch.size)
-        first = timing.first_beam_times(batch, self.config["scan_stamp"])
-        last = timing.last_beam_times(batch, self.config["scan_stamp"])
+        first, last = timing.beam_time_span(batch, self.config["scan_stamp"])
         self._pending.append((batch, first, last))
         self._newest_scan_end = max(self._newest_scan_end, float(last.max()))
         self._newest_scan_start = max(self._newest_scan_start, float(first.max()))

@@ -61,23 +61,34 @@ def empty_batch():
 
 
 def scan_duration(batch):
-    """Time from each scan's first beam to its last: scan_time when set, else (count − 1)·time_increment."""
-    from_increments = np.maximum(batch.counts - 1, 0) * batch.time_increment
+    """Time from each scan's earliest beam to its latest: scan_time when set, else (count − 1)·|time_increment|."""
+    from_increments = np.maximum(batch.counts - 1, 0) * np.abs(batch.time_increment)
     return np.where(batch.scan_time > 0, batch.scan_time, from_increments)
 
 
 def first_beam_times(batch, scan_stamp):
-    """Time of each scan's first beam: the stamp itself (``start``) or stamp − scan_time (``end``)."""
+    """Time of each scan's beam 0 (t_first of t_i = t_first + i·time_increment).
+
+    ``start``: the stamp is beam 0's time, as the LaserScan definition asks. ``end``: the stamp is the end of
+    the revolution, the latest beam (as the manufacturer's driver stamps), so beam 0 is scan_time earlier, or
+    is that latest beam itself when time_increment is negative (beams listed against the direction of turn).
+    """
     if scan_stamp == "start":
         return np.asarray(batch.stamp, dtype=np.float64)
     if scan_stamp == "end":
-        return batch.stamp - scan_duration(batch)
+        return batch.stamp - np.where(batch.time_increment < 0, 0.0, scan_duration(batch))
     raise ValueError("scan_stamp must be start or end, not %r" % (scan_stamp,))
 
 
 def last_beam_times(batch, scan_stamp):
-    """Time of each scan's last beam."""
+    """Time of each scan's last beam (index count − 1)."""
     return first_beam_times(batch, scan_stamp) + np.maximum(batch.counts - 1, 0) * batch.time_increment
+
+
+def beam_time_span(batch, scan_stamp):
+    """(earliest, latest) beam time of each scan, whichever way its beams are listed."""
+    first, last = first_beam_times(batch, scan_stamp), last_beam_times(batch, scan_stamp)
+    return np.minimum(first, last), np.maximum(first, last)
 
 
 def beam_times(batch, scan_stamp):
