@@ -33,7 +33,10 @@ What the recording cannot tell
 - A translation along the servo axis (the laser's offset along it): it moves the whole cloud. Kept as given.
 - The rest (lag, the offset's two components across the axis, the beam-plane tilt and the in-plane bearing
   offset) is estimated when the recording constrains it: a parameter whose uncertainty is above the
-  thresholds below is reported as not observable and kept at its starting value.
+  thresholds below (OBSERVABLE_SIGMA), or that runs to its search bound (SEARCH_BOUND from the start), is
+  reported as not observable and kept at its starting value. The mount needs large planes; a "plane" that is
+  curved (a band of a sphere) or hollow (a ring of scan lines) is not used, so a featureless scene leaves
+  the mount as given, with a warning.
 """
 import math
 from typing import NamedTuple, Optional
