@@ -289,6 +289,98 @@ def _chunk_messages(raw, wanted):
     return messages
 
 
+class SweepChunk(NamedTuple):
+    """One bag chunk of a sweep recording, decoded: angle sample times and angles in radians, angle
+    messages that did not decode, the scans (ScanChunk)."""
+    angle_times: np.ndarray
+    angles: np.ndarray
+    skipped_angles: int
+    scans: ScanChunk
+    chunks_done: int
+
+
+class SweepRecording:
+    """A bag opened as a sweep recording: its scan and angle topics found and checked (type and definition),
+    the angle units settled (``angle_units`` None: rad for ServoAngle, deg for the unstamped types), and
+    ``chunks()`` decoding it chunk by chunk. Raises BagError naming what is wrong."""
+
+    def __init__(self, path, scan_topic="/scan", angle_topic="/servo/angle", angle_units=None):
+        self.reader = BagReader(path)
+        try:
+            self._check_topics(path, scan_topic, angle_topic)
+        except BagError:
+            self.reader.close()
+            raise
+        self.units = angle_units or ("rad" if ANGLE_TYPES[self.angle_type][1] else "deg")
+        self._to_radians = np.pi / 180.0 if self.units == "deg" else 1.0
+
+    def _check_topics(self, path, scan_topic, angle_topic):
+        reader = self.reader
+        listing = ", ".join("%s (%s)" % item for item in sorted(reader.topics().items())) or "none"
+        scans = reader.connections_on(scan_topic)
+        if not scans:
+            raise BagError("%s: no topic %s in the bag (its topics: %s); name the scan topic with "
+                           "--scan-topic" % (path, scan_topic, listing))
+        for conn in scans:
+            if (conn.type, conn.md5sum) != LASER_SCAN:
+                raise BagError("%s: topic %s has type %s, not sensor_msgs/LaserScan" % (path, scan_topic,
+                                                                                      conn.type))
+        angles = reader.connections_on(angle_topic)
+        if not angles:
+            raise BagError("%s: no topic %s in the bag (its topics: %s); name the angle topic with "
+                           "--angle-topic" % (path, angle_topic, listing))
+        types = {c.type for c in angles}
+        if len(types) > 1:
+            raise BagError("%s: topic %s carries several types (%s)" % (path, angle_topic,
+                                                                       ", ".join(sorted(types))))
+        angle_type = types.pop()
+        if angle_type not in ANGLE_TYPES:
+            raise BagError("%s: angle topic %s has type %s; expected one of %s" % (
+                path, angle_topic, angle_type, ", ".join(sorted(ANGLE_TYPES))))
+        for conn in angles:
+            if conn.md5sum != ANGLE_TYPES[angle_type][0]:
+                raise BagError("%s: topic %s has a %s of another definition (md5 %s)"
+                               % (path, angle_topic, angle_type, conn.md5sum))
+        self.scan_ids = [c.id for c in scans]
+        self.angle_ids = [c.id for c in angles]
+        self.angle_type = angle_type
+
+    @property
+    def size(self):
+        return len(self.reader.chunks)
+
+    def chunks(self):
+        """SweepChunk of each chunk (see BagReader.chunk_messages for the order)."""
+        for messages, done in self.reader.chunk_messages(self.scan_ids + self.angle_ids):
+            times, angles, skipped = [], [], 0
+            for conn in self.angle_ids:
+                t, values, bad = decode_angles(messages[conn], self.angle_type)
+                times.append(t)
+                angles.append(values * self._to_radians)
+                skipped += bad
+            scans = [decode_scans(messages[conn]) for conn in self.scan_ids]
+            dropped = {}
+            for chunk in scans:
+                for reason, count in chunk.dropped.items():
+                    dropped[reason] = dropped.get(reason, 0) + count
+            merged = ScanChunk(ScanBatch.concatenate([c.batch for c in scans]),
+                               np.concatenate([c.receive_times for c in scans]), dropped)
+            yield SweepChunk(np.concatenate(times), np.concatenate(angles), skipped, merged, done)
+
+    def time_ordered(self, slack):
+        return self.reader.time_ordered(slack)
+
+    def close(self):
+        self.reader.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
 def decode_scans(messages):
     """Decode (receive time, LaserScan bytes) pairs into a ScanChunk. Scans with no beams, with ranges and
     intensities of different lengths, or that do not decode are dropped and counted by reason."""

@@ -6,7 +6,6 @@ A thin front end: the bag is read by lidar_sweep.bagread, everything else is lid
 Exit status 0 on success, 2 on bad arguments or unreadable input, with one message on stderr.
 """
 import argparse
-import math
 import os
 import sys
 import time
@@ -19,6 +18,7 @@ from lidar_sweep.cloud import Cloud
 from lidar_sweep.cloud_io import CLOUD_SUFFIXES, AtomicPath, OutputError, check_output_path, render_preview, write_cloud
 from lidar_sweep.filters import VoxelGrid
 from lidar_sweep.progress import Progress
+from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 # Offline stream settings: how far (s) scans may come out of order in a recording, and how long (s of newer
@@ -40,25 +40,14 @@ def build_parser():
                "centre, scans stamped at the end of each revolution by the manufacturer's driver): "
                "--angle-units deg --scan-stamp end --servo-zero -90. Exit status: 0 success, 2 bad arguments "
                "or unreadable input.")
-    parser.add_argument("bag", metavar="IN.bag", help="rosbag v2 recording")
+    add_recording_arguments(parser, "configuration keys as the sweep_assembler node's private parameters "
+                                    "(mount, servo_lag, mount_xyz, ...); flags override it")
     parser.add_argument("-o", "--output", metavar="OUT.ply|OUT.pcd", required=True,
                         help="cloud file to write (format by suffix); with --per-sweep the files are numbered "
                              "OUT_000.ply, OUT_001.ply, ...")
-    parser.add_argument("--mount", choices=("perpendicular", "parallel"), help="mount preset (default: "
-                        "from --config, else perpendicular)")
-    parser.add_argument("--config", metavar="FILE.yaml", help="configuration keys as the sweep_assembler "
-                        "node's private parameters (mount, servo_lag, mount_xyz, ...); flags override it")
-    parser.add_argument("--scan-topic", default="/scan", help="LaserScan topic (default %(default)s)")
-    parser.add_argument("--angle-topic", default="/servo/angle", help="servo angle topic (default "
-                        "%(default)s): lidar_sweep/ServoAngle, or std_msgs/UInt16|Float32|Float64")
-    parser.add_argument("--angle-units", choices=("deg", "rad"), help="units of the angle values (default: "
-                        "rad for ServoAngle, deg for the unstamped std_msgs types)")
     parser.add_argument("--servo-lag", type=float, metavar="SECONDS", help="time by which the shaft trails "
                         "its reported angle")
     parser.add_argument("--servo-zero", type=float, metavar="DEG", help="servo zero offset φ0 in degrees")
-    parser.add_argument("--scan-stamp", choices=("start", "end"), help="what a scan's header.stamp marks: "
-                        "its first beam (start, as ld19_driver stamps) or the end of the revolution (end, as "
-                        "the manufacturer's driver stamps)")
     parser.add_argument("--voxel", type=float, metavar="METRES", help="voxel downsampling edge (0 = off)")
     parser.add_argument("--per-sweep", action="store_true", help="one file per sweep pass, numbered")
     parser.add_argument("--bag-out", metavar="OUT.bag", help="also write the clouds as PointCloud2 on "
@@ -71,51 +60,13 @@ def build_parser():
 
 
 def load_configuration(args):
-    overrides = {}
-    if args.config:
-        overrides.update(configuration.load_yaml(args.config))
-    for key, value in (("mount", args.mount), ("servo_lag", args.servo_lag), ("servo_zero", args.servo_zero),
-                       ("scan_stamp", args.scan_stamp), ("voxel_size", args.voxel),
-                       ("angle_units", args.angle_units)):
-        if value is not None:
-            overrides[key] = value
-    return configuration.validate(overrides)
+    return configuration_from(args, {"servo_lag": args.servo_lag, "servo_zero": args.servo_zero,
+                                     "voxel_size": args.voxel})[0]
 
 
 def per_sweep_path(output, index):
     stem, suffix = os.path.splitext(output)
     return "%s_%03d%s" % (stem, index, suffix)
-
-
-def check_topics(reader, args):
-    """(scan connection ids, angle connection ids, angle type) or InputError naming what is wrong."""
-    topics = reader.topics()
-    listing = ", ".join("%s (%s)" % item for item in sorted(topics.items())) or "none"
-    scans = reader.connections_on(args.scan_topic)
-    if not scans:
-        raise InputError("%s: no topic %s in the bag (its topics: %s); name the scan topic with --scan-topic"
-                         % (args.bag, args.scan_topic, listing))
-    for conn in scans:
-        if (conn.type, conn.md5sum) != bagread.LASER_SCAN:
-            raise InputError("%s: topic %s has type %s, not sensor_msgs/LaserScan"
-                             % (args.bag, args.scan_topic, conn.type))
-    angles = reader.connections_on(args.angle_topic)
-    if not angles:
-        raise InputError("%s: no topic %s in the bag (its topics: %s); name the angle topic with "
-                         "--angle-topic" % (args.bag, args.angle_topic, listing))
-    types = {c.type for c in angles}
-    if len(types) > 1:
-        raise InputError("%s: topic %s carries several types (%s)" % (args.bag, args.angle_topic,
-                                                                     ", ".join(sorted(types))))
-    angle_type = types.pop()
-    if angle_type not in bagread.ANGLE_TYPES:
-        raise InputError("%s: angle topic %s has type %s; expected one of %s" % (
-            args.bag, args.angle_topic, angle_type, ", ".join(sorted(bagread.ANGLE_TYPES))))
-    for conn in angles:
-        if conn.md5sum != bagread.ANGLE_TYPES[angle_type][0]:
-            raise InputError("%s: topic %s has a %s of another definition (md5 %s)"
-                             % (args.bag, args.angle_topic, angle_type, conn.md5sum))
-    return [c.id for c in scans], [c.id for c in angles], angle_type
 
 
 class PassRecord(NamedTuple):
@@ -210,15 +161,13 @@ class Outputs:
 def convert(args, config, progress):
     """Read, assemble and write. Returns the summary lines."""
     started = time.perf_counter()
-    reader = bagread.BagReader(args.bag)
+    recording = bagread.SweepRecording(args.bag, args.scan_topic, args.angle_topic, config["angle_units"])
     try:
-        scan_ids, angle_ids, angle_type = check_topics(reader, args)
-        units = config["angle_units"] or ("rad" if bagread.ANGLE_TYPES[angle_type][1] else "deg")
-        to_radians = math.pi / 180.0 if units == "deg" else 1.0
+        angle_type, units = recording.angle_type, recording.units
         # A recording made by one recorder is processed as it is read, like the live node does, so memory
         # follows the output. One whose chunks are not in time order (topics written one after the other)
         # is read whole first.
-        streaming = reader.time_ordered(REORDER_WINDOW)
+        streaming = recording.time_ordered(REORDER_WINDOW)
         assembler = SweepAssembler(config, streaming=streaming, hold_time=HOLD_TIME,
                                    reorder_window=REORDER_WINDOW)
         outputs = Outputs(args, config["voxel_size"])
@@ -226,22 +175,18 @@ def convert(args, config, progress):
         passes = []
         try:
             outputs.open()
-            progress.start(len(reader.chunks))
-            for messages, chunks_done in reader.chunk_messages(scan_ids + angle_ids):
-                for conn in angle_ids:
-                    times, values, skipped = bagread.decode_angles(messages[conn], angle_type)
-                    assembler.add_angles(times, values * to_radians)
-                    angle_count += times.size
-                    skipped_angles += skipped
-                for conn in scan_ids:
-                    chunk = bagread.decode_scans(messages[conn])
-                    for reason, count in chunk.dropped.items():
-                        assembler.count_dropped(reason, count)
-                    assembler.add_scans(chunk.batch)
+            progress.start(recording.size)
+            for chunk in recording.chunks():
+                assembler.add_angles(chunk.angle_times, chunk.angles)
+                angle_count += chunk.angle_times.size
+                skipped_angles += chunk.skipped_angles
+                for reason, count in chunk.scans.dropped.items():
+                    assembler.count_dropped(reason, count)
+                assembler.add_scans(chunk.scans.batch)
                 for sweep_pass in assembler.process():
                     outputs.add(sweep_pass)
                     passes.append(pass_record(sweep_pass))
-                progress.update(chunks_done)
+                progress.update(chunk.chunks_done)
             for sweep_pass in assembler.process(final=True):
                 outputs.add(sweep_pass)
                 passes.append(pass_record(sweep_pass))
@@ -254,7 +199,7 @@ def convert(args, config, progress):
             outputs.abandon()
             raise
     finally:
-        reader.close()
+        recording.close()
     elapsed = time.perf_counter() - started
     return summary(args, config, assembler, passes, merged, outputs.files, angle_type, units, angle_count,
                    skipped_angles, elapsed, streaming)

@@ -18,6 +18,7 @@ from lidar_sweep import bagread, calibration
 from lidar_sweep import config as configuration
 from lidar_sweep.cloud_io import AtomicPath, OutputError
 from lidar_sweep.timing import ScanBatch
+from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 
@@ -66,21 +67,11 @@ def build_parser():
                                  "surfaces, a few sweeps), and write them as configuration keys that "
                                  "bag_to_cloud --config and the sweep_assembler node load.",
                      epilog=EPILOG)
-    parser.add_argument("bag", metavar="IN.bag", help="rosbag v2 recording (/scan and /servo/angle)")
+    add_recording_arguments(parser, "starting configuration (mount, servo_lag, mount_xyz, mount_rpy, "
+                                    "scan_stamp, ...); flags override it. A wrong scan_stamp is absorbed by the "
+                                    "lag (by one revolution's time)")
     parser.add_argument("-o", "--output", metavar="OUT.yaml", required=True, help="calibrated configuration "
                         "to write (the starting configuration with the estimates)")
-    parser.add_argument("--mount", choices=("perpendicular", "parallel"), help="mount preset (default: from "
-                        "--config, else perpendicular)")
-    parser.add_argument("--config", metavar="FILE.yaml", help="starting configuration (mount, servo_lag, "
-                        "mount_xyz, mount_rpy, scan_stamp, ...); flags override it")
-    parser.add_argument("--scan-topic", default="/scan", help="LaserScan topic (default %(default)s)")
-    parser.add_argument("--angle-topic", default="/servo/angle", help="servo angle topic (default "
-                        "%(default)s)")
-    parser.add_argument("--angle-units", choices=("deg", "rad"), help="units of the angle values (default: "
-                        "rad for ServoAngle, deg for the unstamped std_msgs types)")
-    parser.add_argument("--scan-stamp", choices=("start", "end"), help="what a scan's header.stamp marks "
-                        "(default: from --config, else start). A wrong choice is absorbed by the lag "
-                        "(by one revolution's time)")
     parser.add_argument("--estimate", default="auto", metavar="auto|lag|NAMES",
                         help="what to estimate besides the lag: auto (every mount parameter the recording "
                              "constrains), lag (the lag only), or a comma list of offset_radial, "
@@ -114,44 +105,16 @@ def parse_estimate(text):
     return tuple(dict.fromkeys(names))
 
 
-def load_configuration(args):
-    overrides = {}
-    if args.config:
-        overrides.update(configuration.load_yaml(args.config))
-    for key, value in (("mount", args.mount), ("scan_stamp", args.scan_stamp),
-                       ("angle_units", args.angle_units)):
-        if value is not None:
-            overrides[key] = value
-    return configuration.validate(overrides), overrides
-
-
 def read_recording(path, config, scan_topic="/scan", angle_topic="/servo/angle"):
     """The Recording of a bag (read once, chunk by chunk) and the angle message type. Raises InputError or
     bagread.BagError."""
-    from argparse import Namespace
-
-    from lidar_sweep.tools.bag_to_cloud import InputError as BagInputError
-    from lidar_sweep.tools.bag_to_cloud import check_topics
-
-    reader = bagread.BagReader(path)
-    try:
-        try:
-            scan_ids, angle_ids, angle_type = check_topics(
-                reader, Namespace(bag=path, scan_topic=scan_topic, angle_topic=angle_topic))
-        except BagInputError as error:
-            raise InputError(str(error))
-        units = config["angle_units"] or ("rad" if bagread.ANGLE_TYPES[angle_type][1] else "deg")
-        to_radians = math.pi / 180.0 if units == "deg" else 1.0
-        batches, times, values = [], [], []
-        for messages, _ in reader.chunk_messages(scan_ids + angle_ids):
-            for conn in angle_ids:
-                t, v, _ = bagread.decode_angles(messages[conn], angle_type)
-                times.append(t)
-                values.append(v * to_radians)
-            for conn in scan_ids:
-                batches.append(bagread.decode_scans(messages[conn]).batch)
-    finally:
-        reader.close()
+    batches, times, values = [], [], []
+    with bagread.SweepRecording(path, scan_topic, angle_topic, config["angle_units"]) as sweep:
+        for chunk in sweep.chunks():
+            times.append(chunk.angle_times)
+            values.append(chunk.angles)
+            batches.append(chunk.scans.batch)
+        angle_type, units = sweep.angle_type, sweep.units
     batch = ScanBatch.concatenate(batches)
     if batch.size == 0:
         raise InputError("%s: no usable LaserScan on %s" % (path, scan_topic))
@@ -249,7 +212,7 @@ def main(argv=None):
     started = time.perf_counter()
     try:
         estimate = parse_estimate(args.estimate)
-        config, overrides = load_configuration(args)
+        config, overrides = configuration_from(args, {})
         if not args.lag_range[0] < args.lag_range[1] or max(abs(v) for v in args.lag_range) > 1.0:
             raise InputError("--lag-range must be MIN < MAX within -1..1 s, not %g %g" % tuple(args.lag_range))
         if not os.path.exists(args.bag):
