@@ -24,6 +24,7 @@ from test_live_support import (
     record_argv,
     subscribed,
     wait_for,
+    wait_for_scans,
 )
 
 LAG = 0.03
@@ -31,10 +32,13 @@ LAG = 0.03
 
 @pytest.fixture
 def sim_time(roscore):
+    """Clears /use_sim_time after the test; start_pipeline sets it once the recorder runs, so that the
+    recorder keeps the wall clock (roscpp reads the parameter at start-up): on the bag's clock, which stops
+    when the bag ends, rosbag record could not close its bag."""
     master = rosgraph.Master("/lidar_sweep_live_test")
-    master.setParam("/use_sim_time", True)
-    yield
-    master.deleteParam("/use_sim_time")
+    yield master
+    if master.hasParam("/use_sim_time"):
+        master.deleteParam("/use_sim_time")
 
 
 @pytest.fixture
@@ -56,23 +60,24 @@ def play(procs, bag, namespace, name, *extra):
 
 
 def start_pipeline(procs, tmp_path, namespace, tag, **params):
-    """The assembler in ``namespace`` and a recorder of its outputs, both connected."""
+    """A recorder of the outputs (on the wall clock), then the assembler in ``namespace`` on the bag's
+    clock, both connected."""
     node = "/%s/assembler" % namespace.strip("/")
-    procs.start("assembler", assembler_argv("assembler", namespace, scan_stamp="end", servo_lag=LAG, **params))
     recording = tmp_path / ("recorded_%s.bag" % tag)
     topics = ["%s/sweep/cloud" % namespace, "%s/sweep/obstacle_scan" % namespace, "/diagnostics"]
     recorder = procs.start("record", record_argv(recording, topics, "recorder_" + tag))
+    wait_for(subscribed("%s/sweep/cloud" % namespace, "/recorder_" + tag), 30, "the recorder", procs=procs)
+    rosgraph.Master("/lidar_sweep_live_test").setParam("/use_sim_time", True)
+    procs.start("assembler", assembler_argv("assembler", namespace, scan_stamp="end", servo_lag=LAG, **params))
     wait_for(subscribed("%s/scan" % namespace, node), 30, "the assembler to subscribe", procs=procs)
     wait_for(subscribed("%s/servo/angle" % namespace, node), 30, "the assembler to subscribe", procs=procs)
-    wait_for(subscribed("%s/sweep/cloud" % namespace, "/recorder_" + tag), 30, "the recorder", procs=procs)
     return node, recorder, recording
 
 
-def finish(procs, recorder, node):
-    """Let the node work off what it has been sent (its diagnostics say when scans stop waiting), then close
+def finish(procs, recorder, node, scans):
+    """Let the node work off what it has been sent (its diagnostics say when every scan has come), then close
     the recording."""
-    import time
-    time.sleep(3.0)     # the node's queues drain in well under a second; diagnostics come every second
+    wait_for_scans(procs, node, scans)
     assembler = [p for p in procs.procs if p.name == "assembler"][0]
     assert assembler.poll() is None, "the assembler died\n" + procs.describe()
     procs.stop(recorder)
@@ -92,7 +97,7 @@ def sorted_points(cloud):
 
 def test_replayed_bag_gives_the_same_points_as_bag_to_cloud(roscore, sim_time, procs, tmp_path):
     bag = tmp_path / "wall.bag"
-    bagtools.write_wall_bag(str(bag), duration=18.0, lag=LAG, scan_stamp="end")
+    scans = bagtools.write_wall_bag(str(bag), duration=18.0, lag=LAG, scan_stamp="end")
     offline = tmp_path / "offline.bag"
     result = subprocess.run([PY, str(REPO / "scripts" / "bag_to_cloud"), str(bag), "-o", str(tmp_path / "all.ply"),
                              "--bag-out", str(offline), "--scan-stamp", "end", "--servo-lag", str(LAG), "--quiet"],
@@ -102,7 +107,7 @@ def test_replayed_bag_gives_the_same_points_as_bag_to_cloud(roscore, sim_time, p
 
     node, recorder, recording = start_pipeline(procs, tmp_path, "/replay", "replay")
     assert play(procs, bag, "/replay", "player") == 0, procs.describe()
-    finish(procs, recorder, node)
+    finish(procs, recorder, node, scans)
     live = clouds_of(recording, "/replay")
 
     # Every pass but the last, which only the end of the input closes (offline that is the end of the bag).
@@ -127,7 +132,7 @@ def test_replayed_bag_gives_the_same_points_as_bag_to_cloud(roscore, sim_time, p
 def write_perturbed_bag(path, duration=16.0, gap=(6.0, 7.6), seed=4):
     """The wall recording with angles late and out of order (each received 0-150 ms after its stamp) and
     missing from gap[0] to gap[1] s. Returns (scans whose every beam lies between the samples around the gap,
-    those samples' times after the start)."""
+    those samples' times after the start, the number of scans)."""
     rng = np.random.default_rng(seed)
     events = []
     t0 = bagtools.T0
@@ -165,17 +170,17 @@ def write_perturbed_bag(path, duration=16.0, gap=(6.0, 7.6), seed=4):
                 scan.range_min, scan.range_max = 0.02, 12.0
                 scan.ranges = bagtools.wall_ranges(bearings, bagtools.servo_angle(times - LAG)).astype(np.float32)
                 bag.write("/scan", scan, rospy.Time.from_sec(received))
-    return in_gap, around
+    return in_gap, around, sum(1 for e in events if e[1] == "scan")
 
 
 def test_late_out_of_order_and_missing_angles_then_a_time_jump(roscore, sim_time, procs, tmp_path):
     bag = tmp_path / "perturbed.bag"
-    in_gap, around = write_perturbed_bag(bag)
+    in_gap, around, scans = write_perturbed_bag(bag)
     node, recorder, recording = start_pipeline(procs, tmp_path, "/perturbed", "perturbed")
     assert play(procs, bag, "/perturbed", "player1") == 0, procs.describe()
     # The same recording again: time jumps back 16 s; the node must clear its state and go on.
     assert play(procs, bag, "/perturbed", "player2") == 0, procs.describe()
-    finish(procs, recorder, node)
+    finish(procs, recorder, node, 2 * scans)
     clouds = clouds_of(recording, "/perturbed")
     assembler_log = procs.log([p for p in procs.procs if p.name == "assembler"][0])
     assert "time jumped backwards" in assembler_log
@@ -186,7 +191,8 @@ def test_late_out_of_order_and_missing_angles_then_a_time_jump(roscore, sim_time
     assert len(jumps) == 1, "cloud stamps %s\n%s" % (stamps, procs.describe())
     jump = jumps[0]
     first, second = clouds[:jump], clouds[jump:]
-    assert len(first) >= 3 and [c.stamp for c in second] == pytest.approx([c.stamp for c in first], abs=1e-6)
+    assert len(first) >= 3 and [c.stamp for c in second] == pytest.approx([c.stamp for c in first], abs=1e-6), (
+        stamps, procs.describe())
     for a, b in zip(first, second):
         np.testing.assert_allclose(sorted_points(a)[1], sorted_points(b)[1], atol=1e-6)
     # Late, shuffled angles still place every point on the wall.

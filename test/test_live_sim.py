@@ -2,6 +2,7 @@
 scene as bag_to_cloud gets from the same simulator offline; the obstacle scan sees the table top that the
 laser's level plane misses; TF carries the laser frame at the servo angle; the rolling cloud."""
 import math
+import re
 import subprocess
 
 import numpy as np
@@ -23,6 +24,7 @@ from test_live_support import (
     sim_argv,
     subscribed,
     wait_for,
+    wait_for_scans,
 )
 
 T0, SEED, SPEED, LAG, DURATION = 1700000000.0, 3, 60.0, 0.05, 13.0
@@ -52,8 +54,9 @@ def live_run(roscore, tmp_path_factory):
         except subprocess.TimeoutExpired:
             raise AssertionError("the simulator did not end\n" + procs.describe())
         assert sim.returncode == 0, procs.describe()
-        import time
-        time.sleep(2.0)      # the assembler works off the last messages
+        published = re.search(r"published (\d+) scans", procs.log(sim))
+        assert published, procs.describe()
+        wait_for_scans(procs, node, int(published.group(1)))
         procs.stop(recorder)
         yield {"recording": recording, "node": node, "procs": procs, "tmp": tmp}
     finally:

@@ -44,6 +44,11 @@ class Processes:
                 proc.wait(timeout)
             except subprocess.TimeoutExpired:
                 pass
+        # The leader may end before the rest of its group (rosbag record's Python wrapper before the recorder
+        # that is still closing the bag): let the group finish too before anything is killed.
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and _group_alive(proc.pid):
+            time.sleep(0.1)
         self._kill(proc)
 
     def _kill(self, proc):
@@ -79,6 +84,14 @@ class Processes:
                 text = ""
             parts.append("--- %s (rc %s)\n%s" % (proc.name, proc.poll(), text[-2500:]))
         return "\n".join(parts)
+
+
+def _group_alive(pgid):
+    try:
+        os.killpg(pgid, 0)
+    except (ProcessLookupError, PermissionError):
+        return False
+    return True
 
 
 def wait_for(predicate, timeout, what, interval=0.2, procs=None):
@@ -157,3 +170,18 @@ def diagnostics_values(recording_path, node_name):
                 last = {v.key: v.value for v in status.values}
                 last["_message"] = status.message
     return last
+
+
+def wait_for_scans(procs, node, count, timeout=90):
+    """Wait until the node's diagnostics say it has received ``count`` scans (its callbacks are done with
+    them by then), read by the real rostopic echo with a filter."""
+    prefix = node.strip("/") + ":"
+    expression = ("any(v.key == 'scans received' and int(v.value) >= %d for s in m.status "
+                  "if s.name.startswith('%s') for v in s.values)" % (count, prefix))
+    echo = procs.start("diagnostics_echo", ["rostopic", "echo", "-n", "1", "--filter", expression, "/diagnostics"])
+    try:
+        echo.wait(timeout)
+    except subprocess.TimeoutExpired:
+        raise AssertionError("the node did not report %d scans received within %d s\n%s"
+                             % (count, timeout, procs.describe()))
+    time.sleep(1.0)      # its last cloud on its way to the recorder

@@ -346,6 +346,8 @@ class SweepAssemblerNode:
             stat.add("scan rate (Hz)", "%.2f" % scan_hz)
             stat.add("angle rate (Hz)", "%.2f" % angle_hz)
             stat.add("sweep period (s)", "%.3f" % period if period else "unknown")
+            stat.add("scans received", str(self.scan_rate.count))
+            stat.add("angles received", str(self.angle_rate.count))
             stat.add("scans read", str(scans.get("read", 0)))
             stat.add("scans used", str(scans.get("used", 0)))
             stat.add("scans dropped", str(sum(dropped.values())))
