@@ -111,8 +111,8 @@ def _cpu_seconds(pid):
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_live(tmp):
-    """The simulator node and the assembler node on a private roscore for LIVE_SECONDS."""
+def bench_live(tmp, seconds=LIVE_SECONDS, **node_params):
+    """The simulator node and the assembler node on a private roscore for ``seconds``."""
     from lidar_sweep.rosmsg import msg_to_cloud
 
     from test_live_support import Processes, assembler_argv, read_recording, record_argv, sim_argv, subscribed, wait_for
@@ -124,16 +124,17 @@ def bench_live(tmp):
         core = procs.start("roscore", ["roscore", "-p", str(port)])
         import rosgraph
         wait_for(lambda: rosgraph.is_master_online(uri), 30, "roscore", procs=procs)
-        node = procs.start("assembler", assembler_argv("sweep_assembler", "/", servo_lag=LAG, scan_stamp="start"))
+        node = procs.start("assembler", assembler_argv("sweep_assembler", "/", servo_lag=LAG, scan_stamp="start",
+                                                              **node_params))
         recording = tmp / "bench.bag"
         recorder = procs.start("record", record_argv(recording, ["/sweep/cloud", "/diagnostics"], "bench_recorder"))
         wait_for(subscribed("/scan", "/sweep_assembler"), 30, "the assembler", procs=procs)
         wait_for(subscribed("/sweep/cloud", "/bench_recorder"), 30, "the recorder", procs=procs)
         sim = procs.start("sim", sim_argv("sweep_sim", "/", "--speed", str(SPEED), "--lag", str(LAG),
-                                          "--duration", str(LIVE_SECONDS + 2)))
+                                          "--duration", str(seconds + 2)))
         time.sleep(2.0)                         # start-up (imports, connections) is not the steady state
         cpu0, sim0, wall0 = _cpu_seconds(node.pid), _cpu_seconds(sim.pid), time.monotonic()
-        time.sleep(LIVE_SECONDS - 2.0)
+        time.sleep(seconds - 2.0)
         cpu1, sim1, wall1 = _cpu_seconds(node.pid), _cpu_seconds(sim.pid), time.monotonic()
         running_until = time.time()           # rosbag record stamps with the wall clock here
         sim.wait(60)
@@ -173,8 +174,10 @@ def main():
     results = best_of(scans, angles)
     with tempfile.TemporaryDirectory(prefix="bench_live_") as folder:
         tmp = Path(folder)
-        (tmp / "log").mkdir()
-        live = bench_live(tmp)
+        for name in ("plain", "rolling"):
+            (tmp / name / "log").mkdir(parents=True)
+        live = bench_live(tmp / "plain")
+        rolling = bench_live(tmp / "rolling", seconds=20.0, rolling_window=2.0, live_rate=5.0)
     speedup = np.mean(results["projectLaser"]) / np.mean(results["scan"])
     scan_period = 0.1
     print("bench_live: room scene, perpendicular mount, %.0f deg/s, %d scans of %.0f beams on average, "
@@ -191,6 +194,7 @@ def main():
     print("live: sweep_sim node at 10 Hz -> sweep_assembler node, %.0f s" % LIVE_SECONDS)
     print("%-62s %7.2f %%   (goal < 5 %% of one core)" % ("sweep_assembler CPU share", 100 * live["cpu"]))
     print("%-62s %7.2f %%" % ("(sweep_sim node CPU share, for reference)", 100 * live["sim_cpu"]))
+    print("%-62s %7.2f %%" % ("sweep_assembler CPU share with a 2 s rolling cloud at 5 Hz", 100 * rolling["cpu"]))
     if live["received_latency"]:
         print("%-62s %s   (goal < %.0f ms)" % ("latency last beam -> cloud received (ms) mean p95 max",
                                               ms(live["received_latency"]), scan_period * 1000))
