@@ -114,3 +114,10 @@ def test_tf_quaternion_matches_the_laser_pose(mount):
         angle = 2 * math.acos(max(-1.0, min(1.0, w)))
         axis = np.array([x, y, z]) / (math.sin(angle / 2) or 1.0)
         np.testing.assert_allclose(rotation_about_axis(axis, angle), rotation, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["perpendicular", "parallel"])
+def test_shipped_mount_configs_are_valid_configuration_keys(name):
+    from test_live_support import REPO
+    config = configuration.validate(configuration.load_yaml(str(REPO / "config" / (name + ".yaml"))))
+    assert config["mount"] == name and config["frame_id"] == "sweep_base" and config["scan_stamp"] == "start"
