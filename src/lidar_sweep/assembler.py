@@ -52,10 +52,12 @@ class SweepAssembler:
     processed anyway, its uncovered beams dropped. ``angle_history``: seconds of angle samples kept behind
     the newest one, so scans that arrive late still find their angles. ``reorder_window``: how far (s) a
     scan may arrive out of order; a pass is published once scans this much newer than its end have come.
+    ``on_piece(cloud)``: called with the points of each pass in every batch as it is projected (the live
+    node's rolling window), before the pass itself is complete.
     """
 
     def __init__(self, config, streaming=True, hold_time=1.0, angle_history=30.0, reorder_window=0.0,
-                 block_beams=1 << 20):
+                 block_beams=1 << 20, on_piece=None):
         self.config = config
         self.mount = mount_from_config(config)
         self.lag = config["servo_lag"]
@@ -64,6 +66,7 @@ class SweepAssembler:
         self.reorder_window = reorder_window
         self.streaming = streaming
         self.block_beams = block_beams    # beams projected at once: bounds the temporaries' memory
+        self.on_piece = on_piece
         self.scans = Counts()      # read, used, and a key per drop reason
         self.beams = Counts()      # total, used, invalid range, outside bearing windows, no servo angle
         self.reset()
@@ -77,7 +80,6 @@ class SweepAssembler:
         self._pieces = {}          # pass index -> [Cloud, ...] not yet emitted
         self._next_pass = 0        # passes below this were emitted
         self._newest_scan_end = -math.inf
-        self._newest_scan_start = -math.inf
 
     # --- input -------------------------------------------------------------------------------------------
     def add_angles(self, times, angles):
@@ -112,7 +114,6 @@ class SweepAssembler:
         first, last = timing.beam_time_span(batch, self.config["scan_stamp"])
         self._pending.append((batch, first, last))
         self._newest_scan_end = max(self._newest_scan_end, float(last.max()))
-        self._newest_scan_start = max(self._newest_scan_start, float(first.max()))
 
     def count_dropped(self, reason, amount=1):
         """Count scans a front end dropped before they reached the assembler (undecodable ones, say)."""
@@ -144,6 +145,21 @@ class SweepAssembler:
     @property
     def pending_scans(self):
         return sum(b.size for b, _, _ in self._pending)
+
+    @property
+    def newest_scan_end(self):
+        """Time of the latest beam of any scan added (−inf before the first)."""
+        return self._newest_scan_end
+
+    @property
+    def pass_end_known(self):
+        """The reversal that ends the pass being collected has been found: processing may complete it."""
+        return len(self.reversals) > self._next_pass
+
+    def unpublished_since(self):
+        """Time of the reversal that opened the pass being collected (−inf before the first reversal)."""
+        index = self._next_pass
+        return self.reversals[index - 1] if 0 < index <= len(self.reversals) else -math.inf
 
     # --- internals ---------------------------------------------------------------------------------------
     def _trim_angles(self):
@@ -230,12 +246,15 @@ class SweepAssembler:
         for group in np.split(order, bounds):
             piece = Cloud(points[group], intensity[group], beam_times[group], config["frame_id"])
             self._pieces.setdefault(int(passes[group[0]]), []).append(piece)
+            if self.on_piece is not None:
+                self.on_piece(piece)
 
     def _emit(self, final):
         reversals = self.reversals
         # Scan time up to which every scan has arrived (the scans' own clock: a recording's chunks need not
-        # interleave angles and scans), less any that still wait for their angles.
-        arrived_until = self._newest_scan_start - self.reorder_window
+        # interleave angles and scans; a scan arrives after its last beam, and revolutions follow each other,
+        # so none still to come starts before the newest one's end), less any that wait for their angles.
+        arrived_until = self._newest_scan_end - self.reorder_window
         arrived_until = min([arrived_until] + [float(first.min()) for _, first, _ in self._pending])
         emitted = []
         while True:

@@ -24,21 +24,15 @@ DEFAULT_PROCESS_PERIOD = 2.0
 class LiveAssembler(SweepAssembler):
     """SweepAssembler as the live node runs it (streaming, the one implementation of timing and geometry).
 
-    Three live-only behaviours, all on top of the core's own code:
-
-    - ``on_piece(cloud)`` is called with the points of every scan batch as they are projected, for the
-      rolling window (the core itself only hands out whole passes).
-    - A pass is published once a scan whose *last* beam lies ``reorder_window`` past its end has arrived
-      (the core counts from a scan's first beam, right for a recording; live, that would hold every cloud one
-      more scan period). Scans still waiting for their angles hold the pass back as before.
-    - ``add_scans`` only collects; the core gets the scans together at ``process()``, which the node calls
-      when ``should_process`` says so (a pass may complete, or ``period`` s of scans came).
+    One live-only behaviour on top of the core's own code: ``add_scans`` only collects; the core gets the
+    scans together at ``process()``, which the node calls when ``should_process`` says so (a pass may
+    complete, or ``period`` s of scans came). ``on_piece(cloud)`` (the core's hook) feeds the rolling window.
     """
 
     def __init__(self, config, on_piece=None, reorder_window=DEFAULT_REORDER_WINDOW,
                  hold_time=DEFAULT_HOLD_TIME, angle_history=30.0):
-        super().__init__(config, hold_time=hold_time, angle_history=angle_history, reorder_window=reorder_window)
-        self.on_piece = on_piece
+        super().__init__(config, hold_time=hold_time, angle_history=angle_history, reorder_window=reorder_window,
+                         on_piece=on_piece)
 
     def reset(self):
         super().reset()
@@ -66,8 +60,6 @@ class LiveAssembler(SweepAssembler):
             batch = self._incoming[0] if len(self._incoming) == 1 else timing.ScanBatch.concatenate(self._incoming)
             self._incoming = []
             super().add_scans(batch)
-            # Scans arrive after their last beam: the arrival front is the newest scan's end, not its start.
-            self._newest_scan_start = self._newest_scan_end
 
     def process(self, final=False):
         self._flush()
@@ -77,32 +69,6 @@ class LiveAssembler(SweepAssembler):
     @property
     def pending_scans(self):
         return super().pending_scans + sum(b.size for b in self._incoming)
-
-    def _project(self, batch):
-        if self.on_piece is None:
-            return super()._project(batch)
-        before = {index: len(pieces) for index, pieces in self._pieces.items()}
-        super()._project(batch)
-        for index, pieces in self._pieces.items():
-            for piece in pieces[before.get(index, 0):]:
-                self.on_piece(piece)
-        return None
-
-    @property
-    def newest_scan_end(self):
-        """Time of the newest beam of any scan processed (−inf before the first)."""
-        return self._newest_scan_end
-
-    @property
-    def pass_end_known(self):
-        """The reversal ending the pass being collected has been found: processing now may complete it."""
-        return len(self.reversals) > self._next_pass
-
-    def unpublished_since(self):
-        """Time of the reversal that opened the pass being collected (−inf before the first)."""
-        reversals = self.reversals
-        index = self._next_pass
-        return reversals[index - 1] if 0 < index <= len(reversals) else -math.inf
 
 
 class RollingWindow:
