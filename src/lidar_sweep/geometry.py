@@ -6,7 +6,7 @@
 vectorised over beams; nothing knows about ROS.
 """
 import math
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -147,12 +147,3 @@ def mount_from_config(config):
     return Mount.preset(config["mount"], axis=config.get("servo_axis"), direction=config["servo_direction"],
                         zero=math.radians(config["servo_zero"]),
                         rpy=[math.radians(v) for v in config["mount_rpy"]], offset=config["mount_xyz"])
-
-
-def bearings_of(angle_min, angle_increment, count):
-    """Beam bearings a_i = angle_min + i·angle_increment of one scan."""
-    return angle_min + angle_increment * np.arange(count, dtype=np.float64)
-
-
-__all__: Sequence[str] = ("Mount", "mount_from_config", "rotation_about_axis", "rpy_matrix", "bearings_of",
-                          "PRESETS")
