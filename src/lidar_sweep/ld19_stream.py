@@ -229,37 +229,12 @@ def synthetic_revolutions(t_start, duration=None, rate_hz=10.0, points_per_secon
         theta = theta + n * deg_per_beam - 360.0
 
 
-class SweptRevolution(Ld19Revolution):
-    """An Ld19Revolution from the rig simulator, with its truth: shaft angles and noise-free ranges per beam."""
-
-    __slots__ = ("exact_ranges", "scan_time", "shaft_angles")
-
-
 def clockwise_revolutions(rig, duration, t0=None):
-    """Revolutions of a lidar_sweep.sim.RigSimulator as a real LD19 measures them, for the byte stream.
-
-    The rig simulator lays beams out as the manufacturer's driver publishes them (bearing increasing with
-    time), but the LD19 turns clockwise: its sensor angle, and so time, increases as the REP-103 bearing
-    decreases. This casts the same scene, mount, LD19 model and servo model with the physical order: beam i of
-    a revolution of n beams is measured at t_start + (i + 1/2)*scan_time/n at sensor angle (i + 1/2)*360/n
-    (bearing -(i + 1/2)*2pi/n): the revolution starts at t_start where the sensor angle wraps, as the driver
-    cuts it."""
-    if t0 is None:
-        t0 = time.time() + 0.5
-    timing, shaft_rng, measurement = (np.random.default_rng(s) for s in np.random.SeedSequence(rig.seed).spawn(3))
-    boundaries, counts = rig.ld19.revolution_bounds(timing, float(t0), float(duration))
-    for k, n in enumerate(counts.tolist()):
-        start, end = float(boundaries[k]), float(boundaries[k + 1])
-        index = np.arange(n) + 0.5  # beams half a step off the wrap, not on it where rounding decides
-        times = start + index * ((end - start) / n)
-        bearings = -index * (2.0 * np.pi / n)
-        shaft = rig.servo.shaft(times, shaft_rng)
-        origins, directions = rig.mount.rays(bearings, shaft)
-        exact = rig.scene.ray_cast(origins, directions)
-        ranges, intensities = rig.ld19.measure(measurement, exact)
-        rev = SweptRevolution(times, bearings, ranges, intensities, t_start=start)
-        rev.scan_time, rev.shaft_angles, rev.exact_ranges = end - start, shaft, exact
-        yield rev
+    """Revolutions of a lidar_sweep.sim.RigSimulator as a real LD19 measures them, for the byte stream: the
+    simulator's ``sensor`` layout (clockwise, beam i of n at t_start + (i + 1/2)·scan_time/n and sensor angle
+    (i + 1/2)·360/n, bearing −(i + 1/2)·2π/n), each with its truth (shaft angles, noise-free ranges). ``t0``
+    defaults to half a second from now."""
+    return rig.revolutions(duration, t0=time.time() + 0.5 if t0 is None else float(t0), layout="sensor")
 
 
 def main(argv=None):
