@@ -1,15 +1,16 @@
 """The sweep assembler: scans and servo angles in, one cloud per sweep pass out.
 
-This is the single implementation of pairing, timing and projection. bag_to_cloud feeds it a recording
-chunk by chunk; the sweep_assembler node feeds it messages as they arrive. It holds each scan until the
-angle samples cover its last beam and the reversals before it are known (or until it can never be covered),
-then projects all ready scans at once, beam by beam, vectorised.
+bag_to_cloud feeds it a recording chunk by chunk; the sweep_assembler node feeds it messages as they arrive.
+It holds each scan until the angle samples (and, with a fixed frame, the poses) cover its last beam and the
+reversals before it are known (or until they can never be covered), then projects all ready scans at once
+through the beam pipeline (lidar_sweep.beams), vectorised.
 """
 import math
 from typing import NamedTuple, Optional
 
 import numpy as np
 
+from lidar_sweep import beams as beam_pipeline
 from lidar_sweep import filters, timing
 from lidar_sweep.cloud import Cloud
 from lidar_sweep.geometry import mount_from_config
@@ -39,6 +40,7 @@ class Counts(dict):
 # Reasons a whole scan makes no point, as the summary prints them.
 NO_VALID_RANGE = "no valid range"
 NO_ANGLE = "no servo angle around it"
+NO_POSE = "no transform to the fixed frame at its time"
 TOO_LATE = "arrived after its sweep pass was published"
 
 
@@ -54,11 +56,24 @@ class SweepAssembler:
     scan may arrive out of order; a pass is published once scans this much newer than its end have come.
     ``on_piece(cloud)``: called with the points of each pass in every batch as it is projected (the live
     node's rolling window), before the pass itself is complete.
+
+    With ``fixed_frame`` set, ``poses`` is the pose hook (poses.FixedFramePoses or the live node's tf2
+    equivalent): ``poses(frame, times)`` gives the pose of ``frame`` in the fixed frame at each time (a
+    poses.Poses) and ``covered_until(frame)`` the newest time it can give one for. Every point is moved by
+    the sweep base frame's pose at its own beam time; a scan waits for its poses as for its angles, at most
+    until scans ``pose_wait`` s newer have come, then beams without a pose are dropped ("no transform").
+    Clouds are in ``target_frame`` (default the fixed frame) as it was at the cloud's stamp.
     """
 
     def __init__(self, config, streaming=True, hold_time=1.0, angle_history=30.0, reorder_window=0.0,
-                 block_beams=1 << 20, on_piece=None):
+                 block_beams=1 << 20, on_piece=None, poses=None, pose_wait=None):
         self.config = config
+        self.fixed_frame = config.get("fixed_frame") or ""
+        self.cloud_frame = (config.get("target_frame") or self.fixed_frame) or config["frame_id"]
+        if self.fixed_frame and poses is None:
+            raise ValueError("fixed_frame %r needs a source of poses" % self.fixed_frame)
+        self.poses = poses if self.fixed_frame else None
+        self.pose_wait = hold_time if pose_wait is None else pose_wait
         self.mount = mount_from_config(config)
         self.lag = config["servo_lag"]
         self.hold_time = hold_time
@@ -111,7 +126,7 @@ class SweepAssembler:
         if not batch.size:
             return
         self.scans.add("read", batch.size)
-        first, last = timing.beam_time_span(batch, self.config["scan_stamp"])
+        first, last = timing.beam_time_span(batch, self.config["scan_stamp"], self.config["beam_order"])
         self._pending.append((batch, first, last))
         self._newest_scan_end = max(self._newest_scan_end, float(last.max()))
 
@@ -174,14 +189,17 @@ class SweepAssembler:
             return
         covered = self._angle_times[-1] if self._angle_times.size else -math.inf
         settled = self.detector.settled_until
+        posed = self.poses.covered_until(self.config["frame_id"]) if self.poses is not None else math.inf
         ready, waiting = [], []
         for batch, first, last in self._pending:
             lagged_end = last - self.lag
             if final:
                 is_ready = np.ones(batch.size, dtype=bool)
             else:
-                is_ready = ((lagged_end <= covered) & (lagged_end < settled)) | (
+                angles_ready = ((lagged_end <= covered) & (lagged_end < settled)) | (
                     last < self._newest_scan_end - self.hold_time)
+                poses_ready = (last <= posed) | (last < self._newest_scan_end - self.pose_wait)
+                is_ready = angles_ready & poses_ready
             if is_ready.all():
                 ready.append(batch)
             elif is_ready.any():
@@ -202,52 +220,67 @@ class SweepAssembler:
 
     def _project(self, batch):
         config = self.config
-        in_range = filters.valid_ranges(batch.ranges, config["range_min"], config["range_max"])
-        # Per-beam time and bearing only for the beams that can make a point.
-        beams = np.flatnonzero(in_range)
-        scan_of_beam = np.repeat(np.arange(batch.size), batch.counts)[beams]
-        index_in_scan = beams - (np.cumsum(batch.counts) - batch.counts)[scan_of_beam]
-        first = timing.first_beam_times(batch, config["scan_stamp"])
-        times = first[scan_of_beam] + index_in_scan * batch.time_increment[scan_of_beam]
-        bearings = batch.angle_min[scan_of_beam] + index_in_scan * batch.angle_increment[scan_of_beam]
-        if config["keep_bearings"]:
-            kept = filters.bearing_mask(bearings, config["keep_bearings"])
-            beams, scan_of_beam, times, bearings = beams[kept], scan_of_beam[kept], times[kept], bearings[kept]
-        angles, has_angle = timing.interpolate_angles(self._angle_times, self._angle_values, times - self.lag,
-                                                      config["max_angle_gap"])
-        passes = pass_index(self.reversals, times[has_angle] - self.lag)
+        beams, left_out = beam_pipeline.candidate_beams(batch, config)
+        angles, has_angle = beam_pipeline.servo_angles(self._angle_times, self._angle_values, beams.times,
+                                                       self.lag, config["max_angle_gap"])
+        if self.poses is not None:
+            poses = self.poses.poses(config["frame_id"], beams.times)
+            has_pose = poses.ok
+        else:
+            poses, has_pose = None, np.ones(beams.size, dtype=bool)
+        placed = has_angle & has_pose
+        passes = pass_index(self.reversals, beams.times[placed] - self.lag)
         late = passes < self._next_pass
-        use = np.flatnonzero(has_angle)[~late]     # indices into the candidate beams
+        use = np.flatnonzero(placed)[~late]     # indices into the candidate beams
 
-        total, valid = int(batch.ranges.size), int(in_range.sum())
+        total = int(batch.ranges.size)
         self.beams.add("total", total)
-        self.beams.add("invalid range", total - valid)
-        self.beams.add("outside bearing windows", valid - beams.size)
-        self.beams.add("no servo angle", beams.size - int(has_angle.sum()))
+        for reason, count in left_out.items():
+            self.beams.add(reason, count)
+        self.beams.add(beam_pipeline.NO_ANGLE, beams.size - int(has_angle.sum()))
+        if self.poses is not None:
+            self.beams.add(beam_pipeline.NO_TRANSFORM, int(np.count_nonzero(has_angle & ~has_pose)))
         self.beams.add("late", int(late.sum()))
         self.beams.add("used", use.size)
 
-        per_scan = np.bincount(scan_of_beam[use], minlength=batch.size)
-        with_candidates = np.bincount(scan_of_beam, minlength=batch.size)
-        with_angle = np.bincount(scan_of_beam[has_angle], minlength=batch.size)
+        scans = batch.size
+        per_scan = np.bincount(beams.scan[use], minlength=scans)
+        with_candidates = np.bincount(beams.scan, minlength=scans)
+        with_angle = np.bincount(beams.scan[has_angle], minlength=scans)
+        with_both = np.bincount(beams.scan[placed], minlength=scans)
         self.scans.add("used", int(np.count_nonzero(per_scan)))
         self.scans.add(NO_VALID_RANGE, int(np.count_nonzero(with_candidates == 0)))
         self.scans.add(NO_ANGLE, int(np.count_nonzero((with_candidates > 0) & (with_angle == 0))))
-        self.scans.add(TOO_LATE, int(np.count_nonzero((with_angle > 0) & (per_scan == 0))))
+        self.scans.add(NO_POSE, int(np.count_nonzero((with_angle > 0) & (with_both == 0))))
+        self.scans.add(TOO_LATE, int(np.count_nonzero((with_both > 0) & (per_scan == 0))))
         if not use.size:
             return
 
-        points = self.mount.project(batch.ranges[beams[use]], bearings[use], angles[use])
+        used = beams.select(use)
+        points = beam_pipeline.project(self.mount, used, angles[use],
+                                       None if poses is None else poses.select(use))
         passes = passes[~late]
-        intensity = batch.intensities[beams[use]]
-        beam_times = times[use]
+        intensity = batch.intensities[used.index]
+        frame = self.fixed_frame or config["frame_id"]
         order = np.argsort(passes, kind="stable")
         bounds = np.flatnonzero(np.diff(passes[order])) + 1
         for group in np.split(order, bounds):
-            piece = Cloud(points[group], intensity[group], beam_times[group], config["frame_id"])
+            piece = Cloud(points[group], intensity[group], used.times[group], frame)
             self._pieces.setdefault(int(passes[group[0]]), []).append(piece)
             if self.on_piece is not None:
                 self.on_piece(piece)
+
+    def _in_target_frame(self, cloud):
+        """The cloud (in the fixed frame) expressed in target_frame as that frame was at the cloud's stamp;
+        None when there is no pose of target_frame then."""
+        if self.cloud_frame == cloud.frame_id or not cloud.size:
+            return Cloud(cloud.points, cloud.intensity, cloud.times, self.cloud_frame)
+        pose = self.poses.poses(self.cloud_frame, np.array([cloud.stamp]))
+        if not pose.ok[0]:
+            return None
+        inverse = pose.inverse()
+        points = inverse.apply(cloud.points) if cloud.size else cloud.points
+        return Cloud(points, cloud.intensity, cloud.times, self.cloud_frame)
 
     def _emit(self, final):
         reversals = self.reversals
@@ -269,6 +302,13 @@ class SweepAssembler:
             if not pieces:
                 continue
             cloud = Cloud.concatenate(pieces)
+            if self.poses is not None and self.cloud_frame != self.fixed_frame:
+                moved = self._in_target_frame(cloud)
+                if moved is None:
+                    self.beams.add("used", -cloud.size)
+                    self.beams.add(beam_pipeline.NO_TRANSFORM + " (target frame)", cloud.size)
+                    continue
+                cloud = moved
             if self.config["voxel_size"] > 0:
                 cloud = Cloud(*filters.voxel_downsample(cloud.points, self.config["voxel_size"],
                                                         cloud.intensity, cloud.times), cloud.frame_id)

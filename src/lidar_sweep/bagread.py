@@ -29,6 +29,9 @@ ANGLE_TYPES = {
     "std_msgs/Float32": ("73fcbf46b49191e672908e50842a83d4", False),
     "std_msgs/Float64": ("fdb28210bfa9d7c91146260178d9a584", False),
 }
+# /tf and /tf_static: tf2_msgs/TFMessage (and ROS 1's older tf/tfMessage, the same definition).
+TF_TYPES = ("tf2_msgs/TFMessage", "tf/tfMessage")
+TF_TOPICS = ("/tf", "/tf_static")
 _UNSTAMPED_FORMAT = {"std_msgs/UInt16": "<H", "std_msgs/Float32": "<f", "std_msgs/Float64": "<d"}
 
 _U32 = struct.Struct("<I")
@@ -418,6 +421,65 @@ def decode_scans(messages):
     batch = ScanBatch(np.array(stamps), np.array(counts, dtype=np.int64), table[:, 0], table[:, 1],
                       table[:, 2], table[:, 3], np.concatenate(ranges), np.concatenate(intensities))
     return ScanChunk(batch, np.array(receive), dropped)
+
+
+_TRANSFORM = struct.Struct("<7d")      # translation x, y, z; rotation x, y, z, w
+
+
+def decode_transforms(messages):
+    """{(parent, child): (times, translations N×3, quaternions N×4)} of (receive time, TFMessage bytes)
+    pairs, stamped by each transform's header. Raises BagError on a message that does not decode."""
+    samples = {}
+    for _, data in messages:
+        try:
+            (count,) = _U32.unpack_from(data, 0)
+            offset = 4
+            for _ in range(count):
+                _, secs, nsecs, length = _HEADER_START.unpack_from(data, offset)
+                offset += 16
+                parent = str(data[offset:offset + length], "utf-8")
+                offset += length
+                (length,) = _U32.unpack_from(data, offset)
+                child = str(data[offset + 4:offset + 4 + length], "utf-8")
+                offset += 4 + length
+                values = _TRANSFORM.unpack_from(data, offset)
+                offset += _TRANSFORM.size
+                entry = samples.setdefault((parent.lstrip("/"), child.lstrip("/")), ([], []))
+                entry[0].append(secs + 1e-9 * nsecs)
+                entry[1].append(values)
+        except (struct.error, UnicodeDecodeError) as error:
+            raise BagError("a TF message does not decode (%s)" % error)
+    out = {}
+    for link, (times, values) in samples.items():
+        values = np.array(values, dtype=np.float64).reshape(-1, 7)
+        out[link] = (np.array(times), values[:, :3], values[:, 3:])
+    return out
+
+
+def read_transforms(path, topics=TF_TOPICS):
+    """A poses.TransformStore of every transform on ``topics`` of the bag at ``path`` (/tf moving, /tf_static
+    static). A recording without them gives an empty store. Raises BagError."""
+    from lidar_sweep.poses import TransformStore
+    store = TransformStore()
+    with BagReader(path) as reader:
+        connections = [c for c in reader.connections.values() if c.topic in topics]
+        for conn in connections:
+            if conn.type not in TF_TYPES:
+                raise BagError("%s: topic %s has type %s, not tf2_msgs/TFMessage" % (path, conn.topic, conn.type))
+        if not connections:
+            return store
+        static = {c.id for c in connections if c.topic == "/tf_static"}
+        for messages, _ in reader.chunk_messages([c.id for c in connections]):
+            for conn, pairs in messages.items():
+                if not pairs:
+                    continue
+                try:
+                    links = decode_transforms(pairs)
+                except BagError as error:
+                    raise BagError("%s: %s" % (path, error))
+                for (parent, child), (times, translations, rotations) in links.items():
+                    store.add(parent, child, times, translations, rotations, static=conn in static)
+    return store
 
 
 def decode_angles(messages, type_name):

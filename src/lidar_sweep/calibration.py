@@ -15,7 +15,7 @@ two ends of a 180° sweep (which see the same plane) disagree. Two residual bloc
   plane segmentation; each member point's distance to the plane refitted (PCA) to all its members.
 
 Both are re-evaluated by re-projecting the recording's beams with candidate parameters through the one
-implementation of geometry and timing (geometry.Mount.project, timing.interpolate_angles), vectorised.
+implementation of the beam pipeline (lidar_sweep.beams: timing, servo angles, geometry, poses), vectorised.
 scipy.optimize.least_squares minimises them; correspondences and plane memberships are held fixed during a
 solve and renewed between solves (ICP-style), with outliers trimmed at three robust sigmas.
 
@@ -43,8 +43,8 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
-from lidar_sweep import filters, timing
-from lidar_sweep.geometry import Mount, rotation_about_axis
+from lidar_sweep import beams as beam_pipeline
+from lidar_sweep.geometry import Mount, mount_from_config, rotation_about_axis
 from lidar_sweep.sweeps import find_reversals
 
 # Free parameters, their display units and the step (in those units) of the finite-difference Jacobian.
@@ -81,21 +81,22 @@ class CalibrationError(ValueError):
 # The recording, read once
 # --------------------------------------------------------------------------------------------------------
 class Recording:
-    """The valid beams of a recording (range, bearing, time) and its servo angle samples, ready to be
-    re-projected with any parameters."""
+    """The candidate beams of a recording (lidar_sweep.beams: range, bearing, time) and its servo angle
+    samples, ready to be re-projected with any parameters. ``poses``: the rig's pose hook for a recording of
+    a moving robot (see assembler.SweepAssembler); the poses depend on the beam times only, not on the
+    parameters calibrated, so they are looked up once and beams without one are left out."""
 
-    def __init__(self, batch, angle_times, angle_values, config):
+    def __init__(self, batch, angle_times, angle_values, config, poses=None):
         config = dict(config)
         self.config = config
-        valid = filters.valid_ranges(batch.ranges, config["range_min"], config["range_max"])
-        times = timing.beam_times(batch, config["scan_stamp"])
-        bearings = batch.bearings()
-        if config["keep_bearings"]:
-            valid &= filters.bearing_mask(bearings, config["keep_bearings"])
-        self.ranges = np.asarray(batch.ranges, dtype=np.float64)[valid]
-        self.bearings = bearings[valid]
-        self.times = times[valid]
-        self.scan = batch.scan_of_beam()[valid]
+        beams, _ = beam_pipeline.candidate_beams(batch, config)
+        self.poses = None
+        if poses is not None and config.get("fixed_frame"):
+            rig_poses = poses.poses(config["frame_id"], beams.times)
+            beams = beams.select(rig_poses.ok)
+            self.poses = rig_poses.select(rig_poses.ok)
+        self.beams = beams
+        self.ranges, self.bearings, self.times, self.scan = beams.ranges, beams.bearings, beams.times, beams.scan
         self.scan_count = batch.size
         angle_times = np.asarray(angle_times, dtype=np.float64)
         angle_values = np.asarray(angle_values, dtype=np.float64)
@@ -119,8 +120,8 @@ class Recording:
 
     def angles(self, index, lag):
         """(servo angles, ok) of the beams ``index`` with ``lag``."""
-        return timing.interpolate_angles(self.angle_times, self.angle_values, self.times[index] - lag,
-                                         self.config["max_angle_gap"])
+        return beam_pipeline.servo_angles(self.angle_times, self.angle_values, self.times[index], lag,
+                                          self.config["max_angle_gap"])
 
     def rates(self, index, lag):
         """Reported angular speed (rad/s) at each beam's lagged time."""
@@ -140,12 +141,6 @@ class Rig(NamedTuple):
     """Everything projection needs: lag (s) and the Mount (axis, direction, zero, R_m, t_m)."""
     lag: float
     mount: Mount
-
-
-def mount_of(config):
-    return Mount.preset(config["mount"], axis=config.get("servo_axis"), direction=config["servo_direction"],
-                        zero=math.radians(config["servo_zero"]),
-                        rpy=[math.radians(v) for v in config["mount_rpy"]], offset=config["mount_xyz"])
 
 
 def rpy_of_matrix(matrix):
@@ -174,7 +169,7 @@ class Parametrisation:
     def __init__(self, config, free):
         self.config = config
         self.free = tuple(free)
-        self.start = mount_of(config)
+        self.start = mount_from_config(config)
         self.lag0 = float(config["servo_lag"])
         u = self.start.axis
         plane_normal = self.start.rotation[:, 2]
@@ -227,13 +222,14 @@ class Parametrisation:
 
 
 def rig_of_config(config):
-    return Rig(float(config["servo_lag"]), mount_of(config))
+    return Rig(float(config["servo_lag"]), mount_from_config(config))
 
 
 def project(recording, rig, index):
     """(points N×3, ok) of the beams ``index`` projected with ``rig``; rows where ok is false are NaN."""
     angles, ok = recording.angles(index, rig.lag)
-    points = rig.mount.project(recording.ranges[index], recording.bearings[index], np.where(ok, angles, 0.0))
+    poses = recording.poses.select(index) if recording.poses is not None else None
+    points = beam_pipeline.project(rig.mount, recording.beams.select(index), np.where(ok, angles, 0.0), poses)
     points[~ok] = np.nan
     return points, ok
 

@@ -21,6 +21,8 @@ DEFAULTS = {
     "mount_xyz": [0.0, 0.0, 0.0],  # m, t_m
     "mount_rpy": [0.0, 0.0, 0.0],  # deg, applied after the preset's R_m
     "scan_stamp": "start",       # start | end of the revolution
+    "beam_order": "forward",     # forward | reverse: beams listed against the order of measurement (DESIGN.md)
+    "stamps": "auto",            # auto | header | receive: which clock the header stamps are on
     "max_angle_gap": 0.2,        # s, widest gap between angle samples a beam may be interpolated across
     "range_min": 0.02,           # m
     "range_max": 12.0,           # m
@@ -30,6 +32,8 @@ DEFAULTS = {
     "angle_units": None,         # deg | rad for unstamped angle recordings; None: by message type
     "min_height": -0.1,          # m, obstacle scan height band (sweep base frame)
     "max_height": 1.5,
+    "fixed_frame": "",           # e.g. odom: every point moved by the rig's pose at its beam time; "" = off
+    "target_frame": "",          # frame of the clouds when fixed_frame is set ("" = the fixed frame)
 }
 
 
@@ -77,6 +81,23 @@ def validate(overrides, base=None):
     config["mount_rpy"] = _vector3("mount_rpy", config["mount_rpy"])
     if config["scan_stamp"] not in ("start", "end"):
         raise ConfigError("scan_stamp must be start or end, not %r" % (config["scan_stamp"],))
+    if config["beam_order"] not in ("forward", "reverse"):
+        raise ConfigError("beam_order must be forward or reverse, not %r" % (config["beam_order"],))
+    if config["stamps"] not in ("auto", "header", "receive"):
+        raise ConfigError("stamps must be auto, header or receive, not %r" % (config["stamps"],))
+    for key in ("fixed_frame", "target_frame"):
+        value = config[key]
+        if value is None:
+            value = ""
+        if not isinstance(value, str) or value != value.strip() or " " in value:
+            raise ConfigError("%s must be a frame name (or empty), not %r" % (key, value))
+        config[key] = value.lstrip("/")
+    if config["target_frame"] and not config["fixed_frame"]:
+        raise ConfigError("target_frame (%s) needs fixed_frame: without a fixed frame the clouds stay in "
+                          "frame_id" % config["target_frame"])
+    if config["fixed_frame"] and config["fixed_frame"] == config["frame_id"]:
+        raise ConfigError("fixed_frame must differ from frame_id (%s): the clouds are in frame_id already"
+                          % config["frame_id"])
     config["max_angle_gap"] = _number("max_angle_gap", config["max_angle_gap"], 0.0, 60.0, low_open=True)
     config["range_min"] = _number("range_min", config["range_min"], 0.0)
     config["range_max"] = _number("range_max", config["range_max"], 0.0, low_open=True)

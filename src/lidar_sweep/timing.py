@@ -66,35 +66,66 @@ def scan_duration(batch):
     return np.where(batch.scan_time > 0, batch.scan_time, from_increments)
 
 
-def first_beam_times(batch, scan_stamp):
-    """Time of each scan's beam 0 (t_first of t_i = t_first + i·time_increment).
+BEAM_ORDERS = ("forward", "reverse")
+SCAN_STAMPS = ("start", "end")
 
-    ``start``: the stamp is beam 0's time, as the LaserScan definition asks. ``end``: the stamp is the end of
-    the revolution, the latest beam (as the manufacturer's driver stamps), so beam 0 is scan_time earlier, or
-    is that latest beam itself when time_increment is negative (beams listed against the direction of turn).
+
+def beam_clock(batch, scan_stamp, beam_order="forward"):
+    """(t0, step) of each scan: beam i of the scan was measured at t0 + i·step (DESIGN.md, Timing).
+
+    ``forward``: the sign of time_increment gives the order. ``start``: the stamp is beam 0's time, as the
+    LaserScan definition asks (and as ld19_driver stamps its negative-increment list); ``end``: the stamp is
+    the revolution's latest beam (the manufacturer's driver), which is beam 0 itself when time_increment is
+    negative. A time_increment of 0 with a scan_time spreads the beams evenly over scan_time.
+    ``reverse``: the beams are listed against the order of measurement although time_increment is positive
+    (ldlidar_stl_ros, rplidar_ros): beam N−1 is the earliest, at the stamp (``start``) or the stamp − duration
+    (``end``). A negative time_increment keeps its meaning whatever ``beam_order`` says.
     """
+    if scan_stamp not in SCAN_STAMPS:
+        raise ValueError("scan_stamp must be start or end, not %r" % (scan_stamp,))
+    if beam_order not in BEAM_ORDERS:
+        raise ValueError("beam_order must be forward or reverse, not %r" % (beam_order,))
+    stamp = np.asarray(batch.stamp, dtype=np.float64)
+    steps = np.maximum(batch.counts - 1, 0).astype(np.float64)
+    duration = scan_duration(batch)
+    increment = np.where(batch.time_increment != 0, batch.time_increment,
+                         np.where(steps > 0, batch.scan_time / np.maximum(steps, 1.0), 0.0))
+    listed_backwards = increment < 0
+    if beam_order == "reverse":
+        reverse = ~listed_backwards
+        increment = np.where(reverse, -duration / np.maximum(steps, 1.0), increment)
+        listed_backwards = listed_backwards | reverse
     if scan_stamp == "start":
-        return np.asarray(batch.stamp, dtype=np.float64)
-    if scan_stamp == "end":
-        return batch.stamp - np.where(batch.time_increment < 0, 0.0, scan_duration(batch))
-    raise ValueError("scan_stamp must be start or end, not %r" % (scan_stamp,))
+        # The stamp is the earliest beam: beam 0 when listed forward, beam N−1 when listed backwards.
+        t0 = np.where(listed_backwards, stamp + np.where(batch.time_increment < 0, 0.0, duration), stamp)
+    else:
+        # The stamp is the latest beam: beam N−1 when listed forward, beam 0 when listed backwards.
+        t0 = np.where(listed_backwards, stamp, stamp - duration)
+    return t0, increment
 
 
-def last_beam_times(batch, scan_stamp):
+def first_beam_times(batch, scan_stamp, beam_order="forward"):
+    """Time of each scan's beam 0."""
+    return beam_clock(batch, scan_stamp, beam_order)[0]
+
+
+def last_beam_times(batch, scan_stamp, beam_order="forward"):
     """Time of each scan's last beam (index count − 1)."""
-    return first_beam_times(batch, scan_stamp) + np.maximum(batch.counts - 1, 0) * batch.time_increment
+    t0, step = beam_clock(batch, scan_stamp, beam_order)
+    return t0 + np.maximum(batch.counts - 1, 0) * step
 
 
-def beam_time_span(batch, scan_stamp):
+def beam_time_span(batch, scan_stamp, beam_order="forward"):
     """(earliest, latest) beam time of each scan, whichever way its beams are listed."""
-    first, last = first_beam_times(batch, scan_stamp), last_beam_times(batch, scan_stamp)
-    return np.minimum(first, last), np.maximum(first, last)
+    t0, step = beam_clock(batch, scan_stamp, beam_order)
+    last = t0 + np.maximum(batch.counts - 1, 0) * step
+    return np.minimum(t0, last), np.maximum(t0, last)
 
 
-def beam_times(batch, scan_stamp):
-    """t_i = t_first + i·time_increment for every beam of the batch (float64 seconds)."""
-    return (np.repeat(first_beam_times(batch, scan_stamp), batch.counts)
-            + batch.beam_index() * np.repeat(batch.time_increment, batch.counts))
+def beam_times(batch, scan_stamp, beam_order="forward"):
+    """t_i for every beam of the batch (float64 seconds)."""
+    t0, step = beam_clock(batch, scan_stamp, beam_order)
+    return np.repeat(t0, batch.counts) + batch.beam_index() * np.repeat(step, batch.counts)
 
 
 def interpolate_angles(sample_times, sample_angles, query_times, max_gap):

@@ -17,6 +17,7 @@ from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.cloud import Cloud
 from lidar_sweep.cloud_io import CLOUD_SUFFIXES, AtomicPath, OutputError, check_output_path, render_preview, write_cloud
 from lidar_sweep.filters import VoxelGrid
+from lidar_sweep.poses import FixedFramePoses, PoseError
 from lidar_sweep.progress import Progress
 from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from
 
@@ -48,6 +49,11 @@ def build_parser():
     parser.add_argument("--servo-lag", type=float, metavar="SECONDS", help="time by which the shaft trails "
                         "its reported angle")
     parser.add_argument("--servo-zero", type=float, metavar="DEG", help="servo zero offset φ0 in degrees")
+    parser.add_argument("--fixed-frame", metavar="FRAME", help="move every point into FRAME (e.g. odom) by the "
+                        "pose of frame_id at its own beam time, from the recording's /tf and /tf_static "
+                        "(a robot that drives while it sweeps); default: off, clouds in frame_id")
+    parser.add_argument("--target-frame", metavar="FRAME", help="with --fixed-frame: express each cloud in "
+                        "FRAME as it was at the cloud's stamp (default: the fixed frame)")
     parser.add_argument("--voxel", type=float, metavar="METRES", help="voxel downsampling edge (0 = off)")
     parser.add_argument("--per-sweep", action="store_true", help="one file per sweep pass, numbered")
     parser.add_argument("--bag-out", metavar="OUT.bag", help="also write the clouds as PointCloud2 on "
@@ -61,7 +67,8 @@ def build_parser():
 
 def load_configuration(args):
     return configuration_from(args, {"servo_lag": args.servo_lag, "servo_zero": args.servo_zero,
-                                     "voxel_size": args.voxel})[0]
+                                     "voxel_size": args.voxel, "fixed_frame": args.fixed_frame,
+                                     "target_frame": args.target_frame})[0]
 
 
 def per_sweep_path(output, index):
@@ -168,8 +175,9 @@ def convert(args, config, progress):
         # follows the output. One whose chunks are not in time order (topics written one after the other)
         # is read whole first.
         streaming = recording.time_ordered(REORDER_WINDOW)
+        poses = fixed_frame_poses(args.bag, config)
         assembler = SweepAssembler(config, streaming=streaming, hold_time=HOLD_TIME,
-                                   reorder_window=REORDER_WINDOW)
+                                   reorder_window=REORDER_WINDOW, poses=poses)
         outputs = Outputs(args, config["voxel_size"])
         angle_count = skipped_angles = 0
         passes = []
@@ -205,6 +213,22 @@ def convert(args, config, progress):
                    skipped_angles, elapsed, streaming)
 
 
+def fixed_frame_poses(path, config):
+    """The pose hook for --fixed-frame from the recording's TF (None without a fixed frame); InputError when
+    the TF cannot give the frames asked for."""
+    if not config["fixed_frame"]:
+        return None
+    store = bagread.read_transforms(path)
+    poses = FixedFramePoses(store, config["fixed_frame"])
+    try:
+        poses.check(config["frame_id"])
+        if config["target_frame"]:
+            poses.check(config["target_frame"])
+    except PoseError as error:
+        raise InputError("%s: --fixed-frame: %s" % (path, error))
+    return poses
+
+
 def no_points_reason(args, assembler, angle_count):
     scans = assembler.scans
     if not scans.get("read"):
@@ -232,12 +256,19 @@ def summary(args, config, assembler, passes, merged, files, angle_type, units, a
     lines = [
         "bag_to_cloud: %s -> %s" % (args.bag, ", ".join(files) if len(files) < 6 else
                                     "%s ... (%d files)" % (files[0], len(files))),
-        "  mount: %s, servo lag %.4f s, scan stamp %s, angles %s in %s on %s" % (
-            config["mount"], config["servo_lag"], config["scan_stamp"], angle_type, units, args.angle_topic),
+        "  mount: %s, servo lag %.4f s, scan stamp %s, beams listed %s, angles %s in %s on %s" % (
+            config["mount"], config["servo_lag"], config["scan_stamp"], config["beam_order"], angle_type, units,
+            args.angle_topic),
         "  scans: %d read, %d used, %d dropped (%s)" % (read, used, read - used,
                                                           format_reasons(scans, ("read", "used"))),
         "  beams: %d, %d made points; without a point: %s" % (
             beams.get("total", 0), beams.get("used", 0), format_reasons(beams, ("total", "used"))),
+        ("  motion: points moved into %s by the pose of %s at each beam's time (TF: %s)%s" % (
+            config["fixed_frame"], config["frame_id"], assembler.poses.store.describe(),
+            "; clouds in %s at their stamps" % config["target_frame"]
+            if config["target_frame"] and config["target_frame"] != config["fixed_frame"] else "")
+         if config["fixed_frame"] else "  motion: none (clouds in %s; --fixed-frame moves them by TF)"
+         % config["frame_id"]),
         "  angle samples: %d%s" % (angle_count, " (%d undecodable, skipped)" % skipped_angles
                                    if skipped_angles else ""),
         "  sweeps: %d passes (%d complete between two reversals), %d reversals" % (

@@ -18,6 +18,10 @@ def add_recording_arguments(parser, config_help):
     parser.add_argument("--scan-stamp", choices=("start", "end"), help="what a scan's header.stamp marks: its "
                         "first beam (start, as ld19_driver stamps) or the end of the revolution (end, as the "
                         "manufacturer's driver stamps); default from --config, else start")
+    parser.add_argument("--beam-order", choices=("forward", "reverse"), help="forward: time_increment's sign "
+                        "gives the order of measurement; reverse: the beams are listed against it although "
+                        "time_increment is positive (ldlidar_stl_ros, rplidar_ros); default from --config, "
+                        "else forward")
 
 
 def configuration_from(args, flags):
@@ -26,7 +30,8 @@ def configuration_from(args, flags):
     overrides = {}
     if args.config:
         overrides.update(configuration.load_yaml(args.config))
-    shared = {"mount": args.mount, "scan_stamp": args.scan_stamp, "angle_units": args.angle_units}
+    shared = {"mount": args.mount, "scan_stamp": args.scan_stamp, "angle_units": args.angle_units,
+              "beam_order": args.beam_order}
     for key, value in list(shared.items()) + list(flags.items()):
         if value is not None:
             overrides[key] = value

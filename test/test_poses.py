@@ -1,0 +1,148 @@
+"""Poses from TF samples against tf2 itself (tf2_py.BufferCore, offline, no master): interpolation of every
+link, composition of a chain, sampled poses between lookups, no extrapolation, jumps and the errors."""
+import math
+
+import numpy as np
+import pytest
+import rospy
+import tf2_py
+from geometry_msgs.msg import TransformStamped
+
+from lidar_sweep.poses import PoseError, PoseTrack, TransformStore, rotate
+
+SPEED, YAW_RATE = 0.5, 0.5            # m/s, rad/s: the issue's worst case
+T0, DURATION, RATE = 1000.0, 6.0, 50.0
+
+
+def yaw_quaternion(yaw):
+    return np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], axis=-1)
+
+
+def odometry(times):
+    """base_link in odom driving a circle of radius SPEED / YAW_RATE, with a little roll wobble."""
+    tau = times - T0
+    yaw = YAW_RATE * tau
+    radius = SPEED / YAW_RATE
+    xyz = np.stack([radius * np.sin(yaw), radius * (1 - np.cos(yaw)), 0.01 * np.sin(3 * tau)], axis=1)
+    roll = 0.05 * np.sin(2 * tau)
+    q_roll = np.stack([np.sin(roll / 2), 0 * roll, 0 * roll, np.cos(roll / 2)], axis=1)
+    # yaw then roll (R = Rz·Rx): Hamilton product written out for these two.
+    qz = yaw_quaternion(yaw)
+    q = np.stack([qz[:, 3] * q_roll[:, 0], qz[:, 2] * q_roll[:, 0], qz[:, 2] * q_roll[:, 3],
+                  qz[:, 3] * q_roll[:, 3]], axis=1)
+    return xyz, q
+
+
+STATIC = {("base_footprint", "base_link"): ((0.0, 0.0, 0.05), (0.0, 0.0, 0.0, 1.0)),
+          ("base_link", "sweep_base"): ((0.12, -0.02, 0.31), (0.0, 0.0, math.sin(0.1), math.cos(0.1)))}
+
+
+def transform_msg(parent, child, stamp, xyz, q):
+    msg = TransformStamped()
+    msg.header.frame_id, msg.child_frame_id = parent, child
+    msg.header.stamp = rospy.Time.from_sec(stamp)
+    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = (float(v) for v in xyz)
+    (msg.transform.rotation.x, msg.transform.rotation.y, msg.transform.rotation.z,
+     msg.transform.rotation.w) = (float(v) for v in q)
+    return msg
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    """The same TF given to our TransformStore and to tf2's BufferCore."""
+    times = T0 + np.arange(int(DURATION * RATE) + 1) / RATE
+    xyz, q = odometry(times)
+    store = TransformStore()
+    store.add("odom", "base_footprint", times, xyz, q)
+    buffer = tf2_py.BufferCore(rospy.Duration(3600))
+    for t, p, r in zip(times, xyz, q):
+        buffer.set_transform(transform_msg("odom", "base_footprint", t, p, r), "test")
+    for (parent, child), (p, r) in STATIC.items():
+        store.add(parent, child, [0.0], [p], [r], static=True)
+        buffer.set_transform_static(transform_msg(parent, child, 0.0, p, r), "test")
+    return store, buffer
+
+
+def tf2_pose(buffer, target, source, time):
+    tr = buffer.lookup_transform_core(target, source, rospy.Time.from_sec(time)).transform
+    return (np.array([tr.translation.x, tr.translation.y, tr.translation.z]),
+            np.array([tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w]))
+
+
+def test_chain_lookup_matches_tf2_per_beam(recorded):
+    store, buffer = recorded
+    rng = np.random.default_rng(3)
+    times = np.sort(rng.uniform(T0 + 0.01, T0 + DURATION - 0.01, 400))
+    poses = store.lookup("odom", "sweep_base", times)
+    assert poses.ok.all()
+    point = np.array([2.0, -1.0, 0.5])      # a point 2.3 m from the laser: rotation errors show as distance
+    for i, t in enumerate(times):
+        translation, rotation = tf2_pose(buffer, "odom", "sweep_base", t)
+        np.testing.assert_allclose(poses.translations[i], translation, atol=1e-9)
+        expected = rotate(rotation, point) + translation
+        np.testing.assert_allclose(rotate(poses.rotations[i], point) + poses.translations[i], expected, atol=1e-9)
+
+
+def test_inverse_direction_and_siblings_match_tf2(recorded):
+    store, buffer = recorded
+    times = np.array([T0 + 1.234, T0 + 4.5])
+    poses = store.lookup("sweep_base", "odom", times)
+    for i, t in enumerate(times):
+        translation, rotation = tf2_pose(buffer, "sweep_base", "odom", t)
+        np.testing.assert_allclose(poses.translations[i], translation, atol=1e-9)
+        assert abs(abs(np.dot(poses.rotations[i], rotation)) - 1) < 1e-12
+
+
+def test_poses_sampled_per_scan_match_per_beam_lookups_within_half_a_millimetre(recorded):
+    """The live node looks up a few poses per scan and interpolates per beam: at 0.5 m/s and 0.5 rad/s that
+    stays within 0.5 mm of a tf2 lookup for every beam, for a point 5 m away."""
+    store, buffer = recorded
+    scan_start = T0 + 2.0
+    knots = scan_start + np.linspace(0.0, 0.1, 3)          # both ends and the middle of a 10 Hz scan
+    looked_up = [tf2_pose(buffer, "odom", "sweep_base", t) for t in knots]
+    track = PoseTrack(knots, [p for p, _ in looked_up], [r for _, r in looked_up])
+    beam_times = scan_start + np.linspace(0.0, 0.1, 455)
+    sampled = track.at(beam_times)
+    assert sampled.ok.all()
+    point = np.array([3.0, 4.0, 0.0])
+    worst = 0.0
+    for i, t in enumerate(beam_times):
+        translation, rotation = tf2_pose(buffer, "odom", "sweep_base", t)
+        exact = rotate(rotation, point) + translation
+        worst = max(worst, float(np.linalg.norm(rotate(sampled.rotations[i], point) + sampled.translations[i] - exact)))
+    assert worst < 0.0005, worst
+    assert worst > 0.0   # the sampled track is an approximation, not the same lookups
+
+
+def test_never_extrapolates(recorded):
+    store, _ = recorded
+    poses = store.lookup("odom", "sweep_base", [T0 - 0.001, T0, T0 + DURATION, T0 + DURATION + 0.001])
+    assert poses.ok.tolist() == [False, True, True, False]
+    assert store.coverage("odom", "sweep_base") == (T0, T0 + DURATION)
+    # A static chain alone covers all time.
+    assert store.coverage("base_footprint", "sweep_base") == (-math.inf, math.inf)
+
+
+def test_no_pose_across_an_odometry_reset():
+    times = np.arange(100) * 0.02
+    xyz = np.zeros((times.size, 3))
+    xyz[:, 0] = 0.25 * times
+    xyz[50:, 0] -= 0.25      # odometry reset at the 50th sample (t = 1.0): back to 0 within one 20 ms step
+    track = PoseTrack(times, xyz, yaw_quaternion(np.zeros(times.size)))
+    poses = track.at(np.array([0.5, 0.97, 0.99, 1.01, 1.5]))
+    assert poses.ok.tolist() == [True, True, False, True, True]
+
+
+def test_missing_links_name_the_frames_and_the_gap():
+    store = TransformStore()
+    with pytest.raises(PoseError, match="no TF"):
+        store.chain("odom", "sweep_base")
+    store.add("odom", "base_link", [0.0, 1.0], [[0, 0, 0], [1, 0, 0]], yaw_quaternion(np.zeros(2)))
+    store.add("base_lnk", "sweep_base", [0.0], [[0, 0, 0.3]], [[0, 0, 0, 1]], static=True)
+    with pytest.raises(PoseError) as misspelt:
+        store.chain("odm", "sweep_base")
+    assert "odm" in str(misspelt.value) and "base_link" in str(misspelt.value)
+    with pytest.raises(PoseError) as broken:
+        store.chain("odom", "sweep_base")
+    message = str(broken.value)
+    assert "not connected" in message and "base_lnk" in message and "odom -> base_link" in message
