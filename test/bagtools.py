@@ -32,10 +32,11 @@ def wall_ranges(bearings, phi):
 
 
 def write_wall_bag(path, duration=20.0, lag=0.0, scan_stamp="end", angle_type="servo", angle_rate=50.0,
-                   seed=0, angles_until=None, extra=None, compression="none"):
+                   seed=0, angles_until=None, extra=None, compression="none", ranges_of=None):
     """Write a sweep recording of the wall. ``angle_type``: servo (ServoAngle, rad), uint16 (degrees 0–180,
     90 at the centre, unstamped), float32 (degrees, unstamped). ``angles_until``: stop the angles there
-    (seconds after the start). ``extra(bag)`` may write more messages. Returns the number of scans."""
+    (seconds after the start). ``extra(bag)`` may write more messages. ``ranges_of(bearings, phi, times)``
+    replaces the wall's ranges (a rig that moves). Returns the number of scans."""
     rng = np.random.default_rng(seed)
     events = []
     for k in range(int(duration * angle_rate)):
@@ -67,7 +68,8 @@ def write_wall_bag(path, duration=20.0, lag=0.0, scan_stamp="end", angle_type="s
                 first, scan_time, count = data
                 times = first + np.arange(count) * scan_time / (count - 1)
                 bearings = np.arange(count) * 2 * math.pi / (count - 1)
-                ranges = wall_ranges(bearings, servo_angle(times - lag))
+                phi = servo_angle(times - lag)
+                ranges = wall_ranges(bearings, phi) if ranges_of is None else ranges_of(bearings, phi, times)
                 scan = LaserScan()
                 scan.header.stamp = rospy.Time.from_sec(first + scan_time if scan_stamp == "end" else first)
                 scan.header.frame_id = "laser"
