@@ -16,11 +16,12 @@ import rospy
 from geometry_msgs.msg import TransformStamped
 from tf2_msgs.msg import TFMessage
 
-import bagtools
-from bagtools import T0, WALL_X
 from lidar_sweep.cloud import Cloud
 from lidar_sweep.cloud_io import read_cloud
 from lidar_sweep.rosmsg import msg_to_cloud
+
+import bagtools
+from bagtools import T0, WALL_X
 
 DRIVE_SPEED = 0.25          # m/s along y
 YAW_AMPLITUDE, YAW_RATE = 0.35, 1.0   # ψ = A sin(ω τ): up to 0.35 rad/s (20 °/s)
