@@ -223,12 +223,14 @@ class SweepAssembler:
         beams, left_out = beam_pipeline.candidate_beams(batch, config)
         angles, has_angle = beam_pipeline.servo_angles(self._angle_times, self._angle_values, beams.times,
                                                        self.lag, config["max_angle_gap"])
+        poses = None
+        placed = has_angle
         if self.poses is not None:
-            poses = self.poses.poses(config["frame_id"], beams.times)
-            has_pose = poses.ok
-        else:
-            poses, has_pose = None, np.ones(beams.size, dtype=bool)
-        placed = has_angle & has_pose
+            # Poses only for the beams that have an angle: the lookup is the costliest step per beam.
+            angled = np.flatnonzero(has_angle)
+            poses = self.poses.poses(config["frame_id"], beams.times[angled])
+            placed = np.zeros(beams.size, dtype=bool)
+            placed[angled[poses.ok]] = True
         passes = pass_index(self.reversals, beams.times[placed] - self.lag)
         late = passes < self._next_pass
         use = np.flatnonzero(placed)[~late]     # indices into the candidate beams
@@ -239,7 +241,7 @@ class SweepAssembler:
             self.beams.add(reason, count)
         self.beams.add(beam_pipeline.NO_ANGLE, beams.size - int(has_angle.sum()))
         if self.poses is not None:
-            self.beams.add(beam_pipeline.NO_TRANSFORM, int(np.count_nonzero(has_angle & ~has_pose)))
+            self.beams.add(beam_pipeline.NO_TRANSFORM, int(np.count_nonzero(has_angle & ~placed)))
         self.beams.add("late", int(late.sum()))
         self.beams.add("used", use.size)
 
@@ -257,8 +259,10 @@ class SweepAssembler:
             return
 
         used = beams.select(use)
-        points = beam_pipeline.project(self.mount, used, angles[use],
-                                       None if poses is None else poses.select(use))
+        if poses is not None:
+            # ``use`` indexes the candidates; the poses were looked up for the beams with an angle only.
+            poses = poses.select(np.searchsorted(angled, use))
+        points = beam_pipeline.project(self.mount, used, angles[use], poses)
         passes = passes[~late]
         intensity = batch.intensities[used.index]
         frame = self.fixed_frame or config["frame_id"]

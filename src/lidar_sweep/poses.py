@@ -8,7 +8,7 @@ vectorised over query times: the assembler asks for one pose per beam.
 - ``PoseTrack``: the samples of one moving transform, interpolated as tf2 does (position linearly, rotation
   by slerp), never extrapolated, and not across a jump (an odometry reset: a step no robot can make).
 - ``TransformStore``: every link of a recording's /tf and /tf_static; ``lookup(target, source, times)``
-  composes the chain between two frames link by link at each time, as tf2's lookup_transform does.
+  gives what tf2's lookup_transform does, from the chain composed once at the links' sample times.
 - ``FixedFramePoses``: the hook the assembler calls (pose of a frame in the fixed frame at given times).
 Nothing here imports ROS; the live node fills a PoseTrack from a tf2 buffer instead.
 """
@@ -47,11 +47,17 @@ def quaternion_conjugate(q):
 
 
 def rotate(q, v):
-    """Vectors v (N×3 or 3) rotated by unit quaternions q (N×4 or 4), broadcast: v + 2w(u×v) + 2u×(u×v)."""
+    """Vectors v (N×3 or 3) rotated by unit quaternions q (N×4 or 4), broadcast: v + 2w(u×v) + 2u×(u×v).
+    Written out per coordinate: np.cross costs several times as much on long arrays."""
     q = np.asarray(q, dtype=np.float64)
-    u, w = q[..., :3], q[..., 3:]
-    uv = np.cross(u, v)
-    return v + 2.0 * (w * uv + np.cross(u, uv))
+    v = np.asarray(v, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    cx = 2.0 * (y * vz - z * vy)
+    cy = 2.0 * (z * vx - x * vz)
+    cz = 2.0 * (x * vy - y * vx)
+    return np.stack([vx + w * cx + (y * cz - z * cy), vy + w * cy + (z * cx - x * cz),
+                     vz + w * cz + (x * cy - y * cx)], axis=-1)
 
 
 def quaternion_to_matrix(q):
@@ -115,9 +121,13 @@ def constant_poses(count, rotation=IDENTITY, translation=(0.0, 0.0, 0.0)):
 
 class PoseTrack:
     """The samples of one transform over time (sorted by time; a later sample at the same time replaces the
-    earlier), interpolated between samples and never beyond them or across a jump."""
+    earlier), interpolated between samples and never beyond them or across a jump. ``static``: one pose that
+    holds at every time (a /tf_static link).
 
-    def __init__(self, times, translations, rotations):
+    ``at`` is the per-beam hot path: each segment's slerp angle is worked out once here, so a query costs a
+    search, two sines and a few products per beam."""
+
+    def __init__(self, times, translations, rotations, static=False):
         times = np.asarray(times, dtype=np.float64).reshape(-1)
         translations = np.asarray(translations, dtype=np.float64).reshape(-1, 3)
         rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 4)
@@ -130,19 +140,27 @@ class PoseTrack:
         if times.size > 1:   # the last of equal stamps wins, as in tf2
             last = np.concatenate([np.diff(times) > 0, [True]])
             times, translations, rotations = times[last], translations[last], rotations[last]
+        if static and times.size:
+            times, translations, rotations = times[-1:], translations[-1:], rotations[-1:]
         # One hemisphere from sample to sample, so slerp takes the short way.
         if rotations.shape[0] > 1:
             flips = np.sum(rotations[1:] * rotations[:-1], axis=1) < 0
             sign = np.cumprod(np.concatenate([[1.0], np.where(flips, -1.0, 1.0)]))
             rotations = rotations * sign[:, None]
+        self.static = bool(static)
         self.times, self.translations, self.rotations = times, translations, rotations
-        # Segments no robot can cover: a jump. Queries inside one get no pose.
+        # Per segment: the slerp angle and 1/sin of it, and the segments no robot can cover (a jump), inside
+        # which there is no pose. Kept as 1-D columns: gathering from 1-D arrays is the cheapest per beam.
+        self._columns = [np.ascontiguousarray(rotations[:, k]) for k in range(4)]
         if times.size > 1:
             dt = np.diff(times)
+            dot = np.minimum(np.sum(rotations[1:] * rotations[:-1], axis=1), 1.0)
+            # A tiny angle stands in for 0: sin(sθ)/sin θ is then s to machine precision.
+            self._theta = np.maximum(np.arccos(dot), 1e-9)
+            self._inverse_sin = 1.0 / np.sin(self._theta)
             distance = np.linalg.norm(np.diff(translations, axis=0), axis=1)
-            dot = np.minimum(np.abs(np.sum(rotations[1:] * rotations[:-1], axis=1)), 1.0)
-            turn = 2.0 * np.arccos(dot)
-            self.jumps = (distance > MAX_LINEAR_SPEED * dt) | (turn > MAX_ANGULAR_SPEED * dt)
+            self.jumps = (distance > MAX_LINEAR_SPEED * dt) | (2.0 * self._theta > MAX_ANGULAR_SPEED * dt)
+            self._positions = np.arange(times.size, dtype=np.float64)
         else:
             self.jumps = np.zeros(0, dtype=bool)
 
@@ -152,10 +170,14 @@ class PoseTrack:
 
     @property
     def start(self):
+        if self.static and self.size:
+            return -math.inf
         return float(self.times[0]) if self.size else math.inf
 
     @property
     def end(self):
+        if self.static and self.size:
+            return math.inf
         return float(self.times[-1]) if self.size else -math.inf
 
     def at(self, times):
@@ -164,70 +186,86 @@ class PoseTrack:
         n = times.size
         if self.size == 0:
             return Poses(np.tile(IDENTITY, (n, 1)), np.zeros((n, 3)), np.zeros(n, dtype=bool))
-        ok = (times >= self.times[0]) & (times <= self.times[-1])
         if self.size == 1:
+            ok = np.ones(n, dtype=bool) if self.static else times == self.times[0]
             return Poses(np.tile(self.rotations[0], (n, 1)), np.tile(self.translations[0], (n, 1)), ok)
-        upper = np.clip(np.searchsorted(self.times, times, side="right"), 1, self.size - 1)
-        lower = upper - 1
-        t0, t1 = self.times[lower], self.times[upper]
-        s = np.clip((times - t0) / (t1 - t0), 0.0, 1.0)
+        ok = (times >= self.times[0]) & (times <= self.times[-1])
+        # The fractional sample index of each time (np.interp's C loop), split into segment and fraction.
+        position = np.interp(times, self.times, self._positions)
+        lower = np.minimum(position.astype(np.int64), self.size - 2)
+        s = position - lower
         if self.jumps.any():
-            ok &= ~(self.jumps[lower] & (s > 0.0) & (s < 1.0))
-        translations = self.translations[lower] + s[:, None] * (self.translations[upper] - self.translations[lower])
-        rotations = slerp(self.rotations[lower], self.rotations[upper], s)
-        rotations[~ok], translations[~ok] = IDENTITY, 0.0
+            ok &= ~self.jumps[lower]
+        theta, inverse_sin = self._theta[lower], self._inverse_sin[lower]
+        w0 = np.sin((1.0 - s) * theta) * inverse_sin
+        w1 = np.sin(s * theta) * inverse_sin
+        upper = lower + 1
+        rotations = np.empty((n, 4))
+        for k, column in enumerate(self._columns):
+            rotations[:, k] = w0 * column[lower] + w1 * column[upper]
+        translations = np.empty((n, 3))
+        for k in range(3):
+            translations[:, k] = np.interp(times, self.times, self.translations[:, k])
+        if not ok.all():
+            rotations[~ok], translations[~ok] = IDENTITY, 0.0
         return Poses(rotations, translations, ok)
 
 
 # --- a recording's TF tree -----------------------------------------------------------------------------------
 class TransformStore:
     """Every link of a TF tree, each a PoseTrack (moving, /tf) or one fixed pose (/tf_static). Samples are added
-    in any order; the tracks are built once on first use."""
+    in any order; the tracks are built once on first use.
+
+    ``track(target, source)`` composes a chain once for the whole recording: at every sample time of any
+    moving link on it (the knots), each link is interpolated and the chain composed exactly, as tf2 does;
+    between knots the composed pose is interpolated again (slerp is invariant under the static links'
+    rotations, so only a static lever arm on a turning link makes it differ from tf2's per-link result, by
+    r·θ²/8: micrometres at TF rates)."""
 
     def __init__(self):
-        self._samples = {}      # (parent, child) -> [(times, translations, rotations), ...]
-        self._static = {}       # (parent, child) -> (rotation, translation)
+        self._samples = {}      # (parent, child) -> [(times, translations, rotations, static), ...]
         self._tracks = None
+        self._chains = {}
 
     def add(self, parent, child, times, translations, rotations, static=False):
         """Samples of the transform parent → child (p_parent = R·p_child + t), quaternions x, y, z, w."""
         parent, child = parent.lstrip("/"), child.lstrip("/")
-        if static:
-            self._static[(parent, child)] = (normalise(np.asarray(rotations, dtype=np.float64).reshape(-1, 4)[-1]),
-                                             np.asarray(translations, dtype=np.float64).reshape(-1, 3)[-1])
-        else:
-            self._samples.setdefault((parent, child), []).append(
-                (np.asarray(times, dtype=np.float64).reshape(-1), np.asarray(translations, dtype=np.float64),
-                 np.asarray(rotations, dtype=np.float64)))
+        self._samples.setdefault((parent, child), []).append(
+            (np.asarray(times, dtype=np.float64).reshape(-1), np.asarray(translations, dtype=np.float64),
+             np.asarray(rotations, dtype=np.float64), bool(static)))
         self._tracks = None
+        self._chains = {}
 
     def _build(self):
         if self._tracks is None:
             self._tracks = {}
-            for edge, parts in self._samples.items():
-                self._tracks[edge] = PoseTrack(np.concatenate([p[0] for p in parts]),
+            for link, parts in self._samples.items():
+                # A link sent on /tf_static is static, even if it was also sent on /tf.
+                static = any(p[3] for p in parts)
+                parts = [p for p in parts if p[3]] if static else parts
+                self._tracks[link] = PoseTrack(np.concatenate([p[0] for p in parts]),
                                                np.concatenate([np.reshape(p[1], (-1, 3)) for p in parts]),
-                                               np.concatenate([np.reshape(p[2], (-1, 4)) for p in parts]))
-            # The parent of each child: a frame has one parent in a TF tree; a static link wins over a moving one.
+                                               np.concatenate([np.reshape(p[2], (-1, 4)) for p in parts]),
+                                               static=static)
+            # The parent of each child: a frame has one parent in a TF tree (a later definition wins).
             self._parent = {child: parent for parent, child in self._tracks}
-            self._parent.update({child: parent for parent, child in self._static})
         return self._tracks
 
     @property
     def empty(self):
-        return not self._samples and not self._static
+        return not self._samples
 
     def frames(self):
         frames = set()
-        for parent, child in list(self._samples) + list(self._static):
+        for parent, child in self._samples:
             frames.update((parent, child))
         return frames
 
     def describe(self):
         """One line of the tree's links, for messages: ``odom -> base_link (moving, 500 samples), ...``."""
         tracks = self._build()
-        links = ["%s -> %s (moving, %d samples)" % (p, c, tracks[(p, c)].size) for p, c in sorted(tracks)]
-        links += ["%s -> %s (static)" % link for link in sorted(self._static)]
+        links = ["%s -> %s (%s)" % (p, c, "static" if tracks[(p, c)].static else
+                                    "moving, %d samples" % tracks[(p, c)].size) for p, c in sorted(tracks)]
         return ", ".join(links) if links else "none"
 
     def _path_to_root(self, frame):
@@ -237,8 +275,8 @@ class TransformStore:
         return path
 
     def chain(self, target, source):
-        """The links from ``source`` up to the common ancestor and down to ``target``: (up, down) lists of
-        (parent, child). Raises PoseError naming what is missing."""
+        """The links from ``source`` up to the common ancestor and from ``target`` up to it: (up, down) lists
+        of (parent, child). Raises PoseError naming what is missing."""
         self._build()
         target, source = target.lstrip("/"), source.lstrip("/")
         frames = self.frames()
@@ -259,32 +297,37 @@ class TransformStore:
         down_links = [(down[i + 1], down[i]) for i in range(down.index(common))]
         return up_links, down_links
 
-    def _link(self, link, times):
-        if link in self._static:
-            rotation, translation = self._static[link]
-            return constant_poses(times.size, rotation, translation)
-        return self._tracks[link].at(times)
+    def _compose(self, links, times):
+        """T_ancestor←frame at ``times`` for the links from the ancestor's side down (each link interpolated)."""
+        pose = None
+        for link in reversed(links):      # root side first: T_anc←a · T_a←b · … · T_y←frame
+            step = self._tracks[link].at(times)
+            pose = step if pose is None else pose.compose(step)
+        return constant_poses(times.size) if pose is None else pose
+
+    def track(self, target, source):
+        """The PoseTrack of ``source`` in ``target`` (p_target = R·p_source + t) over the whole recording."""
+        key = (target.lstrip("/"), source.lstrip("/"))
+        if key not in self._chains:
+            up_links, down_links = self.chain(target, source)
+            links = up_links + down_links
+            moving = [self._tracks[link] for link in links if not self._tracks[link].static]
+            knots = (np.unique(np.concatenate([track.times for track in moving])) if moving
+                     else np.zeros(1))
+            poses = self._compose(down_links, knots).inverse().compose(self._compose(up_links, knots))
+            ok = poses.ok
+            self._chains[key] = PoseTrack(knots[ok], poses.translations[ok], poses.rotations[ok],
+                                          static=not moving)
+        return self._chains[key]
 
     def lookup(self, target, source, times):
-        """Poses of ``source`` in ``target`` at ``times``: p_target = R·p_source + t (tf2's
-        lookup_transform(target, source, time)), each link interpolated at each time."""
-        times = np.asarray(times, dtype=np.float64).reshape(-1)
-        up_links, down_links = self.chain(target, source)
-        ancestor_from_source = constant_poses(times.size)
-        for link in reversed(up_links):            # root side first: T_anc←a · T_a←b · … · T_y←source
-            ancestor_from_source = ancestor_from_source.compose(self._link(link, times))
-        ancestor_from_target = constant_poses(times.size)
-        for link in reversed(down_links):
-            ancestor_from_target = ancestor_from_target.compose(self._link(link, times))
-        return ancestor_from_target.inverse().compose(ancestor_from_source)
+        """Poses of ``source`` in ``target`` at ``times`` (tf2's lookup_transform(target, source, time))."""
+        return self.track(target, source).at(times)
 
     def coverage(self, target, source):
-        """(first, last) time at which every moving link between the two frames has samples."""
-        up_links, down_links = self.chain(target, source)
-        moving = [self._tracks[link] for link in up_links + down_links if link not in self._static]
-        if not moving:
-            return -math.inf, math.inf
-        return max(track.start for track in moving), min(track.end for track in moving)
+        """(first, last) time at which there is a pose of ``source`` in ``target``."""
+        track = self.track(target, source)
+        return track.start, track.end
 
 
 class FixedFramePoses:
