@@ -1,0 +1,152 @@
+"""Moving-robot bench (make bench): a rig that drives while it sweeps, side by side in one run.
+
+For both mounts and three drives (a circle at 0.25 m/s turning 25 °/s, spinning in place at 30 °/s,
+stop-and-go on the circle), with exact odometry and odometry stamped 20 ms and 50 ms late, the accuracy of
+the cloud against the simulator's ground truth (the scene; with exact odometry values, odom is the world):
+  (a) no compensation: each pass's cloud stays in sweep_base and is placed by the pose at its stamp,
+  (b) one pose per scan, at the scan's header stamp (laser_assembler's fixed_frame),
+  (c) per beam: bag_to_cloud --fixed-frame odom (the pose at every beam's own time).
+Then the cost: the assembler's time per scan with and without the fixed frame on the same recording.
+Every figure is printed from this run; nothing is asserted. Usage: bench/bench_motion.py [--quick] [--out DIR]
+"""
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+import yaml
+
+from lidar_sweep import bagread, beams
+from lidar_sweep import config as configuration
+from lidar_sweep.assembler import SweepAssembler
+from lidar_sweep.geometry import mount_from_config
+from lidar_sweep.poses import FixedFramePoses
+from lidar_sweep.scene import Scene, surface_error
+from lidar_sweep.tools import sweep_sim
+
+MOUNTS = ("perpendicular", "parallel")
+DRIVES = (("circle", ["--motion", "circle"]), ("spin", ["--motion", "spin"]),
+          ("stop-and-go", ["--motion", "stop-and-go"]))
+LATENCIES = (0.0, 0.02, 0.05)
+
+
+def simulate(folder, name, args):
+    path = os.path.join(folder, name + ".bag")
+    with open(os.devnull, "w") as null:
+        stdout, sys.stdout = sys.stdout, null
+        try:
+            status = sweep_sim.main(list(args) + ["-o", path])
+        finally:
+            sys.stdout = stdout
+    if status:
+        raise SystemExit("sweep_sim failed: %s" % (args,))
+    with open(path[:-4] + ".truth.yaml") as stream:
+        return path, yaml.safe_load(stream)
+
+
+def rig_config(truth, **overrides):
+    rig = {k: v for k, v in truth["config"].items() if k in configuration.DEFAULTS}
+    rig.update(overrides)
+    return configuration.validate(rig)
+
+
+def read(path):
+    recording = bagread.SweepRecording(path)
+    try:
+        chunks = list(recording.chunks())
+    finally:
+        recording.close()
+    return chunks
+
+
+def assemble(chunks, config, poses=None):
+    assembler = SweepAssembler(config, streaming=False, poses=poses)
+    for chunk in chunks:
+        assembler.add_angles(chunk.angle_times, chunk.angles)
+        assembler.add_scans(chunk.scans.batch)
+    started = time.perf_counter()
+    passes = assembler.process(final=True)
+    return passes, time.perf_counter() - started, assembler.scans.get("read", 0)
+
+
+def per_pass_at_stamp(passes, store):
+    """(a): each pass's sweep_base cloud placed by the pose at the pass's stamp."""
+    pieces = []
+    for sweep_pass in passes:
+        cloud = sweep_pass.cloud
+        pose = store.lookup("odom", cloud.frame_id, np.full(cloud.size, cloud.stamp))
+        pieces.append(pose.apply(cloud.points)[pose.ok])
+    return np.concatenate(pieces)
+
+
+def per_scan_pose(chunks, config, store):
+    """(b): every beam of a scan moved by the one pose at the scan's header stamp, through the same beam
+    pipeline as the assembler (angles per beam)."""
+    mount = mount_from_config(config)
+    angle_times = np.concatenate([c.angle_times for c in chunks])
+    angle_values = np.concatenate([c.angles for c in chunks])
+    order = np.argsort(angle_times, kind="stable")
+    angle_times, angle_values = angle_times[order], angle_values[order]
+    pieces = []
+    for chunk in chunks:
+        batch = chunk.scans.batch
+        candidates, _ = beams.candidate_beams(batch, config)
+        angles, ok = beams.servo_angles(angle_times, angle_values, candidates.times, config["servo_lag"],
+                                        config["max_angle_gap"])
+        pose = store.lookup("odom", config["frame_id"], batch.stamp[candidates.scan])
+        keep = ok & pose.ok
+        points = beams.project(mount, candidates.select(keep), angles[keep], pose.select(keep))
+        pieces.append(points)
+    return np.concatenate(pieces)
+
+
+def errors(scene, points):
+    result = surface_error(scene, points)
+    return 1000 * result["rms"], 1000 * result["p95"]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="short recordings, exact odometry only")
+    parser.add_argument("--out", help="folder for the recordings (default: a temporary one)")
+    args = parser.parse_args()
+    duration = "12" if args.quick else "30"
+    latencies = LATENCIES[:1] if args.quick else LATENCIES
+    folder = args.out or tempfile.mkdtemp(prefix="bench_motion_")
+    os.makedirs(folder, exist_ok=True)
+    print("moving rig: %s s recordings (room scene, servo ±90° at 30 °/s, lag 50 ms known); error against the "
+          "true surfaces, RMS / p95 in mm" % duration)
+    print("%-13s %-12s %-9s %18s %18s %18s" % ("mount", "drive", "odom late", "(a) none", "(b) pose per scan",
+                                             "(c) per beam"))
+    cost = None
+    for mount in MOUNTS:
+        for drive, drive_args in DRIVES:
+            for latency in latencies:
+                name = "%s_%s_%d" % (mount, drive, int(latency * 1000))
+                path, truth = simulate(folder, name, ["--mount", mount, "--duration", duration,
+                                                      "--odom-latency", str(latency)] + drive_args)
+                scene = Scene.from_dict(truth["scene"])
+                config = rig_config(truth)
+                moving = rig_config(truth, fixed_frame="odom")
+                chunks = read(path)
+                store = bagread.read_transforms(path)
+                plain, plain_seconds, scans = assemble(chunks, config)
+                compensated, fixed_seconds, _ = assemble(chunks, moving, FixedFramePoses(store, "odom"))
+                row = [errors(scene, per_pass_at_stamp(plain, store)), errors(scene, per_scan_pose(chunks, config, store)),
+                       errors(scene, np.concatenate([p.cloud.points for p in compensated]))]
+                print("%-13s %-12s %6.0f ms %s" % (mount, drive, 1000 * latency, " ".join(
+                    "%8.1f / %7.1f" % pair for pair in row)))
+                if cost is None and latency == 0.0:
+                    cost = (scans, plain_seconds, fixed_seconds, path, chunks, config, moving, store)
+    scans, _, _, path, chunks, config, moving, store = cost
+    best_plain = min(assemble(chunks, config)[1] for _ in range(5))
+    best_fixed = min(assemble(chunks, moving, FixedFramePoses(store, "odom"))[1] for _ in range(5))
+    print("cost (assembler, %d scans of %s, best of 5): %.3f ms per scan without the fixed frame, %.3f ms with "
+          "(%.2fx)" % (scans, os.path.basename(path), 1000 * best_plain / scans, 1000 * best_fixed / scans,
+                       best_fixed / best_plain))
+
+
+if __name__ == "__main__":
+    main()
