@@ -3,11 +3,13 @@
 - LD19Model: revolution timing, beam counts, range noise, dropouts, zero readings, maximum range and intensities,
   fitted to a real recording (see the constants' comments).
 - ServoModel: the servo's commanded (reported) angle over time, and the shaft that trails it.
-- RigSimulator: combines a Scene, a geometry.Mount, an LD19Model and a ServoModel; yields Revolution objects
-  and the angle samples the servo would report. Deterministic for a seed.
+- RigSimulator: combines a Scene, a geometry.Mount, an LD19Model, a ServoModel and optionally the robot base
+  that carries the rig (lidar_sweep.robot_motion.RobotBase); yields Revolution objects and the angle samples
+  the servo would report. Deterministic for a seed.
 
-Every beam is cast at the TRUE shaft angle at its own time, so lag, sweep motion during a revolution and jitter
-are in the data exactly as the reconstruction must undo them. Nothing here knows about ROS.
+Every beam is cast at the TRUE shaft angle and from the robot's TRUE pose at its own time, so lag, sweep motion
+during a revolution, jitter and the robot's driving are in the data exactly as the reconstruction must undo
+them. Nothing here knows about ROS.
 """
 import math
 from typing import NamedTuple
@@ -262,13 +264,15 @@ class ServoModel:
 
 
 class RigSimulator:
-    """An LD19 on a servo inside a scene. Every output is a function of the seed and the arguments alone."""
+    """An LD19 on a servo inside a scene, on a robot ``base`` (None: standing at the scene's origin). Every
+    output is a function of the seed and the arguments alone."""
 
     CHUNK_REVOLUTIONS = 32   # revolutions cast together: big enough to vectorise well, small for memory
 
-    def __init__(self, scene, mount, ld19=None, servo=None, seed=DEFAULT_SEED):
+    def __init__(self, scene, mount, ld19=None, servo=None, seed=DEFAULT_SEED, base=None):
         self.scene = scene
         self.mount = mount
+        self.base = base
         self.ld19 = LD19Model() if ld19 is None else ld19
         self.servo = ServoModel() if servo is None else servo
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -319,6 +323,9 @@ class RigSimulator:
                 shaft += np.concatenate([rng.normal(0.0, jitter_sigma, n)
                                          for rng, n in zip(generators, chunk_counts)])
             origins, directions = self.mount.rays(bearings, shaft)
+            if self.base is not None and not self.base.places_sweep_base_at_origin:
+                # world ← base_link(t_i) · base_link ← sweep_base, beam by beam
+                origins, directions = self.base.to_world(times, origins, directions)
             exact = self.scene.ray_cast(origins, directions)
             split = np.cumsum(chunk_counts)[:-1]
             for k, (t, b, s, e) in enumerate(zip(*(np.split(a, split) for a in (times, bearings, shaft, exact)))):

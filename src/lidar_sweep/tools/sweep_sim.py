@@ -18,30 +18,25 @@ from pathlib import Path
 
 import numpy as np
 
-from lidar_sweep import config as sweep_config
-from lidar_sweep.geometry import PRESETS, mount_from_config
-from lidar_sweep.scene import load_scene
-from lidar_sweep.sim import (
-    DEFAULT_SEED,
-    DEFAULT_T0,
-    PROFILES,
-    LD19Model,
-    RigSimulator,
-    ServoModel,
-)
+from lidar_sweep import sim_options
+from lidar_sweep.robot_motion import BASE_FRAME, ODOM_FRAME, yaw_quaternion
+from lidar_sweep.sim_options import FORMATS, SimOptionError
 
 SCAN_TOPIC = "/scan"
 ANGLE_TOPIC = "/servo/angle"
-LASER_FRAME = "laser"
+TF_TOPIC, TF_STATIC_TOPIC = "/tf", "/tf_static"
 SERVO_FRAME = "servo"
-STUDENT_ANGLE_RATE = 20.0              # Hz, the student project's Arduino loop
 # Receive time minus stamp in the bag (s): a fixed part plus an exponential tail. The real recording's scans
 # arrive 0.12–0.9 ms after their stamps; rosserial angle messages take about a millisecond; the student's
-# unstamped angles are only stamped on arrival, a few ms after the command was written.
+# unstamped angles are only stamped on arrival, a few ms after the command was written; odometry from the
+# robot's base a little under a millisecond.
 SCAN_DELAY = (0.0001, 0.00015)
 ANGLE_DELAY = (0.0008, 0.0004)
 STUDENT_DELAY = (0.003, 0.001)
+TF_DELAY = (0.0005, 0.0003)
 MAX_DELAY = 0.01
+# Generator streams of the receive delays (with the seed): scans and angles share one, as they always have.
+_DELAY_STREAM, _TF_DELAY_STREAM = 1, 2
 
 
 class _Parser(argparse.ArgumentParser):
@@ -54,95 +49,16 @@ def _parser():
     parser = _Parser(prog="sweep_sim", description=__doc__.split("\n\n")[0],
                      epilog="Without -o, sweep_sim runs live instead: a ROS node publishing scan and servo/angle "
                             "in real time (options: python3 -m lidar_sweep.nodes.sweep_sim_node --help).")
-    add = parser.add_argument
-    add("-o", "--output", required=True, metavar="OUT.bag", help="bag to write")
-    add("--scene", default="room", metavar="NAME|FILE",
-        help="bundled scene name (config/scenes/NAME.yaml) or a scene YAML file (default %(default)s)")
-    add("--mount", choices=PRESETS, default=None,
-        help="mount preset (default: the config's mount, else perpendicular)")
-    add("--config", metavar="FILE.yaml",
-        help="configuration keys (DESIGN.md) describing the simulated rig: mount, servo_axis, mount_xyz, mount_rpy, "
-             "servo_zero, servo_direction, servo_lag; the reconstruction's keys are checked and otherwise ignored")
-    add("--duration", type=float, default=40.0, metavar="S", help="seconds to record (default %(default)s)")
-    add("--seed", type=int, default=DEFAULT_SEED, help="random seed: same seed, same bag (default %(default)s)")
-    add("--t0", type=float, default=DEFAULT_T0, metavar="EPOCH", help="time of the first beam (default %(default)s)")
-    add("--speed", type=float, default=30.0, metavar="DEG_S", help="mean servo speed (default %(default)s)")
-    add("--limits", type=float, nargs=2, default=[-90.0, 90.0], metavar=("MIN", "MAX"),
-        help="servo limits in degrees, 0 = centre of the sweep (default -90 90)")
-    add("--profile", choices=PROFILES, default="triangle", help="servo motion profile (default %(default)s)")
-    add("--dwell", type=float, default=0.0, metavar="S", help="pause at each limit (default %(default)s)")
-    add("--phase", type=float, default=0.0, metavar="FRACTION",
-        help="fraction of the servo cycle done at t0 (default 0: starting up from MIN)")
-    add("--lag", type=float, default=None, metavar="S",
-        help="time by which the shaft trails its reported angle (default: the config's servo_lag if it sets one, "
-             "else 0.05)")
-    add("--shaft-jitter", type=float, default=0.05, metavar="DEG",
-        help="σ of the shaft's random deviation from its lagged command (default %(default)s)")
-    add("--angle-rate", type=float, default=None, metavar="HZ",
-        help=f"servo angle messages per second (default 50, or {STUDENT_ANGLE_RATE:g} with --format student)")
-    add("--angle-stamp-jitter", type=float, default=0.0, metavar="S",
-        help="σ of the angle messages' stamp jitter (default %(default)s)")
-    add("--range-noise", type=float, default=0.010, metavar="M", help="σ of the range noise (default %(default)s)")
-    add("--format", choices=("design", "student"), default="design",
-        help="design: stamped lidar_sweep/ServoAngle in radians; student: the original project's unstamped "
-             "std_msgs/UInt16 whole degrees 0-180, 90 = centre (default design)")
+    parser.add_argument("-o", "--output", required=True, metavar="OUT.bag", help="bag to write")
+    parser.add_argument("--format", choices=FORMATS, default="design",
+                        help="design: stamped lidar_sweep/ServoAngle in radians; student: the original project's "
+                             "unstamped std_msgs/UInt16 whole degrees 0-180, 90 = centre (default design)")
+    sim_options.add_arguments(parser, live=False)
     return parser
 
 
 class _Fail(Exception):
     """Bad input: reported as one line on stderr, exit status 2."""
-
-
-def _build(args):
-    """(scene, mount, config, simulator) from the parsed arguments; raises _Fail naming the problem."""
-    if not math.isfinite(args.duration) or not 0.2 <= args.duration <= 24 * 3600:
-        raise _Fail(f"--duration must be from 0.2 s (two LD19 revolutions) to a day, not {args.duration:g}")
-    if not math.isfinite(args.t0) or not 0 <= args.t0 < 4e9:
-        raise _Fail(f"--t0 must be a time in seconds since 1970 (0 to 4e9), not {args.t0:g}")
-    if args.seed < 0:
-        raise _Fail(f"--seed must be a non-negative integer, not {args.seed}")
-    if args.format == "student" and (args.limits[0] < -90 or args.limits[1] > 90):
-        raise _Fail("--format student reports whole degrees 0-180 (90 = centre): --limits must lie within "
-                    f"-90 90, not {args.limits[0]:g} {args.limits[1]:g}")
-    try:
-        scene = load_scene(args.scene)
-    except ValueError as error:
-        raise _Fail(str(error))
-    try:
-        overrides = sweep_config.load_yaml(args.config) if args.config else {}
-        overrides = dict(overrides)
-        if args.mount is not None:
-            overrides["mount"] = args.mount
-        config = sweep_config.validate(overrides)
-        mount = mount_from_config(config)
-    except ValueError as error:       # ConfigError is a ValueError
-        raise _Fail(str(error))
-    if args.lag is not None:
-        lag = args.lag
-    elif "servo_lag" in overrides:
-        lag = config["servo_lag"]
-    else:
-        lag = 0.05
-    rate = args.angle_rate if args.angle_rate is not None else (
-        STUDENT_ANGLE_RATE if args.format == "student" else 50.0)
-    try:
-        servo = ServoModel(limits=tuple(args.limits), speed=args.speed, profile=args.profile, dwell=args.dwell,
-                           phase=args.phase, lag=lag, shaft_jitter=args.shaft_jitter, rate=rate,
-                           stamp_jitter=args.angle_stamp_jitter, t_ref=args.t0)
-        ld19 = LD19Model(range_noise=args.range_noise)
-        simulator = RigSimulator(scene, mount, ld19, servo, seed=args.seed)
-    except ValueError as error:
-        # Name the flag, not the model's parameter.
-        message = str(error)
-        for setting, flag in (("limits", "--limits"), ("speed", "--speed"), ("dwell", "--dwell"),
-                              ("phase", "--phase"), ("lag", "--lag"), ("shaft_jitter", "--shaft-jitter"),
-                              ("stamp_jitter", "--angle-stamp-jitter"), ("rate", "--angle-rate"),
-                              ("range_noise", "--range-noise")):
-            if message.startswith(setting + " "):
-                message = flag + message[len(setting):]
-                break
-        raise _Fail(message)
-    return scene, mount, config, simulator
 
 
 def _delays(rng, count, delay):
@@ -161,21 +77,52 @@ def _plain(value):
     return value
 
 
-def _write_bag(path, simulator, args, delay_rng):
-    """Write the recording to ``path``; returns (scan count, angle message count, beam statistics)."""
+def _transform(stamp, parent, child, x, y, z, yaw, seq=0):
+    """A geometry_msgs/TransformStamped of a planar pose (yaw about z)."""
+    from geometry_msgs.msg import TransformStamped
+
+    from lidar_sweep.rosmsg import to_ros_time
+    msg = TransformStamped()
+    msg.header.seq = seq
+    msg.header.stamp = to_ros_time(stamp)
+    msg.header.frame_id, msg.child_frame_id = parent, child
+    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = x, y, z
+    qx, qy, qz, qw = (float(v) for v in yaw_quaternion(yaw))
+    rotation = msg.transform.rotation
+    rotation.x, rotation.y, rotation.z, rotation.w = qx, qy, qz, qw
+    return msg
+
+
+def static_transform(setup, stamp):
+    """base_link -> sweep base frame (the rig on the robot) as a TransformStamped."""
+    bx, by, bz, byaw = setup.base.base_to_sweep
+    return _transform(stamp, BASE_FRAME, setup.config["frame_id"], bx, by, bz, math.radians(byaw))
+
+
+def odometry_transforms(setup, stamps, x, y, z, yaw, first_seq=0):
+    """odom -> base_link TransformStamped messages of odometry samples (arrays of Odometry.blocks)."""
+    return [_transform(float(t), ODOM_FRAME, BASE_FRAME, float(a), float(b), float(c), float(d), first_seq + k)
+            for k, (t, a, b, c, d) in enumerate(zip(stamps, x, y, z, yaw))]
+
+
+def _write_bag(path, setup, delay_rng, tf_delay_rng):
+    """Write the recording to ``path``; returns (message count by topic, beam statistics)."""
+    import genpy
     import rosbag
     import rospy
 
     from lidar_sweep.rosmsg import revolution_to_scan
 
-    student = args.format == "student"
-    duration, t0 = args.duration, args.t0
+    simulator, options = setup.simulator, setup.options
+    student = options["format"] == "student"
+    duration, t0 = options["duration"], options["t0"]
+    frame_id, scan_stamp = options["frame_id"], options["scan_stamp"]
 
     def scans():
         for seq, revolution in enumerate(simulator.revolutions(duration, t0=t0)):
             count = len(revolution.ranges)
             # The manufacturer's driver stamps a revolution when it publishes it: at its last beam.
-            msg = revolution_to_scan(revolution, seq, LASER_FRAME, "end")
+            msg = revolution_to_scan(revolution, seq, frame_id, scan_stamp)
             stats["beams"].append(count)
             stats["no_return"] += int(np.isnan(revolution.ranges).sum())
             received = revolution.t_end + float(_delays(delay_rng, 1, SCAN_DELAY)[0])
@@ -199,22 +146,43 @@ def _write_bag(path, simulator, args, delay_rng):
                 msg.header.frame_id = SERVO_FRAME
                 yield float(stamp + delay), ANGLE_TOPIC, msg
 
+    def odometry():
+        from tf2_msgs.msg import TFMessage
+        # Up to the first sample at or after the last beam's time, so TF covers every beam.
+        samples = setup.odometry.samples(t0 + duration)
+        delays = _delays(tf_delay_rng, samples[0].size, TF_DELAY)
+        for transform, delay in zip(odometry_transforms(setup, *samples), delays):
+            yield transform.header.stamp.to_sec() + float(delay), TF_TOPIC, TFMessage(transforms=[transform])
+
     stats = {"beams": [], "no_return": 0}
     counts = {SCAN_TOPIC: 0, ANGLE_TOPIC: 0}
     # Angle delays are drawn before scan delays start so the two streams never interleave their draws.
-    angle_stream = list(angles())
+    streams = [scans(), list(angles())]
+    static = None
+    if setup.writes_tf:
+        from tf2_msgs.msg import TFMessage
+        counts.update({TF_TOPIC: 0, TF_STATIC_TOPIC: 1})
+        static = TFMessage(transforms=[static_transform(setup, t0)])
+        static_received = t0 + float(_delays(tf_delay_rng, 1, TF_DELAY)[0])
+        streams.append(list(odometry()))
     with rosbag.Bag(path, "w") as bag:
-        for received, topic, msg in heapq.merge(scans(), angle_stream, key=lambda item: item[0]):
+        if static is not None:
+            # Latched, as tf2_ros's StaticTransformBroadcaster publishes it: rosbag play latches it again.
+            header = {"topic": TF_STATIC_TOPIC, "type": static._type, "md5sum": static._md5sum,
+                      "message_definition": static._full_text, "callerid": "/sweep_sim", "latching": "1"}
+            bag.write(TF_STATIC_TOPIC, static, genpy.Time.from_sec(static_received), connection_header=header)
+        for received, topic, msg in heapq.merge(*streams, key=lambda item: item[0]):
             bag.write(topic, msg, rospy.Time.from_sec(received))
             counts[topic] += 1
-    return counts[SCAN_TOPIC], counts[ANGLE_TOPIC], stats
+    return counts, stats
 
 
-def _truth(args, argv, scene, mount, config, simulator, output, scans, angle_messages, legs):
-    servo = simulator.servo
+def _truth(setup, argv, output, counts, legs):
+    servo, simulator, options, config, mount = (setup.servo, setup.simulator, setup.options, setup.config,
+                                                setup.mount)
     from lidar_sweep.rosmsg import LD19_RANGE_MAX, LD19_RANGE_MIN
 
-    student = args.format == "student"
+    student = options["format"] == "student"
     lag = servo.lag
     # A reconstruction config (bag_to_cloud --config) with the true rig. Student angles arrive, unstamped, a
     # few ms after their command: the receive stamp makes them look later, so the lag to undo is smaller.
@@ -226,24 +194,37 @@ def _truth(args, argv, scene, mount, config, simulator, output, scans, angle_mes
         "mount_xyz": config["mount_xyz"],
         "mount_rpy": config["mount_rpy"],
         "servo_lag": lag - (STUDENT_DELAY[0] + STUDENT_DELAY[1] if student else 0.0),
-        "scan_stamp": "end",
+        "scan_stamp": options["scan_stamp"],
         "range_min": LD19_RANGE_MIN,
         "range_max": LD19_RANGE_MAX,
     }
+    if config["frame_id"] != "sweep_base":
+        reconstruction["frame_id"] = config["frame_id"]
     if student:
         reconstruction["angle_units"] = "deg"
+    topics = {"scan": SCAN_TOPIC, "angle": ANGLE_TOPIC,
+              "angle_type": "std_msgs/UInt16" if student else "lidar_sweep/ServoAngle",
+              "scan_frame": options["frame_id"],
+              "scan_stamp": "end of revolution (last beam)" if options["scan_stamp"] == "end"
+              else "start of revolution (first beam)"}
+    delays = {"scan": list(SCAN_DELAY), "angle": list(STUDENT_DELAY if student else ANGLE_DELAY)}
+    motion = dict(setup.base.settings(), sweep_base_frame=config["frame_id"], tf=setup.writes_tf,
+                  clearance=float(options["clearance"]))
+    if setup.writes_tf:
+        topics.update(tf=TF_TOPIC, tf_static=TF_STATIC_TOPIC)
+        delays["tf"] = list(TF_DELAY)
+        motion["odometry"] = setup.odometry.settings()
     return _plain({
         "generator": "sweep_sim",
         "command": " ".join(shlex.quote(a) for a in ["sweep_sim"] + list(argv)),
         "bag": os.path.basename(output),
-        "format": args.format,
+        "format": options["format"],
         "seed": simulator.seed,
-        "t0": args.t0,
-        "duration": args.duration,
-        "topics": {"scan": SCAN_TOPIC, "angle": ANGLE_TOPIC,
-                   "angle_type": "std_msgs/UInt16" if student else "lidar_sweep/ServoAngle",
-                   "scan_frame": LASER_FRAME, "scan_stamp": "end of revolution (last beam)"},
-        "counts": {"scans": scans, "angle_messages": angle_messages, "sweep_passes": len(legs)},
+        "t0": options["t0"],
+        "duration": options["duration"],
+        "topics": topics,
+        "counts": {"scans": counts[SCAN_TOPIC], "angle_messages": counts[ANGLE_TOPIC],
+                   "sweep_passes": len(legs), "tf_messages": counts.get(TF_TOPIC, 0)},
         # Complete sweep passes of the command; the shaft makes each one `lag` s later.
         "sweep_passes": [{"start": start, "end": end} for start, end in legs],
         "mount": {"name": config["mount"], "servo_axis": mount.axis.tolist(), "servo_direction": mount.direction,
@@ -252,10 +233,12 @@ def _truth(args, argv, scene, mount, config, simulator, output, scans, angle_mes
         "lag": lag,
         "servo": servo.settings(),
         "ld19": simulator.ld19.settings(),
-        "bag_receive_delay": {"scan": list(SCAN_DELAY), "angle": list(STUDENT_DELAY if student else ANGLE_DELAY),
-                              "form": "fixed + exponential(mean tail) seconds after the stamp or command"},
+        # The robot under the rig: lidar_sweep.robot_motion.true_sweep_base_pose(truth, times) rebuilds the pose
+        # of the sweep base frame in the scene (= odom with exact odometry) at any times from this section.
+        "motion": motion,
+        "bag_receive_delay": dict(delays, form="fixed + exponential(mean tail) seconds after the stamp or command"),
         "config": reconstruction,
-        "scene": scene.to_dict(),
+        "scene": setup.scene.to_dict(),
     })
 
 
@@ -270,18 +253,30 @@ def _atomic_paths(final):
     return path
 
 
-def _summary(args, scene, config, simulator, scans, angle_messages, passes, stats, output, truth_path):
+def _summary(setup, counts, passes, stats, output, truth_path):
     """The one-paragraph report printed after a successful run."""
-    servo, beams = simulator.servo, stats["beams"]
+    servo, beams, options, scene, base = setup.servo, stats["beams"], setup.options, setup.scene, setup.base
     no_return = 100.0 * stats["no_return"] / max(sum(beams), 1)
-    angle_type = "std_msgs/UInt16" if args.format == "student" else "ServoAngle"
+    angle_type = "std_msgs/UInt16" if options["format"] == "student" else "ServoAngle"
     low, high = servo.limits
-    return (f"sweep_sim: simulated {args.duration:g} s of scene {scene.name!r} ({len(scene.solids)} solids) with "
-            f"the {config['mount']} mount, seed {simulator.seed}: {scans} scans on {SCAN_TOPIC} "
-            f"({min(beams, default=0)}-{max(beams, default=0)} beams, {no_return:.1f} % without return), "
-            f"{angle_messages} {angle_type} messages on {ANGLE_TOPIC} at {servo.rate:g} Hz, {passes} complete "
-            f"sweep passes ({servo.profile} {low:g}..{high:g} deg at {servo.speed:g} deg/s, lag {servo.lag:g} s). "
-            f"Wrote {output} and {truth_path}.")
+    motion = ""
+    if base.moves:
+        speeds = {"circle": f" at {base.drive_speed:g} m/s and {base.yaw_rate:g} deg/s (radius "
+                            f"{base.radius or 0:.3g} m)",
+                  "straight": f" at {base.drive_speed:g} m/s", "spin": f" at {base.yaw_rate:g} deg/s"}
+        pauses = f" ({base.go:g} s moving, {base.stop:g} s stopped)" if base.kind == "stop-and-go" else ""
+        motion = f", the robot driving {base.kind}{pauses}{speeds.get(base.path, '')}"
+    if setup.writes_tf:
+        odometry = setup.odometry
+        motion += (f"; {counts[TF_TOPIC]} odometry transforms on {TF_TOPIC} at {odometry.rate:g} Hz"
+                   f" ({odometry.latency * 1000:g} ms late), base_link -> {setup.config['frame_id']} on "
+                   f"{TF_STATIC_TOPIC}")
+    return (f"sweep_sim: simulated {options['duration']:g} s of scene {scene.name!r} ({len(scene.solids)} solids) "
+            f"with the {setup.config['mount']} mount, seed {setup.simulator.seed}{motion}: {counts[SCAN_TOPIC]} "
+            f"scans on {SCAN_TOPIC} ({min(beams, default=0)}-{max(beams, default=0)} beams, {no_return:.1f} % "
+            f"without return), {counts[ANGLE_TOPIC]} {angle_type} messages on {ANGLE_TOPIC} at {servo.rate:g} Hz, "
+            f"{passes} complete sweep passes ({servo.profile} {low:g}..{high:g} deg at {servo.speed:g} deg/s, lag "
+            f"{servo.lag:g} s). Wrote {output} and {truth_path}.")
 
 
 def _writes_a_bag(argv):
@@ -298,7 +293,10 @@ def main(argv=None):
     parser = _parser()
     args = parser.parse_args(argv)
     try:
-        scene, mount, config, simulator = _build(args)
+        try:
+            setup = sim_options.build(sim_options.resolve(args, live=False))
+        except SimOptionError as error:
+            raise _Fail(str(error))
         output = args.output
         folder = os.path.dirname(os.path.abspath(output))
         if not os.path.isdir(folder):
@@ -311,15 +309,17 @@ def main(argv=None):
         sys.stderr.write(f"sweep_sim: error: {error}\n")
         return 2
     truth_path = str(Path(output).with_suffix(".truth.yaml"))
+    options = setup.options
 
     import yaml
     bag_tmp = truth_tmp = None
     try:
         bag_tmp = _atomic_paths(output)
-        delay_rng = np.random.default_rng([args.seed, 1])
-        scans, angle_messages, stats = _write_bag(bag_tmp, simulator, args, delay_rng)
-        legs = simulator.servo.legs(args.t0, args.t0 + args.duration)
-        truth = _truth(args, argv, scene, mount, config, simulator, output, scans, angle_messages, legs)
+        delay_rng = np.random.default_rng([setup.simulator.seed, _DELAY_STREAM])
+        tf_delay_rng = np.random.default_rng([setup.simulator.seed, _TF_DELAY_STREAM])
+        counts, stats = _write_bag(bag_tmp, setup, delay_rng, tf_delay_rng)
+        legs = setup.servo.legs(options["t0"], options["t0"] + options["duration"])
+        truth = _truth(setup, argv, output, counts, legs)
         truth_tmp = _atomic_paths(truth_path)
         with open(truth_tmp, "w") as stream:
             stream.write(f"# Truth of {os.path.basename(output)}, written by sweep_sim. Angles in degrees, "
@@ -338,7 +338,7 @@ def main(argv=None):
             if leftover and os.path.exists(leftover):
                 os.remove(leftover)
 
-    print(_summary(args, scene, config, simulator, scans, angle_messages, len(legs), stats, output, truth_path))
+    print(_summary(setup, counts, len(legs), stats, output, truth_path))
     return 0
 
 
