@@ -45,9 +45,9 @@ def test_odometry_is_published_on_tf_along_the_true_path_stamped_late(live_run):
     transforms = [tf for _, msg in read_recording(live_run["early"], "/tf") for tf in msg.transforms]
     assert {(tf.header.frame_id, tf.child_frame_id) for tf in transforms} == {("odom", "base_link")}
     stamps = np.array([tf.header.stamp.to_sec() for tf in transforms])
-    # Every 20 ms (none lost once connected), from t0 to the first stamp at or after the last beam.
+    # Every 20 ms (none lost once connected), from a step before t0 to the first stamp at or after the last beam.
     steps = np.round(np.diff(stamps) / 0.02)
-    assert len(stamps) > 0.9 * (DURATION * 50 + 1), live_run["procs"].describe()
+    assert len(stamps) > 0.9 * (DURATION * 50 + 2), live_run["procs"].describe()
     assert np.all(steps == 1)
     np.testing.assert_allclose(np.diff(stamps), 0.02, atol=1e-6)
     assert stamps[-1] == pytest.approx(T0 + DURATION, abs=1e-6)
@@ -64,7 +64,7 @@ def test_odometry_is_published_on_tf_along_the_true_path_stamped_late(live_run):
     assert math.hypot(x[-1] - x[0], y[-1] - y[0]) > 0.5
     scans = read_recording(live_run["early"], "/simm/scan")
     assert len(scans) > 0.8 * DURATION * 10
-    assert "and %d odometry transforms" % (DURATION * 50 + 1) in live_run["log"], live_run["log"]
+    assert "and %d odometry transforms" % (DURATION * 50 + 2) in live_run["log"], live_run["log"]
 
 
 def test_the_rig_is_on_tf_static_latched_for_late_subscribers(live_run):

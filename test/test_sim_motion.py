@@ -67,17 +67,18 @@ def test_a_moving_recording_has_odometry_on_tf_and_the_rig_on_tf_static(circle):
     translation, rotation = rig.transform.translation, rig.transform.rotation
     assert (translation.x, translation.y, translation.z) == RIG
     assert (rotation.x, rotation.y, rotation.z, rotation.w) == (0.0, 0.0, 0.0, 1.0)
-    assert rig.header.stamp.to_sec() == pytest.approx(T0) and 0 < received - T0 < 0.011
+    assert rig.header.stamp.to_sec() == pytest.approx(T0 - 0.02) and 0 < received - (T0 - 0.02) < 0.011
     odometry = read_tf(path)
     assert {(tf.header.frame_id, tf.child_frame_id) for _, tf in odometry} == {("odom", "base_link")}
     stamps = np.array([tf.header.stamp.to_sec() for _, tf in odometry])
     received = np.array([t for t, _ in odometry])
-    # 50 Hz from the first beam to the first sample at or after the last, so TF covers every beam.
+    # 50 Hz from one sample before the first beam to the first at or after the last, so TF covers every beam.
     np.testing.assert_allclose(np.diff(stamps), 0.02, atol=1e-6)      # float seconds near 1.7e9
-    assert stamps[0] == pytest.approx(T0) and stamps[-1] >= T0 + 6.0 - 1e-6 and len(stamps) == 301
+    assert stamps[0] == pytest.approx(T0 - 0.02) and stamps[-1] == pytest.approx(T0 + 6.0) and len(stamps) == 302
+    assert received[0] > static[0][0]                                 # the rig's transform comes first
     assert np.all((received - stamps > 0) & (received - stamps < 0.011))
     assert np.all(np.diff(received) > 0)
-    assert truth["counts"]["tf_messages"] == 301 and truth["topics"]["tf"] == "/tf"
+    assert truth["counts"]["tf_messages"] == 302 and truth["topics"]["tf"] == "/tf"
 
 
 def test_circle_odometry_follows_the_circle_at_the_speed_and_yaw_rate(circle):
@@ -86,7 +87,8 @@ def test_circle_odometry_follows_the_circle_at_the_speed_and_yaw_rate(circle):
     speed, yaw_rate = 0.25, math.radians(25.0)        # the defaults
     radius = speed / yaw_rate
     # base_link starts behind sweep_base (at the scene's origin), facing +x, and turns left about (−0.1, r).
-    assert (x[0], y[0], yaw[0]) == (pytest.approx(-RIG[0]), pytest.approx(0.0), pytest.approx(0.0))
+    assert stamps[1] == pytest.approx(T0)
+    assert (x[1], y[1], yaw[1]) == (pytest.approx(-RIG[0]), pytest.approx(0.0), pytest.approx(0.0))
     np.testing.assert_allclose(np.hypot(x + RIG[0], y - radius), radius, atol=1e-9)
     np.testing.assert_allclose(np.hypot(np.diff(x), np.diff(y)) / np.diff(stamps), speed, rtol=1e-3)
     np.testing.assert_allclose(np.diff(yaw) / np.diff(stamps), yaw_rate, rtol=1e-6)
@@ -308,7 +310,7 @@ def test_odom_tf_with_a_standing_robot_adds_only_the_frames(tmp_path):
     with rosbag.Bag(str(plain)) as a, rosbag.Bag(str(framed)) as b:
         assert messages(a) == messages(b)
     stamps, x, y, yaw = planar([tf for _, tf in read_tf(framed)])
-    assert len(stamps) == 101 and set(x) == {-RIG[0]} and set(y) == {0.0} and set(yaw) == {0.0}
+    assert len(stamps) == 102 and set(x) == {-RIG[0]} and set(y) == {0.0} and set(yaw) == {0.0}
     assert truth["motion"]["tf"] is True and len(read_tf(framed, "/tf_static")) == 1
 
 

@@ -302,9 +302,11 @@ def _signed_gap(solid, points):
 
 
 class Odometry:
-    """odom → base_link as the robot reports it: sample k stamped ``t_start + k / rate`` carries the true pose
-    ``latency`` s before its stamp (odometry stamped late), plus a random walk in x, y (σ ``noise_xy`` m per
-    √s) and yaw (σ ``noise_yaw`` deg per √s) that starts at 0, drawn from ``seed``."""
+    """odom → base_link as the robot reports it: sample k stamped ``t_start + (k − 1) / rate`` carries the true
+    pose ``latency`` s before its stamp (odometry stamped late), plus a random walk in x, y (σ ``noise_xy`` m per
+    √s) and yaw (σ ``noise_yaw`` deg per √s) that starts at 0, drawn from ``seed``. The first sample comes one
+    step before t_start, so TF covers the first beam although stamps are rounded to the nanosecond and scan
+    times are float32."""
 
     STREAM = 11          # the noise's generator stream, apart from every stream of sim.RigSimulator
 
@@ -325,7 +327,8 @@ class Odometry:
                                   "yaw (deg), in odom, added to the true pose"}}
 
     def blocks(self):
-        """Yield (stamps, x, y, z, yaw) arrays of ODOM_BLOCK samples each, from the base's t_start on, for ever.
+        """Yield (stamps, x, y, z, yaw) arrays of ODOM_BLOCK samples each, from one step before the base's
+        t_start on, for ever.
 
         Each block's noise comes from its own generator (seeded from (seed, STREAM, block)), so a longer
         recording begins exactly like a shorter one and the live node can run for ever.
@@ -337,7 +340,7 @@ class Odometry:
         block = 0
         while True:
             index = block * ODOM_BLOCK + np.arange(ODOM_BLOCK)
-            stamps = self.base.t_start + index * dt
+            stamps = self.base.t_start + (index - 1) * dt
             x, y, yaw = self.base.pose(stamps - self.latency)
             if noisy:
                 steps = np.random.default_rng([self.seed, self.STREAM, block]).normal(size=(ODOM_BLOCK, 3)) * sigmas
@@ -362,13 +365,6 @@ class Odometry:
         return tuple(np.concatenate([p[i] for p in parts])[:keep] for i in range(5))
 
 
-def yaw_quaternion(yaw):
-    """(x, y, z, w) of a rotation by ``yaw`` rad about z (arrays or floats)."""
-    half = np.asarray(yaw, dtype=np.float64) / 2.0
-    zero = np.zeros(np.shape(half))
-    return zero, zero, np.sin(half), np.cos(half)
-
-
 def true_sweep_base_pose(truth, times):
     """(rotations N×3×3, translations N×3): the true pose of sweep_base in the world (the scene's frame, which
     is ``odom`` with exact odometry) at ``times``, rebuilt from a sweep_sim truth file (its path or the loaded
@@ -383,4 +379,4 @@ def true_sweep_base_pose(truth, times):
 
 
 __all__ = ("BASE_FRAME", "MOTIONS", "ODOM_FRAME", "STOP_AND_GO_PATHS", "Odometry", "RobotBase",
-           "true_sweep_base_pose", "yaw_quaternion")
+           "true_sweep_base_pose")

@@ -310,10 +310,11 @@ def build(options, live=False):
         raise SimOptionError(_named(error))
     clearance = _number(options, "clearance", 0.0, 10.0)
     if not base.places_sweep_base_at_origin:
-        # The whole time the pose is needed: late odometry looks back by its latency, TF covers the last beam.
+        # The whole time the pose is needed: TF starts a step early and ends at or after the last beam, late
+        # odometry looks back by its latency.
         horizon = duration if duration > 0 else (base.period() or LIVE_CHECK_HORIZON)
-        problem = base.clearance_problem(scene, t_ref - odometry.latency, t_ref + horizon + 1.0 / odometry.rate,
-                                         clearance)
+        step = 1.0 / odometry.rate
+        problem = base.clearance_problem(scene, t_ref - odometry.latency - step, t_ref + horizon + step, clearance)
         if problem:
             raise SimOptionError("--motion %s in scene %r: %s; choose another --start, path, --duration or "
                                  "--scene" % (kind, scene.name, problem))

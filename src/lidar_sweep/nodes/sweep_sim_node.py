@@ -134,12 +134,13 @@ def scan_message(revolution, seq, frame_id, scan_stamp):
     return revolution_to_scan(revolution, seq, frame_id, scan_stamp)
 
 
-def transform_message(stamp, parent, child, x, y, z, yaw):
-    """geometry_msgs/TransformStamped of a planar pose (yaw about z)."""
+def transform_message(stamp, parent, child, x, y, z, yaw, seq=0):
+    """geometry_msgs/TransformStamped of a planar pose (yaw about z, radians); the bag writer uses it too."""
     from geometry_msgs.msg import TransformStamped
 
     from lidar_sweep.rosmsg import to_ros_time
     msg = TransformStamped()
+    msg.header.seq = seq
     msg.header.stamp = to_ros_time(stamp)
     msg.header.frame_id, msg.child_frame_id = parent, child
     msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = x, y, z

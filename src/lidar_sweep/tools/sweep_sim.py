@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from lidar_sweep import sim_options
-from lidar_sweep.robot_motion import BASE_FRAME, ODOM_FRAME, yaw_quaternion
+from lidar_sweep.robot_motion import BASE_FRAME, ODOM_FRAME
 from lidar_sweep.sim_options import FORMATS, SimOptionError
 
 SCAN_TOPIC = "/scan"
@@ -77,32 +77,19 @@ def _plain(value):
     return value
 
 
-def _transform(stamp, parent, child, x, y, z, yaw, seq=0):
-    """A geometry_msgs/TransformStamped of a planar pose (yaw about z)."""
-    from geometry_msgs.msg import TransformStamped
-
-    from lidar_sweep.rosmsg import to_ros_time
-    msg = TransformStamped()
-    msg.header.seq = seq
-    msg.header.stamp = to_ros_time(stamp)
-    msg.header.frame_id, msg.child_frame_id = parent, child
-    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = x, y, z
-    qx, qy, qz, qw = (float(v) for v in yaw_quaternion(yaw))
-    rotation = msg.transform.rotation
-    rotation.x, rotation.y, rotation.z, rotation.w = qx, qy, qz, qw
-    return msg
-
-
 def static_transform(setup, stamp):
     """base_link -> sweep base frame (the rig on the robot) as a TransformStamped."""
+    from lidar_sweep.nodes.sweep_sim_node import transform_message
     bx, by, bz, byaw = setup.base.base_to_sweep
-    return _transform(stamp, BASE_FRAME, setup.config["frame_id"], bx, by, bz, math.radians(byaw))
+    return transform_message(stamp, BASE_FRAME, setup.config["frame_id"], bx, by, bz, math.radians(byaw))
 
 
 def odometry_transforms(setup, stamps, x, y, z, yaw, first_seq=0):
     """odom -> base_link TransformStamped messages of odometry samples (arrays of Odometry.blocks)."""
-    return [_transform(float(t), ODOM_FRAME, BASE_FRAME, float(a), float(b), float(c), float(d), first_seq + k)
-            for k, (t, a, b, c, d) in enumerate(zip(stamps, x, y, z, yaw))]
+    from lidar_sweep.nodes.sweep_sim_node import transform_message
+    return [transform_message(t, ODOM_FRAME, BASE_FRAME, a, b, c, d, first_seq + k)
+            for k, (t, a, b, c, d) in enumerate(zip(stamps.tolist(), x.tolist(), y.tolist(), z.tolist(),
+                                                    yaw.tolist()))]
 
 
 def _write_bag(path, setup, delay_rng, tf_delay_rng):
@@ -162,8 +149,11 @@ def _write_bag(path, setup, delay_rng, tf_delay_rng):
     if setup.writes_tf:
         from tf2_msgs.msg import TFMessage
         counts.update({TF_TOPIC: 0, TF_STATIC_TOPIC: 1})
-        static = TFMessage(transforms=[static_transform(setup, t0)])
-        static_received = t0 + float(_delays(tf_delay_rng, 1, TF_DELAY)[0])
+        # Stamped with the first odometry sample (one step before t0) and received before it (its delay is at
+        # least TF_DELAY's fixed part), so a reader has the rig before the first pose.
+        first_stamp = t0 - 1.0 / setup.odometry.rate
+        static = TFMessage(transforms=[static_transform(setup, first_stamp)])
+        static_received = first_stamp + 0.5 * TF_DELAY[0]
         streams.append(list(odometry()))
     with rosbag.Bag(path, "w") as bag:
         if static is not None:
