@@ -74,3 +74,12 @@ def test_the_rig_is_on_tf_static_latched_for_late_subscribers(live_run):
     assert (rig.header.frame_id, rig.child_frame_id) == ("base_link", "sweep_base")
     t, q = rig.transform.translation, rig.transform.rotation
     assert (t.x, t.y, t.z) == (0.1, 0.0, 0.4) and (q.x, q.y, q.z, q.w) == (0.0, 0.0, 0.0, 1.0)
+
+
+def test_a_path_out_of_the_room_is_refused_live_with_one_line(roscore):
+    # Live, --duration defaults to 0 (for ever): a straight run must leave the room sooner or later.
+    result = subprocess.run([str(a) for a in sim_argv("sweep_sim_bad", "/simbad", "--motion", "straight")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True, timeout=60)
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.startswith("sweep_sim: error: ")]
+    assert len(lines) == 1 and "leaves room 'walls'" in lines[0], result.stderr

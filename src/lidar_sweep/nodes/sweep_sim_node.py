@@ -42,16 +42,13 @@ def build_parser():
     return parser
 
 
-SimError = SimOptionError
-
-
 def settings(args, get_param=None):
     """The simulator's options: flag, else private parameter, else the live default."""
     return sim_options.resolve(args, live=True, get_param=get_param, overrides={"format": "design"})
 
 
 def build(options):
-    """The SimSetup of the options (lidar_sweep.sim_options.build); SimError names the problem."""
+    """The SimSetup of the options (lidar_sweep.sim_options.build); SimOptionError names the problem."""
     return sim_options.build(options, live=True)
 
 
@@ -156,7 +153,7 @@ def main(argv=None):
     options = settings(args, rospy.get_param)
     try:
         setup = build(options)
-    except SimError as error:
+    except SimOptionError as error:
         sys.stderr.write("sweep_sim: error: %s\n" % error)
         rospy.logfatal("sweep_sim: %s" % error)
         return 2
