@@ -134,7 +134,8 @@ def main():
                 store = bagread.read_transforms(path)
                 plain, plain_seconds, scans = assemble(chunks, config)
                 compensated, fixed_seconds, _ = assemble(chunks, moving, FixedFramePoses(store, "odom"))
-                row = [errors(scene, per_pass_at_stamp(plain, store)), errors(scene, per_scan_pose(chunks, config, store)),
+                row = [errors(scene, per_pass_at_stamp(plain, store)),
+                       errors(scene, per_scan_pose(chunks, config, store)),
                        errors(scene, np.concatenate([p.cloud.points for p in compensated]))]
                 print("%-13s %-12s %6.0f ms %s" % (mount, drive, 1000 * latency, " ".join(
                     "%8.1f / %7.1f" % pair for pair in row)))

@@ -223,17 +223,18 @@ class SweepAssembler:
         beams, left_out = beam_pipeline.candidate_beams(batch, config)
         angles, has_angle = beam_pipeline.servo_angles(self._angle_times, self._angle_values, beams.times,
                                                        self.lag, config["max_angle_gap"])
+        passes = pass_index(self.reversals, beams.times - self.lag)
+        late = has_angle & (passes < self._next_pass)
+        placed = has_angle & ~late
         poses = None
-        placed = has_angle
         if self.poses is not None:
-            # Poses only for the beams that have an angle: the lookup is the costliest step per beam.
-            angled = np.flatnonzero(has_angle)
-            poses = self.poses.poses(config["frame_id"], beams.times[angled])
-            placed = np.zeros(beams.size, dtype=bool)
-            placed[angled[poses.ok]] = True
-        passes = pass_index(self.reversals, beams.times[placed] - self.lag)
-        late = passes < self._next_pass
-        use = np.flatnonzero(placed)[~late]     # indices into the candidate beams
+            # Poses only for the beams that can still make a point: the lookup is the costliest step per beam.
+            wanted = np.flatnonzero(placed)
+            poses = self.poses.poses(config["frame_id"], beams.times[wanted])
+            if not poses.ok.all():
+                placed[wanted[~poses.ok]] = False
+                poses = poses.select(poses.ok)
+        use = np.flatnonzero(placed)     # indices into the candidate beams
 
         total = int(batch.ranges.size)
         self.beams.add("total", total)
@@ -241,7 +242,7 @@ class SweepAssembler:
             self.beams.add(reason, count)
         self.beams.add(beam_pipeline.NO_ANGLE, beams.size - int(has_angle.sum()))
         if self.poses is not None:
-            self.beams.add(beam_pipeline.NO_TRANSFORM, int(np.count_nonzero(has_angle & ~placed)))
+            self.beams.add(beam_pipeline.NO_TRANSFORM, int(np.count_nonzero(has_angle & ~late & ~placed)))
         self.beams.add("late", int(late.sum()))
         self.beams.add("used", use.size)
 
@@ -249,7 +250,7 @@ class SweepAssembler:
         per_scan = np.bincount(beams.scan[use], minlength=scans)
         with_candidates = np.bincount(beams.scan, minlength=scans)
         with_angle = np.bincount(beams.scan[has_angle], minlength=scans)
-        with_both = np.bincount(beams.scan[placed], minlength=scans)
+        with_both = np.bincount(beams.scan[has_angle & (placed | late)], minlength=scans)
         self.scans.add("used", int(np.count_nonzero(per_scan)))
         self.scans.add(NO_VALID_RANGE, int(np.count_nonzero(with_candidates == 0)))
         self.scans.add(NO_ANGLE, int(np.count_nonzero((with_candidates > 0) & (with_angle == 0))))
@@ -259,11 +260,8 @@ class SweepAssembler:
             return
 
         used = beams.select(use)
-        if poses is not None:
-            # ``use`` indexes the candidates; the poses were looked up for the beams with an angle only.
-            poses = poses.select(np.searchsorted(angled, use))
         points = beam_pipeline.project(self.mount, used, angles[use], poses)
-        passes = passes[~late]
+        passes = passes[use]
         intensity = batch.intensities[used.index]
         frame = self.fixed_frame or config["frame_id"]
         order = np.argsort(passes, kind="stable")

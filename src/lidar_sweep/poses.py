@@ -48,7 +48,8 @@ def quaternion_conjugate(q):
 
 def rotate(q, v):
     """Vectors v (N×3 or 3) rotated by unit quaternions q (N×4 or 4), broadcast: v + 2w(u×v) + 2u×(u×v).
-    Written out per coordinate: np.cross costs several times as much on long arrays."""
+    Written out per coordinate (np.cross costs several times as much on long arrays); the result is stored
+    coordinate by coordinate, so its columns are contiguous like the projection's."""
     q = np.asarray(q, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
@@ -56,8 +57,12 @@ def rotate(q, v):
     cx = 2.0 * (y * vz - z * vy)
     cy = 2.0 * (z * vx - x * vz)
     cz = 2.0 * (x * vy - y * vx)
-    return np.stack([vx + w * cx + (y * cz - z * cy), vy + w * cy + (z * cx - x * cz),
-                     vz + w * cz + (x * cy - y * cx)], axis=-1)
+    shape = np.broadcast(x, vx).shape
+    out = np.empty((3,) + shape)
+    out[0] = vx + w * cx + (y * cz - z * cy)
+    out[1] = vy + w * cy + (z * cx - x * cz)
+    out[2] = vz + w * cz + (x * cy - y * cx)
+    return np.moveaxis(out, 0, -1)
 
 
 def quaternion_to_matrix(q):
@@ -102,7 +107,9 @@ class Poses(NamedTuple):
 
     def apply(self, points):
         """Points (N×3, one per pose) moved by their poses."""
-        return rotate(self.rotations, points) + self.translations
+        moved = rotate(self.rotations, points)
+        moved += self.translations
+        return moved
 
     def inverse(self):
         conjugate = quaternion_conjugate(self.rotations)
@@ -152,6 +159,7 @@ class PoseTrack:
         # Per segment: the slerp angle and 1/sin of it, and the segments no robot can cover (a jump), inside
         # which there is no pose. Kept as 1-D columns: gathering from 1-D arrays is the cheapest per beam.
         self._columns = [np.ascontiguousarray(rotations[:, k]) for k in range(4)]
+        self._positions_xyz = [np.ascontiguousarray(translations[:, k]) for k in range(3)]
         if times.size > 1:
             dt = np.diff(times)
             dot = np.minimum(np.sum(rotations[1:] * rotations[:-1], axis=1), 1.0)
@@ -200,12 +208,14 @@ class PoseTrack:
         w0 = np.sin((1.0 - s) * theta) * inverse_sin
         w1 = np.sin(s * theta) * inverse_sin
         upper = lower + 1
-        rotations = np.empty((n, 4))
+        # Coordinate-major storage (N×4 and N×3 views of 4×N and 3×N): the per-beam arithmetic reads columns.
+        rotations = np.empty((4, n)).T
         for k, column in enumerate(self._columns):
             rotations[:, k] = w0 * column[lower] + w1 * column[upper]
-        translations = np.empty((n, 3))
-        for k in range(3):
-            translations[:, k] = np.interp(times, self.times, self.translations[:, k])
+        translations = np.empty((3, n)).T
+        for k, column in enumerate(self._positions_xyz):
+            start = column[lower]
+            translations[:, k] = start + s * (column[upper] - start)
         if not ok.all():
             rotations[~ok], translations[~ok] = IDENTITY, 0.0
         return Poses(rotations, translations, ok)
