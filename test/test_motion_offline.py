@@ -13,12 +13,14 @@ import numpy as np
 import pytest
 import rosbag
 import rospy
+import yaml
 from geometry_msgs.msg import TransformStamped
 from tf2_msgs.msg import TFMessage
 
 from lidar_sweep.cloud import Cloud
 from lidar_sweep.cloud_io import read_cloud
 from lidar_sweep.rosmsg import msg_to_cloud
+from lidar_sweep.scene import Scene, surface_error
 
 import bagtools
 from bagtools import T0, WALL_X
@@ -202,3 +204,48 @@ def test_target_frame_needs_a_fixed_frame(tmp_path):
     bagtools.write_wall_bag(str(plain), duration=2.0)
     status, _, stderr = run(plain, "-o", tmp_path / "x.ply", "--target-frame", "odom")
     assert status == 2 and "needs fixed_frame" in stderr
+
+
+def simulate(tmp_path, name, *args):
+    path = tmp_path / (name + ".bag")
+    result = subprocess.run(["rosrun", "lidar_sweep", "sweep_sim", "-o", str(path)] + list(args),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True, timeout=180)
+    assert result.returncode == 0, result.stderr
+    with open(str(path)[:-4] + ".truth.yaml") as stream:
+        return path, yaml.safe_load(stream)
+
+
+def scene_error_mm(truth, cloud_path):
+    result = surface_error(Scene.from_dict(truth["scene"]), read_cloud(str(cloud_path)).points)
+    return 1000 * result["rms"], 1000 * result["p95"]
+
+
+def test_simulated_robot_driving_a_circle_is_placed_at_the_noise_floor(tmp_path):
+    """The simulator's rig on a base driving a circle at 0.25 m/s and 25 °/s; with exact odometry odom is
+    the world, so the cloud is compared with the scene itself. The bench measures 7.6–8.3 mm RMS (the sensor's
+    floor is 8.0); without compensation it is hundreds of millimetres."""
+    bag, truth = simulate(tmp_path, "circle", "--motion", "circle", "--duration", "12")
+    config = tmp_path / "rig.yaml"
+    config.write_text(yaml.safe_dump({k: v for k, v in truth["config"].items()}))
+    status, stdout, stderr = run(bag, "-o", tmp_path / "odom.ply", "--config", config, "--fixed-frame", "odom")
+    assert status == 0, stderr
+    rms, p95 = scene_error_mm(truth, tmp_path / "odom.ply")
+    assert rms < 9.5 and p95 < 20.0, (rms, p95)
+    status, _, stderr = run(bag, "-o", tmp_path / "rig.ply", "--config", config)
+    assert status == 0, stderr
+    rms_rig, _ = scene_error_mm(truth, tmp_path / "rig.ply")
+    assert rms_rig > 100.0, rms_rig
+
+
+def test_a_standing_robot_gives_the_same_cloud_with_or_without_the_fixed_frame(tmp_path):
+    """--odom-tf writes odom -> base_link and base_link -> sweep_base for a rig that does not move: the fixed
+    frame must then change nothing but the frame name (sweep_base sits at the odom origin)."""
+    bag, truth = simulate(tmp_path, "standing", "--duration", "6", "--odom-tf")
+    plain_cloud, fixed_cloud = tmp_path / "plain.pcd", tmp_path / "fixed.pcd"
+    assert run(bag, "-o", plain_cloud)[0] == 0
+    status, _, stderr = run(bag, "-o", fixed_cloud, "--fixed-frame", "odom")
+    assert status == 0, stderr
+    plain, fixed = read_cloud(str(plain_cloud)), read_cloud(str(fixed_cloud))
+    assert plain.size == fixed.size > 10000
+    np.testing.assert_allclose(fixed.points, plain.points, atol=1e-6)
+    np.testing.assert_array_equal(fixed.times, plain.times)
