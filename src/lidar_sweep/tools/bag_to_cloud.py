@@ -6,19 +6,17 @@ A thin front end: the bag is read by lidar_sweep.bagread, everything else is lid
 Exit status 0 on success, 2 on bad arguments or unreadable input, with one message on stderr.
 """
 import argparse
+import contextlib
 import os
 import sys
 import time
 from typing import NamedTuple
 
-from lidar_sweep import bagread
-from lidar_sweep import config as configuration
-from lidar_sweep.assembler import SweepAssembler
-from lidar_sweep.cloud import Cloud
-from lidar_sweep.cloud_io import CLOUD_SUFFIXES, AtomicPath, OutputError, check_output_path, render_preview, write_cloud
-from lidar_sweep.filters import VoxelGrid
-from lidar_sweep.progress import Progress
 from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from
+
+# What needs NumPy or rospy (the reader, the assembler, the writers) is imported in the functions that use it,
+# after the arguments are parsed: --help and argument errors answer at Python's start-up speed. Open3D is
+# imported only for --preview (the cloud files are written by NumPy).
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 # Offline stream settings: how far (s) scans may come out of order in a recording, and how long (s of newer
@@ -38,13 +36,17 @@ def build_parser():
                     "cloud: one merged PLY/PCD file, or one file per sweep pass.",
         epilog="Student-project recordings (servo angle as std_msgs/UInt16 degrees 0-180 with 90 at the "
                "centre, scans stamped at the end of each revolution by the manufacturer's driver): "
-               "--angle-units deg --scan-stamp end --servo-zero -90. Exit status: 0 success, 2 bad arguments "
-               "or unreadable input.")
+               "--angle-units deg --scan-stamp end --servo-zero -90. Outputs are written under temporary names, "
+               "checked and renamed into place at the end: a failure or an interrupt leaves none behind; an "
+               "output may not be an input or another output; existing files are replaced (the summary says "
+               "so). Exit status: 0 success, 2 bad arguments, unreadable input or an output that cannot be "
+               "written, 130/143 interrupted (SIGINT/SIGTERM).")
     add_recording_arguments(parser, "configuration keys as the sweep_assembler node's private parameters "
                                     "(mount, servo_lag, mount_xyz, ...); flags override it")
     parser.add_argument("-o", "--output", metavar="OUT.ply|OUT.pcd", required=True,
                         help="cloud file to write (format by suffix); with --per-sweep the files are numbered "
-                             "OUT_000.ply, OUT_001.ply, ...")
+                             "OUT_000.ply, OUT_001.ply, ..., and numbered files of that pattern beyond this "
+                             "run's (left by a longer earlier run) are removed when the new ones are committed")
     parser.add_argument("--servo-lag", type=float, metavar="SECONDS", help="time by which the shaft trails "
                         "its reported angle")
     parser.add_argument("--servo-zero", type=float, metavar="DEG", help="servo zero offset φ0 in degrees")
@@ -85,10 +87,12 @@ def pass_record(sweep_pass):
 
 
 class Outputs:
-    """Everything bag_to_cloud writes, staged under temporary names and committed together at the end, so
-    a failure leaves no file half-written (and no partial set of per-sweep files)."""
+    """Everything bag_to_cloud writes, staged under temporary names (each checked as it is written) and
+    committed together at the end, so a failure or an interrupt leaves no file half-written and no partial set
+    of per-sweep files. Per-sweep files are written as their passes come: memory stays that of one pass."""
 
     def __init__(self, args, voxel_size):
+        from lidar_sweep.filters import VoxelGrid
         self.args = args
         self.staged = []       # AtomicPath objects to commit
         self.merged = []       # clouds for the merged output / preview
@@ -97,69 +101,143 @@ class Outputs:
         self.bag = None
         self.bag_path = None
         self.files = []
+        self.written_indices = set()
+        self.replaced = []     # existing files this run replaced
+        self.removed = []      # stale per-sweep files of an earlier, longer run
         self.messages = 0
+
+    @contextlib.contextmanager
+    def _bag_errors(self):
+        """A failed write of --bag-out (a full disk, ...) -> OutputError naming it."""
+        import rosbag
+
+        from lidar_sweep.cloud_io import OutputError
+        try:
+            yield
+        except (OSError, rosbag.ROSBagException) as error:
+            raise OutputError("%s: cannot write: %s" % (self.args.bag_out, getattr(error, "strerror", None)
+                                                         or error)) from error
 
     def open(self):
         if self.args.bag_out:
             import rosbag
+
+            from lidar_sweep.cloud_io import AtomicPath
             self.bag_path = AtomicPath(self.args.bag_out)
             self.staged.append(self.bag_path)
-            self.bag = rosbag.Bag(self.bag_path.temp, "w")
+            with self._bag_errors():
+                self.bag = rosbag.Bag(self.bag_path.temp, "w")
 
     def add(self, sweep_pass):
+        from lidar_sweep.cloud_io import stage_cloud
         cloud = sweep_pass.cloud
         if self.args.per_sweep:
             path = per_sweep_path(self.args.output, sweep_pass.index)
-            staged = AtomicPath(path)
-            self.staged.append(staged)
-            write_cloud(staged.temp, cloud)
+            self.staged.append(stage_cloud(path, cloud))
             self.files.append(path)
+            self.written_indices.add(sweep_pass.index)
         if self.bag is not None:
             from lidar_sweep.rosmsg import cloud_to_msg, to_ros_time
             end = float(cloud.times.max())
-            self.bag.write("/sweep/cloud", cloud_to_msg(cloud, seq=self.messages), to_ros_time(end))
+            with self._bag_errors():
+                self.bag.write("/sweep/cloud", cloud_to_msg(cloud, seq=self.messages), to_ros_time(end))
             self.messages += 1
         if self.args.per_sweep and not self.args.preview:
             return      # nothing needs the merged cloud
         if self.voxels is not None:
-            self.voxels.add(cloud.points, cloud.intensity, cloud.times)
+            import numpy as np
+            bad = int(np.count_nonzero(~np.isfinite(cloud.points).all(axis=1)))
+            if bad:
+                raise InputError("%s: sweep pass %d has %d points with non-finite coordinates (NaN or inf), "
+                                 "which voxels cannot hold" % (self.args.bag, sweep_pass.index, bad))
+            try:
+                self.voxels.add(cloud.points, cloud.intensity, cloud.times)
+            except ValueError as error:
+                raise InputError("%s: --voxel: %s" % (self.args.bag, error)) from error
             self.frame_id = cloud.frame_id
         else:
             self.merged.append(cloud)
 
     def finish(self):
+        from lidar_sweep.cloud import Cloud
+        from lidar_sweep.cloud_io import OutputError, numbered_files, stage_cloud, stage_preview
         if self.voxels is not None and self.voxels.occupied:
             merged = Cloud(*self.voxels.result(), self.frame_id)
         else:
             merged = Cloud.concatenate(self.merged)
         if not self.args.per_sweep:
-            staged = AtomicPath(self.args.output)
-            self.staged.append(staged)
-            write_cloud(staged.temp, merged)
+            self.staged.append(stage_cloud(self.args.output, merged))
             self.files.append(self.args.output)
         if self.args.preview:
-            staged = AtomicPath(self.args.preview)
-            self.staged.append(staged)
-            render_preview(staged.temp, merged)
+            self.staged.append(stage_preview(self.args.preview, merged))
             self.files.append(self.args.preview)
         if self.bag is not None:
-            self.bag.close()
-            self.bag = None
+            self._close_bag()
             self.files.append(self.args.bag_out)
+        stale = {}
+        if self.args.per_sweep:
+            stem, suffix = os.path.splitext(self.args.output)
+            stale = {index: path for index, path in numbered_files(stem, suffix).items()
+                     if index not in self.written_indices}
         for staged in self.staged:
             staged.commit()
+            if staged.replaced:
+                self.replaced.append(staged.path)
         self.staged = []
+        for path in (stale[index] for index in sorted(stale)):
+            try:
+                os.unlink(path)
+                self.removed.append(path)
+            except FileNotFoundError:
+                pass
+            except OSError as error:
+                raise OutputError("%s: cannot remove this stale per-sweep file: %s" % (path, error.strerror))
         return merged
+
+    def _close_bag(self):
+        """Close --bag-out and read its index back: every cloud written must be in it."""
+        import rosbag
+
+        from lidar_sweep.cloud_io import OutputError
+        with self._bag_errors():
+            self.bag.close()
+            self.bag = None
+            with rosbag.Bag(self.bag_path.temp) as check:
+                count = check.get_message_count()
+        if count != self.messages:
+            raise OutputError("%s: cannot write: the bag read back holds %d clouds, not %d"
+                              % (self.args.bag_out, count, self.messages))
+
+    def notes(self):
+        """Summary lines: what existing files were replaced or removed."""
+        lines = []
+        if self.replaced:
+            lines.append("  replaced existing %s" % listing(self.replaced))
+        if self.removed:
+            lines.append("  removed %d stale per-sweep file%s of an earlier, longer run: %s" % (
+                len(self.removed), "s" if len(self.removed) > 1 else "", listing(self.removed)))
+        return lines
 
     def abandon(self):
         if self.bag is not None:
-            self.bag.close()
+            try:
+                self.bag.close()
+            except Exception:   # it is being abandoned because writing it failed
+                pass
+            self.bag = None
         for staged in self.staged:
-            staged.__exit__(None, None, None)
+            staged.discard()
+        self.staged = []
+
+
+def listing(paths):
+    return ", ".join(paths) if len(paths) < 6 else "%s ... %s (%d files)" % (paths[0], paths[-1], len(paths))
 
 
 def convert(args, config, progress):
     """Read, assemble and write. Returns the summary lines."""
+    from lidar_sweep import bagread
+    from lidar_sweep.assembler import SweepAssembler
     started = time.perf_counter()
     recording = bagread.SweepRecording(args.bag, args.scan_topic, args.angle_topic, config["angle_units"])
     try:
@@ -202,7 +280,7 @@ def convert(args, config, progress):
         recording.close()
     elapsed = time.perf_counter() - started
     return summary(args, config, assembler, passes, merged, outputs.files, angle_type, units, angle_count,
-                   skipped_angles, elapsed, streaming)
+                   skipped_angles, elapsed, streaming) + outputs.notes()
 
 
 def no_points_reason(args, assembler, angle_count):
@@ -251,29 +329,72 @@ def summary(args, config, assembler, passes, merged, files, angle_type, units, a
     return lines
 
 
-def main(argv=None):
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def check_outputs(args):
+    """Refuse, before any work, outputs that cannot be written or that would overwrite an input or another
+    output (after links): OutputError."""
+    from lidar_sweep.cloud_io import (
+        CLOUD_SUFFIXES,
+        OutputError,
+        check_distinct,
+        check_output_path,
+        numbered_files,
+        same_file,
+    )
+    check_output_path(args.output, CLOUD_SUFFIXES)
+    if args.bag_out:
+        check_output_path(args.bag_out, (".bag",))
+    if args.preview:
+        check_output_path(args.preview, (".png",))
+    inputs = [("recording", args.bag)] + ([("--config file", args.config)] if args.config else [])
+    outputs = ([] if args.per_sweep else [("-o", args.output)]) + (
+        [("--bag-out", args.bag_out)] if args.bag_out else []) + ([("--preview", args.preview)] if args.preview
+                                                                 else [])
+    check_distinct(inputs, outputs)
+    if args.per_sweep:
+        # The numbered files (and the stale ones this run would remove) must not be an input either.
+        stem, suffix = os.path.splitext(args.output)
+        pattern = numbered_files(stem, suffix)
+        for what, path in inputs + outputs:
+            for numbered in pattern.values():
+                if same_file(path, numbered):
+                    raise OutputError("%s: the per-sweep files of -o %s would overwrite the %s" % (
+                        numbered, args.output, what))
+
+
+def run(args):
+    """Everything after the arguments: returns the exit status."""
+    from lidar_sweep import bagread
+    from lidar_sweep import config as configuration
+    from lidar_sweep.cloud_io import OutputError
+    from lidar_sweep.progress import Progress
     try:
         config = load_configuration(args)
         if not os.path.exists(args.bag):
             raise InputError("%s: no such file" % args.bag)
-        check_output_path(args.output, CLOUD_SUFFIXES)
-        if args.bag_out:
-            check_output_path(args.bag_out, (".bag",))
-        if args.preview:
-            check_output_path(args.preview, (".png",))
+        check_outputs(args)
         progress = Progress(enabled={"always": True, "never": False}.get(args.progress, sys.stderr.isatty()))
         lines = convert(args, config, progress)
     except (InputError, configuration.ConfigError, bagread.BagError, OutputError) as error:
         print("bag_to_cloud: error: %s" % error, file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("bag_to_cloud: interrupted; nothing was written", file=sys.stderr)
-        return 130
+    except OSError as error:    # a safety net: every expected one is turned into one of the errors above
+        print("bag_to_cloud: error: %s: %s" % (error.filename or "", error.strerror or error), file=sys.stderr)
+        return EXIT_BAD_INPUT
     if not args.quiet:
         print("\n".join(lines))
     return EXIT_OK
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        from lidar_sweep.cloud_io import interrupt_on_signals
+        with interrupt_on_signals():    # SIGTERM unwinds as Ctrl-C does; pending temporary files are removed
+            return run(args)
+    except KeyboardInterrupt as error:
+        print("bag_to_cloud: interrupted; nothing was written", file=sys.stderr)
+        return getattr(error, "exit_status", 130)
 
 
 if __name__ == "__main__":

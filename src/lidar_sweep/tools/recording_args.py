@@ -1,13 +1,14 @@
 """The command-line options every tool that reads a sweep recording shares (bag_to_cloud, calibrate_sweep):
 one definition, so their names, defaults and help agree."""
-from lidar_sweep import config as configuration
-from lidar_sweep.geometry import PRESETS
+# geometry.PRESETS, named here so that building a parser (and --help) does not import NumPy
+# (test_outputs checks that the two agree); lidar_sweep.config is imported where it is used, for the same reason.
+MOUNTS = ("perpendicular", "parallel")
 
 
 def add_recording_arguments(parser, config_help):
     """IN.bag, --mount, --config, --scan-topic, --angle-topic, --angle-units, --scan-stamp."""
     parser.add_argument("bag", metavar="IN.bag", help="rosbag v2 recording (LaserScan and servo angle topics)")
-    parser.add_argument("--mount", choices=PRESETS, help="mount preset (default: from --config, else "
+    parser.add_argument("--mount", choices=MOUNTS, help="mount preset (default: from --config, else "
                         "perpendicular)")
     parser.add_argument("--config", metavar="FILE.yaml", help=config_help)
     parser.add_argument("--scan-topic", default="/scan", help="LaserScan topic (default %(default)s)")
@@ -23,6 +24,7 @@ def add_recording_arguments(parser, config_help):
 def configuration_from(args, flags):
     """(validated configuration, the overrides it came from): the --config file, then the flags named in
     ``flags`` ({config key: value or None}) and the shared ones, where given."""
+    from lidar_sweep import config as configuration
     overrides = {}
     if args.config:
         overrides.update(configuration.load_yaml(args.config))
