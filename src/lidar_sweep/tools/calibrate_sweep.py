@@ -16,7 +16,7 @@ import numpy as np
 
 from lidar_sweep import bagread, calibration
 from lidar_sweep import config as configuration
-from lidar_sweep.cloud_io import AtomicPath, OutputError
+from lidar_sweep.cloud_io import OutputError, check_distinct, interrupt_on_signals, stage_text
 from lidar_sweep.timing import ScanBatch
 from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from
 
@@ -209,6 +209,11 @@ def report_lines(result, recording, elapsed):
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
+    with interrupt_on_signals():    # SIGTERM unwinds as Ctrl-C does; a pending temporary file is removed
+        return run(args)
+
+
+def run(args):
     started = time.perf_counter()
     try:
         estimate = parse_estimate(args.estimate)
@@ -222,6 +227,10 @@ def main(argv=None):
             raise InputError("%s: the output name must end in .yaml or .yml" % args.output)
         if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
             raise InputError("%s: folder %s does not exist or is not writable" % (args.output, folder))
+        if os.path.isdir(args.output):
+            raise InputError("%s: is a folder, not a file" % args.output)
+        check_distinct([("recording", args.bag)] + ([("--config file", args.config)] if args.config else []),
+                       [("-o", args.output)])
         recording, angle_type, units = read_recording(args.bag, config, args.scan_topic, args.angle_topic)
         if not bagread.ANGLE_TYPES[angle_type][1]:
             # Unstamped angles: write the units the angles were read in, so the YAML reads them alike.
@@ -231,11 +240,7 @@ def main(argv=None):
                                        lag_range=tuple(args.lag_range), seed=args.seed, log=log)
         configuration.validate({k: v for k, v in result.config.items()})   # what loaders will do
         text = yaml_text(result, config, overrides, args, recording)
-        staged = AtomicPath(args.output)
-        with staged:
-            with open(staged.temp, "w") as stream:
-                stream.write(text)
-            staged.commit()
+        stage_text(args.output, text).commit()
     except (InputError, configuration.ConfigError, bagread.BagError, OutputError,
             calibration.CalibrationError) as error:
         print("calibrate_sweep: error: %s" % error, file=sys.stderr)
@@ -244,9 +249,9 @@ def main(argv=None):
         print("calibrate_sweep: error: cannot write %s: %s" % (args.output, error.strerror or error),
               file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as error:
         print("calibrate_sweep: interrupted; nothing was written", file=sys.stderr)
-        return 130
+        return getattr(error, "exit_status", 130)
     for warning in result.warnings:
         print("calibrate_sweep: warning: %s" % warning, file=sys.stderr)
     if not args.quiet:

@@ -13,12 +13,12 @@ import math
 import os
 import shlex
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from lidar_sweep import config as sweep_config
+from lidar_sweep.cloud_io import AtomicPath, OutputError, check_distinct, interrupt_on_signals, stage_text
 from lidar_sweep.geometry import PRESETS, mount_from_config
 from lidar_sweep.scene import load_scene
 from lidar_sweep.sim import (
@@ -259,17 +259,6 @@ def _truth(args, argv, scene, mount, config, simulator, output, scans, angle_mes
     })
 
 
-def _atomic_paths(final):
-    """A temporary path in the same folder as ``final`` (so os.replace is atomic)."""
-    folder = os.path.dirname(os.path.abspath(final))
-    handle, path = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(final) + ".", suffix=".tmp")
-    os.close(handle)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)     # mkstemp makes it private; the result should be an ordinary file
-    return path
-
-
 def _summary(args, scene, config, simulator, scans, angle_messages, passes, stats, output, truth_path):
     """The one-paragraph report printed after a successful run."""
     servo, beams = simulator.servo, stats["beams"]
@@ -307,36 +296,42 @@ def main(argv=None):
             raise _Fail(f"output folder {folder} is not writable")
         if os.path.isdir(output):
             raise _Fail(f"output {output} is a folder, not a bag file")
-    except _Fail as error:
+        scene_file = [("--scene file", args.scene)] if os.path.isfile(args.scene) else []
+        check_distinct(scene_file + ([("--config file", args.config)] if args.config else []), [("-o", output)])
+    except (_Fail, OutputError) as error:
         sys.stderr.write(f"sweep_sim: error: {error}\n")
         return 2
     truth_path = str(Path(output).with_suffix(".truth.yaml"))
 
     import yaml
-    bag_tmp = truth_tmp = None
+    staged = []
     try:
-        bag_tmp = _atomic_paths(output)
-        delay_rng = np.random.default_rng([args.seed, 1])
-        scans, angle_messages, stats = _write_bag(bag_tmp, simulator, args, delay_rng)
-        legs = simulator.servo.legs(args.t0, args.t0 + args.duration)
-        truth = _truth(args, argv, scene, mount, config, simulator, output, scans, angle_messages, legs)
-        truth_tmp = _atomic_paths(truth_path)
-        with open(truth_tmp, "w") as stream:
-            stream.write(f"# Truth of {os.path.basename(output)}, written by sweep_sim. Angles in degrees, "
-                         "times in seconds, lengths in metres.\n")
-            yaml.safe_dump(truth, stream, sort_keys=False, default_flow_style=None, width=110)
-        os.replace(bag_tmp, output)
-        bag_tmp = None
-        os.replace(truth_tmp, truth_path)
-        truth_tmp = None
-    except OSError as error:
-        sys.stderr.write(f"sweep_sim: error: cannot write {error.filename or output}: "
-                         f"{error.strerror or error}\n")
-        return 1
+        with interrupt_on_signals():    # SIGTERM unwinds as Ctrl-C does: no temporary file is left behind
+            bag_out = AtomicPath(output)
+            staged.append(bag_out)
+            delay_rng = np.random.default_rng([args.seed, 1])
+            try:
+                scans, angle_messages, stats = _write_bag(bag_out.temp, simulator, args, delay_rng)
+            except OSError as error:      # rosbag's own writes: name the output, not the temporary file
+                raise OutputError(f"{output}: cannot write: {error.strerror or error}") from error
+            bag_out.check_size()
+            legs = simulator.servo.legs(args.t0, args.t0 + args.duration)
+            truth = _truth(args, argv, scene, mount, config, simulator, output, scans, angle_messages, legs)
+            text = (f"# Truth of {os.path.basename(output)}, written by sweep_sim. Angles in degrees, times in "
+                    "seconds, lengths in metres.\n" + yaml.safe_dump(truth, sort_keys=False,
+                                                                    default_flow_style=None, width=110))
+            staged.append(stage_text(truth_path, text))
+            for out in staged:
+                out.commit()
+    except OutputError as error:
+        sys.stderr.write(f"sweep_sim: error: {error}\n")
+        return 2
+    except KeyboardInterrupt as error:
+        sys.stderr.write("sweep_sim: interrupted; nothing was written\n")
+        return getattr(error, "exit_status", 130)
     finally:
-        for leftover in (bag_tmp, truth_tmp):
-            if leftover and os.path.exists(leftover):
-                os.remove(leftover)
+        for out in staged:
+            out.discard()
 
     print(_summary(args, scene, config, simulator, scans, angle_messages, len(legs), stats, output, truth_path))
     return 0
