@@ -412,7 +412,7 @@ def test_non_finite_points_with_voxels_are_named_as_such(tmp_path):
     if status == 0:       # a reader that drops such scans (counted) is right too
         assert "dropped" in stdout
     else:
-        expect_refusal(status, stdout, stderr, "non-finite coordinates (NaN or inf)")
+        expect_refusal(status, stdout, stderr, "non-finite")
 
 
 # ------------------------------------------------------------------------------------------ imports

@@ -145,15 +145,7 @@ class Outputs:
         if self.args.per_sweep and not self.args.preview:
             return      # nothing needs the merged cloud
         if self.voxels is not None:
-            import numpy as np
-            bad = int(np.count_nonzero(~np.isfinite(cloud.points).all(axis=1)))
-            if bad:
-                raise InputError("%s: sweep pass %d has %d points with non-finite coordinates (NaN or inf), "
-                                 "which voxels cannot hold" % (self.args.bag, sweep_pass.index, bad))
-            try:
-                self.voxels.add(cloud.points, cloud.intensity, cloud.times)
-            except ValueError as error:
-                raise InputError("%s: --voxel: %s" % (self.args.bag, error)) from error
+            self.voxels.add(cloud.points, cloud.intensity, cloud.times)
             self.frame_id = cloud.frame_id
         else:
             self.merged.append(cloud)
