@@ -1,5 +1,6 @@
 """Cloud layout: PointCloud2 round trip through sensor_msgs' own reader, PLY/PCD files written whole."""
 import os
+import subprocess
 
 import numpy as np
 import pytest
@@ -68,3 +69,58 @@ def test_preview_is_rendered(tmp_path):
     with pytest.raises(OutputError, match="empty"):
         render_preview(str(tmp_path / "empty.png"), Cloud(np.zeros((0, 3)), np.zeros(0, np.float32),
                                                           np.zeros(0)))
+
+
+def pcl_tool(name):
+    import shutil
+    path = shutil.which(name)
+    if path is None:
+        pytest.skip("%s is absent (Debian's pcl-tools, in apt-packages.txt)" % name)
+    return path
+
+
+def test_file_layout_is_the_design_s(tmp_path):
+    # DESIGN.md, Clouds: float32 x, y, z, intensity, t (seconds after the stamp), little-endian, in that order.
+    cloud = sample_cloud(7)
+    for suffix in (".ply", ".pcd"):
+        path = tmp_path / ("c" + suffix)
+        write_cloud(str(path), cloud)
+        data = path.read_bytes()
+        end = data.index(b"end_header\n" if suffix == ".ply" else b"DATA binary\n")
+        header = data[:end].decode("ascii")
+        body = np.frombuffer(data[end:].split(b"\n", 1)[1], dtype=POINT_DTYPE)
+        assert ("property float x\nproperty float y\nproperty float z\nproperty float intensity\n"
+                "property float t\n" in header) if suffix == ".ply" else ("FIELDS x y z intensity t\n" in header)
+        assert ("format binary_little_endian 1.0" in header) if suffix == ".ply" else ("TYPE F F F F F" in header)
+        assert "stamp %.9f frame_id sweep_base" % cloud.stamp in header
+        np.testing.assert_array_equal(body, cloud.structured())
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_empty_cloud_is_a_valid_file(tmp_path, suffix):
+    from lidar_sweep.cloud import empty_cloud
+    path = str(tmp_path / ("empty" + suffix))
+    write_cloud(path, empty_cloud())
+    assert read_cloud(path).size == 0
+    # PCL opens it too and finds no point.
+    tool = pcl_tool("pcl_ply2pcd" if suffix == ".ply" else "pcl_pcd2ply")
+    result = subprocess.run([tool, path, str(tmp_path / ("pcl" + (".pcd" if suffix == ".ply" else ".ply")))],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, universal_newlines=True, timeout=60)
+    assert result.returncode == 0 and ": 0 points]" in result.stdout, result.stdout
+
+
+@pytest.mark.parametrize("suffix, tool, other", [(".ply", "pcl_ply2pcd", ".pcd"), (".pcd", "pcl_pcd2ply", ".ply")])
+def test_pcl_reads_every_field(tmp_path, suffix, tool, other):
+    # A second reader: PCL converts our file to the other format; Open3D reads PCL's file back.
+    cloud = sample_cloud(5000, seed=3)
+    ours = str(tmp_path / ("ours" + suffix))
+    write_cloud(ours, cloud)
+    theirs = str(tmp_path / ("pcl" + other))
+    result = subprocess.run([pcl_tool(tool), ours, theirs], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            universal_newlines=True, timeout=60)
+    assert result.returncode == 0, result.stdout
+    assert "%d points]" % cloud.size in result.stdout and "Available dimensions: x y z intensity t" in result.stdout
+    back = read_cloud(theirs, stamp=cloud.stamp)
+    np.testing.assert_allclose(back.points, cloud.points, atol=1e-5)
+    np.testing.assert_allclose(back.intensity, cloud.intensity)
+    np.testing.assert_allclose(back.times, cloud.times, atol=1e-6)
