@@ -240,7 +240,7 @@ def run(args):
                                        lag_range=tuple(args.lag_range), seed=args.seed, log=log)
         configuration.validate({k: v for k, v in result.config.items()})   # what loaders will do
         text = yaml_text(result, config, overrides, args, recording)
-        stage_text(args.output, text).commit()
+        written = stage_text(args.output, text).commit()
     except (InputError, configuration.ConfigError, bagread.BagError, OutputError,
             calibration.CalibrationError) as error:
         print("calibrate_sweep: error: %s" % error, file=sys.stderr)
@@ -256,7 +256,7 @@ def run(args):
         print("calibrate_sweep: warning: %s" % warning, file=sys.stderr)
     if not args.quiet:
         print("\n".join(report_lines(result, recording, time.perf_counter() - started)))
-        print("  wrote %s" % args.output)
+        print("  wrote %s%s" % (args.output, " (replaced the existing file)" if written.replaced else ""))
     return EXIT_OK
 
 
