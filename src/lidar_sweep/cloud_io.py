@@ -176,7 +176,8 @@ class AtomicPath:
         """The temporary file exists and is ``expected`` bytes long (or, without ``expected``, not empty)."""
         with _naming(self.path):
             size = os.stat(self.temp).st_size
-        if (size != expected) if expected is not None else size == 0:
+        wrong = size == 0 if expected is None else size != expected
+        if wrong:
             raise OutputError("%s: cannot write: the file came out %d bytes long%s" % (
                 self.path, size, ", not %d" % expected if expected is not None else ""))
         return size
@@ -227,10 +228,13 @@ def interrupt_on_signals():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+    saved = {}
     try:
-        saved = {number: signal.signal(number, handler) for number in (signal.SIGINT, signal.SIGTERM)}
+        for number in (signal.SIGINT, signal.SIGTERM):
+            if signal.getsignal(number) is not signal.SIG_IGN:   # what the caller ignores stays ignored
+                saved[number] = signal.signal(number, handler)
     except ValueError:     # not the main thread
-        saved = {}
+        pass
     try:
         yield
     except KeyboardInterrupt:
@@ -247,7 +251,8 @@ def cloud_header(suffix, count, cloud=None):
     """The header of a binary little-endian PLY or PCD file of ``count`` points of POINT_DTYPE."""
     note = ""
     if cloud is not None:
-        note = "stamp %.9f frame_id %s; t: seconds after the stamp" % (cloud.stamp, cloud.frame_id or "-")
+        frame = "".join(c if " " < c <= "~" else "_" for c in cloud.frame_id or "-")   # one ASCII word
+        note = "stamp %.9f frame_id %s; t: seconds after the stamp" % (cloud.stamp, frame)
     if suffix == ".ply":
         lines = ["ply", "format binary_little_endian 1.0", "comment lidar_sweep %s" % note if note else None,
                  "element vertex %d" % count] + ["property float %s" % name for name in FIELDS] + ["end_header"]
@@ -271,6 +276,14 @@ def read_cloud_header(path):
         raise OutputError("%s: no %s header" % (path, suffix[1:].upper()))
     length = at + len(end)
     lines = [line.split() for line in head[:at].decode("ascii", "replace").splitlines()]
+    try:
+        return (length,) + _header_fields(path, suffix, lines)
+    except (ValueError, IndexError, KeyError):
+        raise OutputError("%s: unreadable %s header" % (path, suffix[1:].upper()))
+
+
+def _header_fields(path, suffix, lines):
+    """(point count, field names) from a header's lines, split into words."""
     if suffix == ".ply":
         if not lines or lines[0] != ["ply"] or ["format", "binary_little_endian", "1.0"] not in lines:
             raise OutputError("%s: not a binary little-endian PLY file" % path)
@@ -286,7 +299,7 @@ def read_cloud_header(path):
             n for n in table.get("COUNT", ()) if n != "1"]
     if len(counts) != 1 or odd:
         raise OutputError("%s: unexpected header (point count or field types)" % path)
-    return length, counts[0], fields
+    return counts[0], fields
 
 
 def _check_cloud_file(out, count):
