@@ -51,7 +51,8 @@ def writer_table(folder, count, repeat):
     tensor.point.intensity = o3d.core.Tensor(cloud.intensity.reshape(-1, 1))
     tensor.point.t = o3d.core.Tensor((cloud.times - cloud.stamp).astype(np.float32).reshape(-1, 1))
     records = cloud.structured()
-    rows = []
+    rows = [("both: convert the Cloud to the file layout (Cloud.structured: float64 -> float32 records)",
+             best_of(cloud.structured, repeat), records.nbytes)]
     for suffix in (".ply", ".pcd"):
         header = cloud_header(suffix, count, cloud)
         size = len(header) + records.nbytes
@@ -114,11 +115,14 @@ def process_table(folder, repeat):
     if shutil.which("rosrun"):
         commands.append(("rosrun lidar_sweep bag_to_cloud rec5s.bag -o rec5s.ply (rospack's lookup included)",
                          ["rosrun", "lidar_sweep", "bag_to_cloud", bag, "-o", out, "--quiet"]))
-    rows = []
-    for name, command in commands:
-        def once(command=command):
+    # Round robin, best of each: a busy machine slows every command alike instead of one of them.
+    best = [float("inf")] * len(commands)
+    for _ in range(repeat):
+        for index, (_name, command) in enumerate(commands):
+            started = time.perf_counter()
             subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
-        rows.append((name, best_of(once, repeat)))
+            best[index] = min(best[index], time.perf_counter() - started)
+    rows = [(name, seconds) for (name, _), seconds in zip(commands, best)]
     reference = rows[1][1]
     print("Whole-process time, best of %d (5 s recording: %.1f MB, made by sweep_sim):" % (
         repeat, os.path.getsize(bag) / 1e6))
