@@ -375,6 +375,27 @@ def test_interrupt_while_open3d_initialises_is_an_interrupt(wall_bag, tmp_path):
     assert leftovers(tmp_path) == []
 
 
+def test_interrupted_import_at_start_up_is_an_interrupt(wall_bag, tmp_path, monkeypatch, capsys):
+    # Ctrl-C while NumPy's C module initialises (seen here at ~0.2 s after the start) gives an ImportError
+    # ("PyCapsule_Import could not import module ...") raised from the KeyboardInterrupt, not a KeyboardInterrupt.
+    from lidar_sweep.tools import bag_to_cloud
+
+    def interrupted_import(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as error:
+            raise ImportError("PyCapsule_Import could not import module \"datetime\"") from error
+    monkeypatch.setattr(bag_to_cloud, "run", interrupted_import)
+    status, stdout, stderr = run_in_process([wall_bag, "-o", tmp_path / "x.ply"], capsys)
+    assert (status, stderr) == (130, "bag_to_cloud: interrupted; nothing was written\n")
+
+    def broken_import(args):
+        raise ImportError("No module named 'somewhere'")
+    monkeypatch.setattr(bag_to_cloud, "run", broken_import)
+    with pytest.raises(ImportError, match="somewhere"):      # a real ImportError stays one
+        bag_to_cloud.main([str(wall_bag), "-o", str(tmp_path / "x.ply")])
+
+
 def test_remove_pending_after_an_interrupt(tmp_path):
     before = signal.getsignal(signal.SIGTERM)
     staged = cloud_io.AtomicPath(str(tmp_path / "x.ply"))

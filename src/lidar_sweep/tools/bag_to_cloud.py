@@ -413,12 +413,29 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        from lidar_sweep.cloud_io import interrupt_on_signals
-        with interrupt_on_signals():    # SIGTERM unwinds as Ctrl-C does; pending temporary files are removed
-            return run(args)
+        try:
+            from lidar_sweep.cloud_io import interrupt_on_signals
+            with interrupt_on_signals():    # SIGTERM unwinds as Ctrl-C does; pending temporary files are removed
+                return run(args)
+        except ImportError as error:
+            interrupt = interrupt_behind(error)
+            if interrupt is None:
+                raise
+            raise interrupt from None
     except KeyboardInterrupt as error:
         print("bag_to_cloud: interrupted; nothing was written", file=sys.stderr)
         return getattr(error, "exit_status", 130)
+
+
+def interrupt_behind(error):
+    """The KeyboardInterrupt that made an import fail (Ctrl-C while a native module initialises, NumPy's or
+    Open3D's, comes out as an ImportError raised from it), or None when the import failed for another reason."""
+    cause = error
+    while cause is not None:
+        if isinstance(cause, KeyboardInterrupt):
+            return cause
+        cause = cause.__cause__ or cause.__context__
+    return None
 
 
 if __name__ == "__main__":
