@@ -3,7 +3,8 @@
     rosrun lidar_sweep bag_to_cloud IN.bag -o OUT.ply [--per-sweep] [--bag-out OUT.bag] [--preview OUT.png]
 
 A thin front end: the bag is read by lidar_sweep.bagread, everything else is lidar_sweep.assembler.
-Exit status 0 on success, 2 on bad arguments or unreadable input, with one message on stderr.
+Exit status 0 on success, 2 on bad arguments, unreadable input or an output that cannot be written, with one
+message on stderr; 130/143 when interrupted (SIGINT/SIGTERM), leaving no file behind.
 """
 import argparse
 import contextlib
