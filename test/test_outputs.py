@@ -338,6 +338,13 @@ def long_bag(tmp_path_factory):
     return path
 
 
+def default_signals():
+    """A background job's shell leaves SIGINT ignored, and the tool rightly keeps what its caller ignores: the
+    test's child gets the default handling an interactive user has."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("signal_number, status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_signal_mid_run_leaves_nothing(long_bag, tmp_path, signal_number, status):
     # The per-sweep and --bag-out temporary files exist from the first pass to the end; the preview's
@@ -346,7 +353,7 @@ def test_signal_mid_run_leaves_nothing(long_bag, tmp_path, signal_number, status
                                 str(tmp_path / "s.ply"), "--per-sweep", "--bag-out", str(tmp_path / "c.bag"),
                                 "--preview", str(tmp_path / "p.png"), "--scan-stamp", "end"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True,
-                               start_new_session=True)
+                               start_new_session=True, preexec_fn=default_signals)
     deadline = time.time() + 60
     while not [name for name in os.listdir(str(tmp_path)) if name.startswith(".s_0")]:
         assert process.poll() is None and time.time() < deadline, process.communicate()
