@@ -9,7 +9,7 @@ from lidar_sweep import config as configuration
 from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.cloud import Cloud
 from lidar_sweep.geometry import Mount, rotation_about_axis
-from lidar_sweep.live import JumpDetector, LiveAssembler, RollingWindow
+from lidar_sweep.live import STAMP_FAR_FROM_CLOCK, STAMP_ZERO, JumpDetector, LiveAssembler, RollingWindow
 from lidar_sweep.nodes.sweep_assembler import quaternion_from_matrix
 from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
 
@@ -53,14 +53,87 @@ def test_rolling_window_keeps_the_last_seconds():
     assert window.cloud().size == 0
 
 
-def test_jump_detector_says_jump_once_and_drops_the_old_timeline_in_flight():
-    jumps = JumpDetector(threshold=1.0, grace=2.0)
-    assert [jumps.check(t, now=0.0) for t in (100.0, 100.5, 100.2, 101.0)] == [None] * 4   # reordering is fine
-    assert jumps.check(50.0, now=1.0) == JumpDetector.JUMP
-    assert jumps.check(101.1, now=1.1) == JumpDetector.STALE    # an old message still arriving
-    assert jumps.check(50.1, now=1.2) is None
-    assert jumps.check(200.0, now=4.0) is None                  # after the grace a leap forward is accepted
-    assert jumps.check(200.1, now=4.1) is None
+def offer_all(jumps, messages):
+    """[(jump, [items])] for (topic, stamp, clock, wall) messages; the item is (topic, stamp)."""
+    out = []
+    for topic, stamp, clock, wall in messages:
+        admission = jumps.offer(topic, stamp, (topic, stamp), clock, wall)
+        out.append((admission.jump, [item for _, item in admission.items]))
+    return out
+
+
+def steady(t0, wall0, seconds, clock_offset=0.0):
+    """Scans at 10 Hz and angles at 50 Hz from t0, delivered at once, in arrival order; the clock reads
+    the stamps + clock_offset."""
+    messages = []
+    for k in range(int(round(seconds * 50))):
+        t = t0 + k / 50.0
+        now = wall0 + k / 50.0
+        messages.append(("servo/angle", t, t + clock_offset, now))
+        if k % 5 == 4:
+            messages.append(("scan", t, t + clock_offset, now))
+    return messages
+
+
+def admitted(results):
+    return [item for _, items in results for item in items]
+
+
+@pytest.mark.parametrize("clock_offset", [0.0, 1e8], ids=["data on the clock", "data off the clock"])
+def test_jump_detector_ignores_zero_and_wild_stamps_and_a_late_burst(clock_offset):
+    """Off the clock: a simulator's own t0 on the wall clock, a bag played without --clock."""
+    jumps = JumpDetector(threshold=1.0)
+    messages = steady(1000.0, 0.0, 2.0, clock_offset=clock_offset)
+    # An unstamped publisher (stamp 0) every 0.1 s, one wild stamp each way, a NaN.
+    noise = [("servo/angle", 0.0, 0.05 + 0.1 * k) for k in range(20)]
+    noise += [("servo/angle", 5e8, 0.51), ("scan", 1.0, 0.71), ("scan", float("nan"), 0.91)]
+    for topic, stamp, wall in noise:
+        messages.append((topic, stamp, 1000.0 + wall + clock_offset, wall))
+    messages.sort(key=lambda m: m[3])
+    results = offer_all(jumps, messages)
+    assert not any(jump for jump, _ in results)
+    good = [(m[0], m[1]) for m in messages if 100.0 < m[1] < 1e4]
+    assert admitted(results) == good      # every good message, in order (off the clock, after a short hold)
+    assert jumps.dropped[STAMP_ZERO] == 21
+    # The two wild ones are held as candidates of a new timeline and given up after agree_time.
+    results = offer_all(jumps, steady(1002.0, 2.0, 4.0, clock_offset=clock_offset))
+    assert len(admitted(results)) == 240 and jumps.held == 0 and jumps.jumps == 0
+    assert sum(jumps.dropped.values()) == 23
+    # The angles delivered late, in one burst, 1.5 s behind the scans: not a jump, nothing lost.
+    burst = [("scan", 1006.0 + 0.1 * k, 1006.0 + 0.1 * k + clock_offset, 6.0 + 0.1 * k) for k in range(15)]
+    burst += [("servo/angle", 1006.0 + 0.02 * k, 1007.5 + clock_offset, 7.5 + 0.001 * k) for k in range(75)]
+    results = offer_all(jumps, burst)
+    assert not any(jump for jump, _ in results) and len(admitted(results)) == 90
+
+
+def test_jump_detector_believes_the_clock_going_back_and_drops_the_old_timeline_in_flight():
+    jumps = JumpDetector(threshold=1.0)
+    first = offer_all(jumps, steady(1000.0, 0.0, 3.0))
+    assert len(admitted(first)) == 180 and not any(j for j, _ in first)
+    # The bag loops: the clock goes back 16 s; two old scans still in flight, then the new timeline.
+    loop = [("scan", 1003.0, 987.0, 3.0), ("scan", 1003.1, 987.0, 3.1)] + steady(987.0, 3.2, 4.0)
+    results = offer_all(jumps, loop)
+    assert [j for j, _ in results].count(True) == 1 and results[0][0]
+    assert admitted(results) == [(m[0], m[1]) for m in loop[2:]]
+    assert jumps.dropped == {STAMP_FAR_FROM_CLOCK: 2} and jumps.jumps == 1
+
+
+def test_jump_detector_believes_both_topics_moving_to_a_new_timeline_only():
+    # Off the clock (a simulator restarted with its own t0, on the wall clock).
+    jumps = JumpDetector(threshold=1.0)
+    offer_all(jumps, steady(5000.0, 0.0, 2.0, clock_offset=1e8))
+    # A stranger publishes angles on another timeline at 10 Hz while the simulator runs: no jump.
+    stranger = [("servo/angle", 1e5 + 0.1 * k, 1e8 + 5002.0 + 0.1 * k, 2.0 + 0.1 * k) for k in range(30)]
+    mixed = sorted(steady(5002.0, 2.0, 3.0, clock_offset=1e8) + stranger, key=lambda m: m[3])
+    results = offer_all(jumps, mixed)
+    assert not any(j for j, _ in results) and len(admitted(results)) == 180
+    # The simulator restarts at its t0 after 1 s of silence: both topics agree, the state is cleared once,
+    # and the messages held while they agreed are handed over, none lost.
+    restart = steady(5000.0, 6.0, 2.0, clock_offset=1e8 + 6.0)     # the wall clock goes on
+    results = offer_all(jumps, restart)
+    assert [j for j, _ in results].count(True) == 1
+    assert admitted(results) == [(m[0], m[1]) for m in restart]
+    assert jumps.jumps == 1
 
 
 def feed(assembler, batch, times, values, scans_per_call=1, period=None):

@@ -10,7 +10,7 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
-from lidar_sweep import filters, timing
+from lidar_sweep import filters, plausibility, timing
 from lidar_sweep.cloud import Cloud
 from lidar_sweep.geometry import mount_from_config
 from lidar_sweep.sweeps import ReversalDetector, pass_index
@@ -40,6 +40,9 @@ class Counts(dict):
 NO_VALID_RANGE = "no valid range"
 NO_ANGLE = "no servo angle around it"
 TOO_LATE = "arrived after its sweep pass was published"
+PENDING_CAP = "too many scans waiting (oldest dropped)"
+# Scans held at most while streaming (a minute at 10 Hz): the oldest beyond this are dropped and counted.
+MAX_PENDING_SCANS = 600
 
 
 class SweepAssembler:
@@ -69,6 +72,8 @@ class SweepAssembler:
         self.on_piece = on_piece
         self.scans = Counts()      # read, used, and a key per drop reason
         self.beams = Counts()      # total, used, invalid range, outside bearing windows, no servo angle
+        self.angle_filter = plausibility.angle_filter_from_config(config)   # .dropped: angles, by reason
+        self.max_pending = MAX_PENDING_SCANS
         self.reset()
 
     def reset(self):
@@ -80,6 +85,7 @@ class SweepAssembler:
         self._pieces = {}          # pass index -> [Cloud, ...] not yet emitted
         self._next_pass = 0        # passes below this were emitted
         self._newest_scan_end = -math.inf
+        self.angle_filter.reset()
 
     # --- input -------------------------------------------------------------------------------------------
     def add_angles(self, times, angles):
@@ -88,11 +94,14 @@ class SweepAssembler:
         angles = np.asarray(angles, dtype=np.float64)
         finite = np.isfinite(times) & np.isfinite(angles)
         times, angles = times[finite], angles[finite]
-        if not times.size:
-            return
+        self.angle_filter.count(plausibility.ANGLE_NOT_FINITE, finite.size - times.size)
         if times.size > 1 and np.any(np.diff(times) < 0):
             order = np.argsort(times, kind="stable")
             times, angles = times[order], angles[order]
+        plausible = self.angle_filter.keep(times, angles)
+        times, angles = times[plausible], angles[plausible]
+        if not times.size:
+            return
         if self._angle_times.size and times[0] < self._angle_times[-1]:
             merged_t = np.concatenate([self._angle_times, times])
             order = np.argsort(merged_t, kind="stable")
@@ -114,6 +123,8 @@ class SweepAssembler:
         first, last = timing.beam_time_span(batch, self.config["scan_stamp"])
         self._pending.append((batch, first, last))
         self._newest_scan_end = max(self._newest_scan_end, float(last.max()))
+        while self.streaming and len(self._pending) > 1 and self.pending_scans > self.max_pending:
+            self.scans.add(PENDING_CAP, self._pending.pop(0)[0].size)
 
     def count_dropped(self, reason, amount=1):
         """Count scans a front end dropped before they reached the assembler (undecodable ones, say)."""

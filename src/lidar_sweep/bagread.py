@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lidar_sweep import plausibility
 from lidar_sweep.timing import ScanBatch, empty_batch
 
 MAGIC = b"#ROSBAG V2.0\n"
@@ -417,7 +418,11 @@ def decode_scans(messages):
     table = np.array(rows, dtype=np.float64)
     batch = ScanBatch(np.array(stamps), np.array(counts, dtype=np.int64), table[:, 0], table[:, 1],
                       table[:, 2], table[:, 3], np.concatenate(ranges), np.concatenate(intensities))
-    return ScanChunk(batch, np.array(receive), dropped)
+    # Implausible header fields (lidar_sweep.plausibility, the live node's checks too): dropped by reason.
+    ok, implausible = plausibility.check_scans(batch)
+    for reason, count in implausible.items():
+        dropped[reason] = dropped.get(reason, 0) + count
+    return ScanChunk(batch if ok.all() else batch.select(ok), np.array(receive)[ok], dropped)
 
 
 def decode_angles(messages, type_name):

@@ -30,6 +30,8 @@ DEFAULTS = {
     "angle_units": None,         # deg | rad for unstamped angle recordings; None: by message type
     "min_height": -0.1,          # m, obstacle scan height band (sweep base frame)
     "max_height": 1.5,
+    "angle_limit": math.pi,      # rad, reported servo angles beyond ± this are implausible (dropped, counted)
+    "max_servo_speed": 20.0,     # rad/s, a sample farther than this allows from the one before is dropped
 }
 
 
@@ -104,6 +106,8 @@ def validate(overrides, base=None):
     config["max_height"] = _number("max_height", config["max_height"])
     if config["max_height"] <= config["min_height"]:
         raise ConfigError("max_height must be greater than min_height")
+    config["angle_limit"] = _number("angle_limit", config["angle_limit"], 0.0, 1000.0, low_open=True)
+    config["max_servo_speed"] = _number("max_servo_speed", config["max_servo_speed"], 0.0, 1e4, low_open=True)
     return config
 
 

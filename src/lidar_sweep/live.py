@@ -4,11 +4,12 @@ tested and benchmarked without a master.
 """
 import collections
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from lidar_sweep import timing
-from lidar_sweep.assembler import SweepAssembler
+from lidar_sweep.assembler import PENDING_CAP, SweepAssembler
 from lidar_sweep.cloud import Cloud, empty_cloud
 
 # Scans from one driver come in time order; the window only has to absorb a swap at a pass boundary, which
@@ -54,6 +55,9 @@ class LiveAssembler(SweepAssembler):
         if batch.size:
             self._incoming.append(batch)
             self._incoming_newest = max(self._incoming_newest, float(batch.stamp.max()))
+            while len(self._incoming) > 1 and self.pending_scans > self.max_pending:
+                self.scans.add("read", self._incoming[0].size)
+                self.scans.add(PENDING_CAP, self._incoming.pop(0).size)
 
     def _flush(self):
         if self._incoming:
@@ -138,36 +142,183 @@ class RateMeter:
         return self._times[-1] if self._times else None
 
 
-class JumpDetector:
-    """Watches the stamps of all input streams together for time jumping backwards by more than ``threshold``
-    seconds from the newest stamp (a looping bag, a restarted simulator).
+class Admission(NamedTuple):
+    """What ``JumpDetector.offer`` says to do: ``jump`` (clear the state first: time jumped), then handle
+    ``items``, the (topic, item) pairs now on the timeline, in arrival order (held ones before the new one)."""
+    jump: bool
+    items: list
 
-    ``check`` says ``"jump"`` for the first stamp of the new timeline (the caller clears its state) and
-    ``"stale"`` for a message of the old timeline still in flight on another topic shortly after a jump
-    (within ``grace`` seconds of the caller's clock), which the caller drops; otherwise None.
+
+# Reasons a message is dropped for its stamp, as diagnostics print them.
+STAMP_ZERO = "stamp zero or not finite"
+STAMP_FAR_FROM_CLOCK = "stamp far from the clock"
+STAMP_FAR_FROM_OTHERS = "stamp far from the others"
+
+
+class JumpDetector:
+    """Decides, message by message, which stamps belong to the timeline the node is following, and when time
+    has really jumped (a looping bag, a restarted simulator), which clears the node's state.
+
+    A jump is believed only when
+    - the clock itself (ROS time: under ``rosbag play --clock`` it jumps back when the bag loops) goes back by
+      more than ``threshold`` s, or
+    - every topic agrees on a new timeline: ``agree_count`` messages on each, consistent with each other, while
+      the old timeline has gone quiet for ``quiet`` s (``agree_time`` s when the data followed the clock).
+    A message whose stamp fits neither (zero, far from the others and from the clock) is held for up to
+    ``agree_time`` s of wall time as a candidate for a new timeline, then dropped and counted in ``dropped``
+    by reason; one such message, a stamp-0 publisher or a late burst on one topic never clears the state.
+
+    On the timeline means: while the accepted stamps follow the clock (within ``clock_tolerance`` s), within
+    that of the clock; otherwise no more than ``threshold`` s behind its topic's newest stamp and no further
+    ahead than ``threshold`` s plus ``max_rate`` times the wall time since that stamp came (data may pause;
+    they cannot leap ahead faster than ``max_rate`` times real time).
     """
 
-    JUMP, STALE = "jump", "stale"
-
-    def __init__(self, threshold=DEFAULT_JUMP_BACK, grace=2.0):
+    def __init__(self, threshold=DEFAULT_JUMP_BACK, clock_tolerance=5.0, agree_count=5, agree_time=3.0,
+                 quiet=0.5, max_rate=10.0, max_held=1000):
         self.threshold = float(threshold)
-        self.grace = float(grace)
-        self.newest = -math.inf
-        self._old_front = None       # newest stamp of the timeline left behind, during the grace
-        self._jumped_at = -math.inf
+        self.clock_tolerance = float(clock_tolerance)
+        self.agree_count = int(agree_count)
+        self.agree_time = float(agree_time)
+        self.quiet = float(quiet)
+        self.max_rate = float(max_rate)
+        self.max_held = int(max_held)
+        self.dropped = {}            # messages dropped for their stamps, by reason
+        self.jumps = 0
+        self.last_jump = None        # (cause, stamp) of the newest jump
+        self._clock = None
+        self._topics = set()
+        self._restart(-math.inf)
 
-    def check(self, stamp, now):
-        if self._old_front is not None:
-            if now - self._jumped_at > self.grace or self.newest >= self._old_front - self.threshold:
-                self._old_front = None
-            elif stamp >= self._old_front - self.threshold:
-                return self.STALE
-        if stamp < self.newest - self.threshold:
-            self._old_front, self._jumped_at = self.newest, now
-            self.newest = stamp
-            return self.JUMP
-        self.newest = max(self.newest, stamp)
-        return None
+    def _restart(self, wall):
+        self._front = {}             # topic -> (newest accepted stamp, wall time it came)
+        self._held = []              # (topic, stamp, item, wall) not (yet) on the timeline
+        self._last_accept = wall
+        self._followed_clock = False
+
+    @property
+    def held(self):
+        return len(self._held)
+
+    def _drop(self, reason, amount=1):
+        self.dropped[reason] = self.dropped.get(reason, 0) + amount
+
+    def _near_clock(self, stamp):
+        return self._clock is not None and abs(stamp - self._clock) <= self.clock_tolerance
+
+    def _tracking(self):
+        """The accepted data follow the clock: the clock is then the judge of every stamp."""
+        if self._clock is None or not self._front:
+            return False
+        return self._near_clock(max(front for front, _ in self._front.values()))
+
+    def _on_timeline(self, topic, stamp, wall):
+        if not self._front:
+            return self._near_clock(stamp)
+        if self._tracking():
+            return self._near_clock(stamp)
+        front = self._front.get(topic)
+        if front is None:      # a topic's first message: judged by the newest of the others
+            front = max(self._front.values())
+        newest, came = front
+        return newest - self.threshold <= stamp <= newest + self.threshold + self.max_rate * max(0.0, wall - came)
+
+    def _accept(self, topic, stamp, wall):
+        newest = self._front.get(topic)
+        if newest is None or stamp > newest[0]:
+            self._front[topic] = (stamp, wall)
+        self._last_accept = wall
+        if self._near_clock(stamp):
+            self._followed_clock = True
+
+    def offer(self, topic, stamp, item, clock, wall):
+        """A message on ``topic`` stamped ``stamp`` (s); ``clock``: ROS time now (None or 0 when unknown: sim
+        time before the first /clock); ``wall``: a monotonic clock (s). Returns an Admission."""
+        jump = False
+        items = []
+        if clock is not None and clock > 0:
+            if self._clock is not None and clock < self._clock - self.threshold:
+                held = self._held
+                jump = self._jump("the clock went back from %.3f to %.3f" % (self._clock, clock), wall)
+                # Messages of the old timeline still in flight must not win a vote on the new clock's
+                # timeline: the data followed the clock, so the clock stays the judge.
+                self._followed_clock = True
+                self._clock = clock
+                self._held = held
+                items.extend(self._release(wall))
+            self._clock = clock
+        if not (isinstance(stamp, (int, float)) and math.isfinite(stamp) and stamp > 0):
+            self._drop(STAMP_ZERO)
+            self._expire(wall)
+            return Admission(jump, items)
+        self._topics.add(topic)
+        if self._on_timeline(topic, stamp, wall):
+            items.extend(self._release(wall))   # held ones the timeline reaches now (the clock came) first
+            self._accept(topic, stamp, wall)
+            items.append((topic, item))
+            self._expire(wall)
+            return Admission(jump, items)
+        self._held.append((topic, stamp, item, wall))
+        if len(self._held) > self.max_held:
+            self._held.pop(0)
+            self._drop(STAMP_FAR_FROM_OTHERS)
+        self._expire(wall)
+        agreed = self._agreement(wall)
+        if agreed is not None:
+            if self._front:
+                jump = self._jump("every topic moved to stamps around %.3f" % agreed[0][1], wall) or jump
+            self._restart(wall)
+            for held_topic, held_stamp, held_item, _ in agreed:
+                self._accept(held_topic, held_stamp, wall)
+                items.append((held_topic, held_item))
+        return Admission(jump, items)
+
+    def _release(self, wall):
+        """The held (topic, item) pairs that are on the timeline now, accepted; the others stay held."""
+        released = []
+        held, self._held = self._held, []
+        for held_topic, held_stamp, held_item, held_wall in held:
+            if self._on_timeline(held_topic, held_stamp, wall):
+                self._accept(held_topic, held_stamp, wall)
+                released.append((held_topic, held_item))
+            else:
+                self._held.append((held_topic, held_stamp, held_item, held_wall))
+        return released
+
+    def _jump(self, cause, wall):
+        self.jumps += 1
+        self.last_jump = cause
+        self._restart(wall)
+        return True
+
+    def _expire(self, wall):
+        while self._held and wall - self._held[0][3] > self.agree_time:
+            self._held.pop(0)
+            self._drop(STAMP_FAR_FROM_CLOCK if self._tracking() else STAMP_FAR_FROM_OTHERS)
+
+    def _agreement(self, wall):
+        """The held messages of a new timeline every topic agrees on (in arrival order), or None."""
+        quiet = self.agree_time if self._followed_clock else self.quiet
+        if (self._front or self._followed_clock) and wall - self._last_accept < quiet:
+            return None
+        per_topic = {}
+        for topic, _, _, _ in self._held:
+            per_topic[topic] = per_topic.get(topic, 0) + 1
+        if any(per_topic.get(topic, 0) < self.agree_count for topic in self._topics):
+            return None
+        stamps = np.array([held[1] for held in self._held])
+        centre = float(np.median(stamps))
+        span = self.threshold + self.max_rate * (wall - self._held[0][3])
+        near = np.abs(stamps - centre) <= span
+        members = [held for held, ok in zip(self._held, near) if ok]
+        per_topic = {}
+        for topic, _, _, _ in members:
+            per_topic[topic] = per_topic.get(topic, 0) + 1
+        if any(per_topic.get(topic, 0) < self.agree_count for topic in self._topics):
+            return None
+        self._drop(STAMP_FAR_FROM_OTHERS, len(self._held) - len(members))
+        self._held = []
+        return members
 
 
 class PeriodMeter:
@@ -190,5 +341,5 @@ def timing_summary(samples):
     return float(values.mean()), float(np.percentile(values, 95)), float(values.max())
 
 
-__all__ = ("LiveAssembler", "RollingWindow", "RateMeter", "JumpDetector", "PeriodMeter", "timing_summary",
+__all__ = ("LiveAssembler", "RollingWindow", "RateMeter", "JumpDetector", "Admission", "PeriodMeter", "timing_summary",
            "DEFAULT_REORDER_WINDOW", "DEFAULT_HOLD_TIME", "DEFAULT_JUMP_BACK", "DEFAULT_PROCESS_PERIOD")

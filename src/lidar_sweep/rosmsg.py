@@ -3,6 +3,7 @@ message classes). PointCloud2 is built straight from the structured NumPy array:
 import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
+from lidar_sweep import plausibility
 from lidar_sweep.bagread import LENGTH_MISMATCH, NO_BEAMS
 from lidar_sweep.cloud import FIELDS, POINT_DTYPE, Cloud
 from lidar_sweep.timing import ScanBatch
@@ -30,7 +31,8 @@ def cloud_to_msg(cloud, seq=0):
     msg.is_bigendian = False
     msg.point_step = POINT_DTYPE.itemsize
     msg.row_step = POINT_DTYPE.itemsize * cloud.size
-    msg.is_dense = True
+    # Dense means no invalid point: say so only when it holds (a consumer may skip its own NaN checks).
+    msg.is_dense = bool(np.isfinite(cloud.points).all())
     msg.data = cloud.structured().tobytes()
     return msg
 
@@ -52,19 +54,23 @@ def msg_to_cloud(msg):
 
 def batch_from_scan(scan):
     """A one-scan ScanBatch straight from a LaserScan's fields (the live node's path), or a reason string
-    when the scan cannot be used."""
+    when the scan cannot be used (lidar_sweep.plausibility names implausible header fields)."""
     count = len(scan.ranges)
     if count == 0:
         return NO_BEAMS
+    if count > plausibility.MAX_BEAMS:
+        return plausibility.TOO_MANY_BEAMS
     if len(scan.intensities) not in (0, count):
         return LENGTH_MISMATCH
     ranges = np.asarray(scan.ranges, dtype=np.float32)
     intensities = (np.asarray(scan.intensities, dtype=np.float32) if len(scan.intensities)
                    else np.zeros(count, dtype=np.float32))
     row = lambda v: np.array([v], dtype=np.float64)  # noqa: E731
-    return ScanBatch(row(scan.header.stamp.to_sec()), np.array([count], dtype=np.int64), row(scan.angle_min),
-                     row(scan.angle_increment), row(scan.time_increment), row(scan.scan_time), ranges,
-                     intensities)
+    batch = ScanBatch(row(scan.header.stamp.to_sec()), np.array([count], dtype=np.int64), row(scan.angle_min),
+                      row(scan.angle_increment), row(scan.time_increment), row(scan.scan_time), ranges,
+                      intensities)
+    problem = plausibility.scan_problems(batch)[0]
+    return batch if problem is None else problem
 
 
 # What the manufacturer's LD19 driver puts in every LaserScan (and the simulator copies).

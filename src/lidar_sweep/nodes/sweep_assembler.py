@@ -132,7 +132,6 @@ class SweepAssemblerNode:
         self.latencies = []          # pass's last beam to its cloud published (s, ROS clock)
         self.passes_published = 0
         self.time_jumps = 0
-        self.stale_after_jump = 0    # messages of the old timeline dropped just after a jump
         self.node_drops = {}         # scans dropped before the assembler, by reason
         self.last_pass = None        # (index, start, end, points) of the newest published pass
         self.last_pass_cloud = None
@@ -161,34 +160,55 @@ class SweepAssemblerNode:
         with self.lock:
             now = time.monotonic()
             self.angle_rate.tick(now)
-            if not self._check_time("servo/angle", stamp, now):
-                return
-            self.assembler.add_angles(np.array([stamp]), np.array([angle]))
-            if self.tf is not None and stamp > self.last_tf_stamp and math.isfinite(angle):
-                self._broadcast_tf(stamp, angle)
-            if self.assembler.pending_scans and self.assembler.pass_end_known:
-                self._process()
+            self._admit("servo/angle", stamp, (stamp, angle), now)
 
     def on_scan(self, msg):
-        from lidar_sweep.rosmsg import batch_from_scan
         started = time.perf_counter()
         with self.lock:
             now = time.monotonic()
             self.scan_rate.tick(now)
-            if not self._check_time("scan", msg.header.stamp.to_sec(), now):
-                return
-            batch = batch_from_scan(msg)
-            if isinstance(batch, str):
-                self.assembler.count_dropped(batch)
-                self.node_drops[batch] = self.node_drops.get(batch, 0) + 1
-                return
-            if msg.header.frame_id and msg.header.frame_id != self.laser_frame:
-                self.rospy.loginfo("laser frame is %s (from the scans)", msg.header.frame_id)
-                self.laser_frame = msg.header.frame_id
-            self.assembler.add_scans(batch)
-            published = self._process() if self._due() else 0.0
+            published = self._admit("scan", msg.header.stamp.to_sec(), msg, now)
             elapsed = time.perf_counter() - started - published
             _keep(self.scan_seconds, elapsed)
+
+    def _admit(self, topic, stamp, item, now):
+        """Through the stamp check (lidar_sweep.live.JumpDetector): clear the state on a believed time jump,
+        then take each message it admits (a held one may come with this one). Returns the s spent publishing."""
+        clock = self.rospy.get_time()
+        admission = self.jumps.offer(topic, stamp, item, clock if clock > 0 else None, now)
+        if admission.jump:
+            self._time_jump(topic, stamp)
+        published = 0.0
+        for admitted_topic, admitted in admission.items:
+            if admitted_topic == "scan":
+                published += self._take_scan(admitted)
+            else:
+                published += self._take_angle(*admitted)
+        return published
+
+    def _take_angle(self, stamp, angle):
+        before = self.assembler.angle_filter.dropped.copy()
+        self.assembler.add_angles(np.array([stamp]), np.array([angle]))
+        if before != self.assembler.angle_filter.dropped:
+            return 0.0    # implausible: counted by the filter, no TF for it
+        if self.tf is not None and stamp > self.last_tf_stamp:
+            self._broadcast_tf(stamp, angle)
+        if self.assembler.pending_scans and self.assembler.pass_end_known:
+            return self._process()
+        return 0.0
+
+    def _take_scan(self, msg):
+        from lidar_sweep.rosmsg import batch_from_scan
+        batch = batch_from_scan(msg)
+        if isinstance(batch, str):
+            self.assembler.count_dropped(batch)
+            self.node_drops[batch] = self.node_drops.get(batch, 0) + 1
+            return 0.0
+        if msg.header.frame_id and msg.header.frame_id != self.laser_frame:
+            self.rospy.loginfo("laser frame is %s (from the scans)", msg.header.frame_id)
+            self.laser_frame = msg.header.frame_id
+        self.assembler.add_scans(batch)
+        return self._process() if self._due() else 0.0
 
     # --- processing --------------------------------------------------------------------------------------
     def _due(self):
@@ -295,20 +315,10 @@ class SweepAssemblerNode:
         self.last_tf_stamp = stamp
         self.tf_sent += 1
 
-    def _check_time(self, topic, stamp, now):
-        """False for a message to drop: one of the old timeline still in flight after a jump back."""
-        verdict = self.jumps.check(stamp, now)
-        if verdict == JumpDetector.STALE:
-            self.stale_after_jump += 1
-            return False
-        if verdict == JumpDetector.JUMP:
-            self._time_jump(topic, stamp)
-        return True
-
     def _time_jump(self, topic, stamp):
         self.time_jumps += 1
-        self.rospy.logwarn("time jumped backwards (a %s stamped %.3f, more than %.3f s before the newest): "
-                           "clearing the sweep state and going on", topic, stamp, self.jumps.threshold)
+        self.rospy.logwarn("time jumped backwards or ahead (%s; at a %s stamped %.3f): clearing the sweep state "
+                           "and going on", self.jumps.last_jump, topic, stamp)
         self.assembler.reset()
         if self.rolling is not None:
             self.rolling.clear()
@@ -358,7 +368,15 @@ class SweepAssemblerNode:
             stat.add("scans waiting for angles", str(self.assembler.pending_scans))
             stat.add("passes published", str(self.passes_published))
             stat.add("time jumps", str(self.time_jumps))
-            stat.add("messages dropped after a time jump", str(self.stale_after_jump))
+            stamp_drops = self.jumps.dropped
+            stat.add("messages dropped for their stamps", str(sum(stamp_drops.values())))
+            for reason, count in sorted(stamp_drops.items()):
+                stat.add("messages dropped: %s" % reason, str(count))
+            stat.add("messages held for their stamps", str(self.jumps.held))
+            angle_drops = self.assembler.angle_filter.dropped
+            stat.add("angles dropped", str(sum(angle_drops.values())))
+            for reason, count in sorted(angle_drops.items()):
+                stat.add("angles dropped: %s" % reason, str(count))
             for name, values in (("scan processing (ms)", self.scan_seconds),
                                  ("pass publishing (ms)", self.pass_seconds),
                                  ("pass latency (ms)", self.latencies)):
