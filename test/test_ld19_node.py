@@ -412,3 +412,51 @@ def test_device_falling_silent_is_reported_and_recovers(rig):
     assert back and all(s.stamp > t_back for s in back), rig.node_log()
     check_native_scans(back, Truth(revs), time_tol=0.002)
     assert rig.node.poll() is None and "Traceback" not in rig.node_log()
+
+
+def write_paced(port, packets, stop_event):
+    """Write (completion time, bytes) packets to the pty at their times (relative to now), 20 ms at a time."""
+    start = time.time()
+    t0 = packets[0][0]
+    j = 0
+    while j < len(packets) and not stop_event.is_set():
+        now = time.time() - start + t0
+        k = j
+        while k < len(packets) and packets[k][0] <= now:
+            k += 1
+        if k > j:
+            port.write(b"".join(p for _, p in packets[j:k]))
+            j = k
+        time.sleep(0.02)
+
+
+@pytest.mark.parametrize("kind,reason", [("stopped", "motor stopped"), ("fast", "out of range"),
+                                         ("stuck", "never wrap")], ids=["stopped", "fast", "stuck"])
+def test_valid_packets_that_form_no_revolution_are_reported_with_the_reason(rig, kind, reason):
+    from test_ld19_scan import stalled_packets
+    rig.start_node()
+    # First a healthy sensor, so that a stale rate from its revolutions would show.
+    rig.emit(stream.synthetic_revolutions(time.time() + 1.0, duration=2.0, seed=11))
+    assert wait_for(lambda: len(rig.scans()) >= 5, 15.0), rig.node_log()
+    wait_for(lambda: not rig.emitters[-1].is_alive(), 10.0)
+    stop_event = threading.Event()
+    writer = threading.Thread(target=write_paced, daemon=True,
+                              args=(rig.port, stalled_packets(kind, 0.0, 6.0), stop_event))
+    t_stall = time.time()
+    writer.start()
+    try:
+        named = wait_for(lambda: [d for d in rig.diagnostics() if d["recv"] > t_stall + 1.5 and d["level"] == 2
+                                  and reason in d["message"]], 8.0)
+        assert named, rig.diagnostics()[-3:]
+        published = len(rig.scans())
+        # Still named, and the rates are what is published now: nothing.
+        later = wait_for(lambda: [d for d in rig.diagnostics() if d["recv"] > named[-1]["recv"] + 1.5], 5.0)
+        assert later and reason in later[-1]["message"] and later[-1]["level"] == 2, later[-1:]
+        values = later[-1]["values"]
+        assert float(values["Publish rate (Hz)"]) == 0.0 and float(values["Rotation rate (Hz)"]) == 0.0, values
+        assert len(rig.scans()) == published
+    finally:
+        stop_event.set()
+        writer.join(10)
+    assert rig.node.poll() is None and "Traceback" not in rig.node_log()
+    assert reason in rig.node_log()

@@ -323,3 +323,40 @@ def test_packets_lost_at_a_revolutions_edges_keep_the_beam_count():
         lost_beams = sum(np.count_nonzero(np.isnan(s.ranges) & ~np.isnan(truth.ranges[truth.match(s)[0]]))
                          for s in scans)
         assert 6 <= lost_beams <= 12  # 12 points a packet, some of which may have been no-returns anyway
+
+
+def stalled_packets(kind, t0, seconds, packets_per_second=380):
+    """(completion time, bytes) of valid packets that never form a revolution: ``stopped`` (speed 0, the
+    angle standing still), ``fast`` (speed 65535 deg/s, angles turning), ``stuck`` (a normal speed, angles
+    swinging between 10 and 100 deg without ever wrapping)."""
+    count = int(seconds * packets_per_second)
+    times = t0 + np.arange(count) / packets_per_second
+    k = np.arange(count)
+    if kind == "stopped":
+        speed, start = 0, np.full(count, 4321.0)
+    elif kind == "fast":
+        speed, start = 65535, np.mod(k * 950.0, 36000.0)
+    else:
+        speed, start = 3600, 1000.0 + 9000.0 * np.abs(np.sin(k / 40.0))
+    data = ld19.encode_packets(speed, start, np.full((count, 12), 2000), np.full((count, 12), 200),
+                               start + (0 if kind == "stopped" else 80), np.mod(times * 1000.0, 30000.0))
+    size = ld19.PACKET_LEN
+    return [(t, data[i * size:(i + 1) * size]) for i, t in enumerate(times)]
+
+
+@pytest.mark.parametrize("kind,reason", [("stopped", "motor stopped (speed 0"), ("fast", "65535 deg/s out of range"),
+                                         ("stuck", "packet angles never wrap (they stay within 10.0-")])
+def test_valid_packets_without_revolutions_are_named_and_not_kept(kind, reason):
+    driver = ld19.Ld19Driver()
+    packets = stalled_packets(kind, 1000.0, 0.8)
+    assert deliver(packets, driver) == [] and driver.stall_reason(packets[-1][0]) is None   # not yet 1 s
+    packets = stalled_packets(kind, 1000.8, 4.0)
+    assert deliver(packets, driver) == []
+    assert reason in driver.stall_reason(packets[-1][0] + 0.05)
+    assert driver.stalls == 1
+    # What was collected is let go once a second: no pile of points that can never make a revolution.
+    assert sum(p.size for p in driver.assembler._points["theta"]) <= 1.1 * 380 * 12
+    # A sensor that spins up again publishes again, and the reason is gone.
+    revs = list(stream.synthetic_revolutions(1005.0, duration=1.5, seed=3))
+    scans = deliver(list(stream.packets_from_revolutions(revs)), driver)
+    assert len(scans) >= 5 and driver.stall_reason(1006.5) is None

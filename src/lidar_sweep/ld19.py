@@ -594,10 +594,17 @@ def revolution_to_scan(rev, bins=0, direction="ccw", crop_windows=(), range_min=
         ranges=out_r, intensities=out_i)
 
 
+# Packets that form no revolution for this long (s): the driver says why and drops what it collected.
+STALL_AFTER = 1.0
+# Rotation speeds (deg/s) of a sensor that spins (1-40 Hz, as RevolutionAssembler accepts).
+MIN_SPEED, MAX_SPEED = 360.0, 14400.0
+
+
 class Ld19Driver:
     """Bytes in, ScanData out: parser, sensor clock, revolution assembler and scan conversion together.
 
-    feed(data, t_recv) takes each chunk read from the port with the host time of the read's return."""
+    feed(data, t_recv) takes each chunk read from the port with the host time of the read's return.
+    stall_reason(now) says why valid packets have formed no revolution for STALL_AFTER s (None otherwise)."""
 
     def __init__(self, bins=0, direction="ccw", crop_windows=(), range_min=0.02, range_max=12.0, max_hole=30.0,
                  max_gap=0.1):
@@ -614,6 +621,15 @@ class Ld19Driver:
         self.revolutions = 0
         self.last_packet_time = None
         self.last_revolution = None
+        self.last_revolution_time = None   # host time of the newest revolution emitted
+        self.stalls = 0                    # times packets formed no revolution for STALL_AFTER s
+        self._reset_stall()
+
+    def _reset_stall(self):
+        self.last_speed = None             # deg/s in the newest packet
+        self._since = None                 # host time from which a revolution is awaited
+        self._let_go = None                # host time the assembler was last emptied during a stall
+        self._angles = (math.inf, -math.inf)   # range of packet start angles (deg) since then
 
     def reset(self):
         """Drop everything in flight (after a reconnect or a silence): nothing stale is emitted later."""
@@ -621,6 +637,21 @@ class Ld19Driver:
         self.clock.reset()
         self.assembler.reset()
         self.last_packet_time = None
+        self._reset_stall()
+
+    def stall_reason(self, now):
+        """Why valid packets have formed no revolution for STALL_AFTER s, or None."""
+        if self._since is None or self.last_speed is None or now - self._since < STALL_AFTER:
+            return None
+        speed = self.last_speed
+        if speed == 0:
+            return "motor stopped (speed 0 in the packets)"
+        if not MIN_SPEED <= speed <= MAX_SPEED:
+            return "rotation speed %.0f deg/s out of range (%.0f-%.0f)" % (speed, MIN_SPEED, MAX_SPEED)
+        low, high = self._angles
+        if high - low < 350.0:
+            return "packet angles never wrap (they stay within %.1f-%.1f deg)" % (low, high)
+        return "packets form no whole revolution (%d dropped as incomplete)" % self.assembler.dropped
 
     def feed(self, data, t_recv):
         batch = self.parser.feed(data, t_recv)
@@ -638,4 +669,24 @@ class Ld19Driver:
             self.revolutions += 1
             self.last_revolution = rev
             scans.append(revolution_to_scan(rev, **self.scan_options))
+        self._watch_stall(batch, bool(scans))
         return scans
+
+    def _watch_stall(self, batch, formed):
+        now = float(batch.arrival[-1])
+        self.last_speed = float(batch.speed[-1])
+        if formed:
+            self.last_revolution_time = now
+            self._since = self._let_go = now
+            self._angles = (math.inf, -math.inf)
+            return
+        if self._since is None:
+            self._since = self._let_go = now
+        low, high = self._angles
+        self._angles = (min(low, float(batch.start_angle.min())), max(high, float(batch.start_angle.max())))
+        if now - self._let_go >= STALL_AFTER:
+            # Packets that never close a revolution would pile up in the assembler: let them go.
+            if self._let_go == self._since:
+                self.stalls += 1
+            self._let_go = now
+            self.assembler.reset()

@@ -151,6 +151,12 @@ class Ld19Node:
                     rospy.loginfo("LD19 on %s: packets again", self.params["port"])
                     self._set_state(DiagnosticStatus.WARN, "packets again, waiting for a whole revolution")
                     silent = False
+                stalled = self.driver.stall_reason(now)
+                if stalled is not None and self.state != stalled:
+                    # Valid packets, yet no revolution: say why instead of "publishing" with nothing published.
+                    self._set_state(DiagnosticStatus.ERROR, stalled)
+                    self._complain("stall", "LD19 on {}: {}; publishing nothing until revolutions form".format(
+                        self.params["port"], stalled), rospy.logwarn)
             elif now - last_packet > self.params["silence_timeout"]:
                 if not silent:
                     silent = True
@@ -215,20 +221,27 @@ class Ld19Node:
     # -- diagnostics --------------------------------------------------------------------------------------------
     def _diagnose(self, stat):
         parser, now = self.driver.parser, time.time()
-        counts = (now, parser.packets, parser.crc_errors, self.driver.revolutions)
+        counts = (now, parser.packets, parser.crc_errors, self.published)
         prev = self._diag_last or counts
         self._diag_last = counts
         dt = max(counts[0] - prev[0], 1e-9)
         packet_rate = (counts[1] - prev[1]) / dt
         crc_rate = (counts[2] - prev[2]) / dt
+        publish_rate = (counts[3] - prev[3]) / dt
         level, text = self.state_level, self.state
         share = crc_rate / max(packet_rate + crc_rate, 1e-9)
         if level == DiagnosticStatus.OK and share > 0.01:
             level, text = DiagnosticStatus.WARN, "publishing, with CRC errors"
         stat.summary(level, text)
         rev = self.driver.last_revolution
+        recent = self.driver.last_revolution_time is not None and now - self.driver.last_revolution_time < 1.0
         stat.add("Port", self.params["port"])
-        stat.add("Rotation rate (Hz)", f"{rev.rate_hz if rev is not None else 0.0:.2f}")
+        # From what happens now: a revolution of long ago says nothing about the rate (0 when none came).
+        stat.add("Rotation rate (Hz)", f"{rev.rate_hz if rev is not None and recent else 0.0:.2f}")
+        stat.add("Publish rate (Hz)", f"{publish_rate:.2f}")
+        stat.add("Speed in packets (deg/s)", "none" if self.driver.last_speed is None
+                 else f"{self.driver.last_speed:.0f}")
+        stat.add("Stalls (packets but no revolution)", str(self.driver.stalls))
         stat.add("Packet rate (1/s)", f"{packet_rate:.1f}")
         stat.add("CRC errors (1/s)", f"{crc_rate:.2f}")
         stat.add("CRC error share (%)", f"{100.0 * share:.3f}")

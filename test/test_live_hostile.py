@@ -1,0 +1,199 @@
+"""The sweep_assembler node under hostile input (real roscore, real simulator, real rostopic/rosbag play): an
+unstamped publisher, wild stamps, absurd scan headers and servo angles alongside the simulator stop no cloud
+and put no non-finite point into one; hypothesis-made messages through the real node; a burst of scans does
+not leave the node holding memory, and memory stays flat over an accelerated long run."""
+import math
+import re
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import rosbag
+import rospy
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from sensor_msgs.msg import LaserScan
+
+from lidar_sweep.msg import ServoAngle
+from lidar_sweep.rosmsg import msg_to_cloud
+from lidar_sweep.scene import load_scene, surface_error
+
+from test_live_support import (
+    PY,
+    REPO,
+    Processes,
+    assembler_argv,
+    diagnostics_values,
+    read_recording,
+    record_argv,
+    sim_argv,
+    subscribed,
+    wait_for,
+    wait_for_scans,
+)
+from test_plausibility import ANGLE, SCAN, hostile_message
+
+SPEED, LAG = 60.0, 0.05
+
+
+@pytest.fixture
+def procs(tmp_path):
+    processes = Processes(tmp_path)
+    yield processes
+    processes.close()
+
+
+def start_assembler(procs, tmp_path, ns, tag, **params):
+    node = "%s/assembler" % ns
+    recording = tmp_path / ("recorded_%s.bag" % tag)
+    recorder = procs.start("record", record_argv(recording, ["%s/sweep/cloud" % ns, "/diagnostics"],
+                                                 "recorder_" + tag))
+    procs.start("assembler", assembler_argv("assembler", ns, servo_lag=LAG, scan_stamp="start", **params))
+    wait_for(subscribed("%s/scan" % ns, node), 30, "the assembler to subscribe", procs=procs)
+    wait_for(subscribed("%s/servo/angle" % ns, node), 30, "the assembler to subscribe", procs=procs)
+    wait_for(subscribed("%s/sweep/cloud" % ns, "/recorder_" + tag), 30, "the recorder", procs=procs)
+    return node, recorder, recording
+
+
+def run_sim(procs, ns, duration, *options):
+    sim = procs.start("sim", sim_argv("sweep_sim", ns, "--speed", str(SPEED), "--lag", str(LAG), "--duration",
+                                      str(duration), *options))
+    try:
+        sim.wait(duration + 60)
+    except subprocess.TimeoutExpired:
+        raise AssertionError("the simulator did not end\n" + procs.describe())
+    assert sim.returncode == 0, procs.describe()
+    return int(re.search(r"published (\d+) scans", procs.log(sim)).group(1))
+
+
+def clouds_of(recording, ns):
+    messages = sorted((m for _, m in read_recording(recording, "%s/sweep/cloud" % ns)), key=lambda m: m.header.seq)
+    return messages, [msg_to_cloud(m) for m in messages]
+
+
+def write_bag(path, messages):
+    """(topic, message, receive time) into a bag for rosbag play."""
+    with rosbag.Bag(str(path), "w") as bag:
+        for topic, msg, received in messages:
+            bag.write(topic, msg, rospy.Time.from_sec(received))
+
+
+def angle_msg(stamp, angle):
+    msg = ServoAngle(angle=angle)
+    msg.header.stamp = rospy.Time.from_sec(stamp)
+    return msg
+
+
+def absurd_scan(stamp, **fields):
+    scan = LaserScan()
+    scan.header.stamp = rospy.Time.from_sec(stamp)
+    scan.header.frame_id = "laser"
+    scan.angle_min, scan.angle_increment = 0.0, 2 * math.pi / 449
+    scan.time_increment, scan.scan_time = 0.1 / 449, 0.1
+    scan.range_min, scan.range_max = 0.02, 12.0
+    scan.ranges = np.full(450, 2.0, dtype=np.float32)
+    for name, value in fields.items():
+        setattr(scan, name, value)
+    return scan
+
+
+def hostile_bag(path, start):
+    """Angles of 100 rad, 1e30 and NaN, angles and scans with wild stamps, scans with NaN/inf header fields;
+    all stamped around ``start`` (the wall clock, as the simulator's) unless wild on purpose."""
+    messages = []
+    for k in range(5):
+        t = start + 0.1 * k
+        messages += [("servo/angle", angle_msg(t, 100.0), t), ("servo/angle", angle_msg(t + 0.01, 1e30), t),
+                     ("servo/angle", angle_msg(t + 0.02, float("nan")), t)]
+    messages += [("servo/angle", angle_msg(start + 1e6, 0.3), start + 0.6),
+                 ("scan", absurd_scan(start - 3e8), start + 0.6)]
+    for k, fields in enumerate([{"angle_increment": float("nan")}, {"angle_increment": float("inf")},
+                                {"time_increment": float("nan")}, {"time_increment": float("inf")},
+                                {"scan_time": float("nan")}]):
+        messages.append(("scan", absurd_scan(start + 0.7 + 0.01 * k, **fields), start + 0.7 + 0.01 * k))
+    return messages
+
+
+def test_unstamped_publisher_wild_stamps_and_absurd_fields_stop_no_cloud(roscore, procs, tmp_path):
+    ns = "/hostile"
+    node, recorder, recording = start_assembler(procs, tmp_path, ns, "hostile", voxel_size=0.02)
+    # Anyone on the network: angles stamped 0 at 10 Hz, for the whole run.
+    procs.start("stranger", ["rostopic", "pub", "-r", "10", "%s/servo/angle" % ns, "lidar_sweep/ServoAngle",
+                             "{angle: 0.1}"])
+    bag = tmp_path / "hostile.bag"
+    start = time.time() + 4.0
+    write_bag(bag, hostile_bag(bag, start))
+    player = procs.start("player", ["rosbag", "play", "-q", "--delay", "3", str(bag), "__name:=hostile_player",
+                                    "/scan:=%s/scan" % ns, "/servo/angle:=%s/servo/angle" % ns])
+    scans = run_sim(procs, ns, 13.0)
+    assert player.wait(30) == 0, procs.describe()
+    wait_for_scans(procs, node, scans + 6)
+    procs.stop(recorder)
+
+    messages, clouds = clouds_of(recording, ns)
+    complete = clouds[1:]           # the first pass began with the simulator, mid-leg
+    # 13 s at 60 deg/s over 180 deg: a pass every 3 s, none lost, none split into fragments.
+    assert len(complete) >= 3, procs.describe()
+    assert min(c.size for c in complete) > 0.5 * max(c.size for c in complete), [c.size for c in clouds]
+    for msg, cloud in zip(messages, clouds):
+        assert msg.is_dense and np.isfinite(cloud.points).all()
+    error = surface_error(load_scene("room"), np.concatenate([c.points for c in complete]))
+    assert error["rms"] < 0.03, error
+
+    diagnostics = diagnostics_values(recording, node)
+    assert int(diagnostics["time jumps"]) == 0, diagnostics
+    assert int(diagnostics["messages dropped: stamp zero or not finite"]) >= 100, diagnostics
+    assert int(diagnostics["angles dropped: angle outside the plausible range (angle_limit)"]) == 10
+    assert int(diagnostics["angles dropped: angle or stamp not finite"]) == 5
+    assert int(diagnostics["messages dropped for their stamps"]) >= 100 + 2
+    assert int(diagnostics["scans dropped: angle_increment not finite or absurd"]) == 2
+    assert int(diagnostics["scans dropped: time_increment not finite or absurd"]) == 2
+    assert int(diagnostics["scans dropped: scan_time not finite or absurd"]) == 1
+    assert int(diagnostics["scans waiting for angles"]) < 30
+    log = procs.log([p for p in procs.procs if p.name == "assembler"][0])
+    assert "Traceback" not in log and "bad callback" not in log and "servo stopped" not in log, log[-3000:]
+
+
+FUZZ = st.lists(st.one_of(SCAN, ANGLE), min_size=5, max_size=60)
+
+
+def test_fuzzed_messages_through_the_real_node(roscore, procs, tmp_path):
+    ns = "/fuzz"
+    node, recorder, recording = start_assembler(procs, tmp_path, ns, "fuzz", voxel_size=0.02)
+    sent = []
+
+    @settings(max_examples=6, deadline=None, database=None,
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+    @given(FUZZ)
+    def fuzz(specs):
+        now = time.time()
+        messages = []
+        for k, spec in enumerate(specs):
+            topic, stamp, item = hostile_message(spec, now + 0.01 * k)
+            if topic == "servo/angle":
+                item = angle_msg(max(0.0, min(item[0], 4e9)), item[1])
+            else:
+                item.header.stamp = rospy.Time.from_sec(max(0.0, min(stamp, 4e9)))
+            messages.append((topic, item, now + 0.01 * k))
+        path = tmp_path / ("fuzz_%d.bag" % len(sent))
+        write_bag(path, messages)
+        player = procs.start("fuzz_player", ["rosbag", "play", "-q", str(path), "__name:=fuzz_player_%d" % len(sent),
+                                             "/scan:=%s/scan" % ns, "/servo/angle:=%s/servo/angle" % ns])
+        assert player.wait(60) == 0, procs.describe()
+        sent.append(len(messages))
+
+    fuzz()
+    assembler = [p for p in procs.procs if p.name == "assembler"][0]
+    assert assembler.poll() is None, procs.describe()
+    # Good data flows afterwards.
+    run_sim(procs, ns, 10.0)
+    time.sleep(2.0)
+    procs.stop(recorder)
+    messages, clouds = clouds_of(recording, ns)
+    assert len(clouds) >= 3, procs.describe()
+    for msg, cloud in zip(messages, clouds):
+        assert msg.is_dense and np.isfinite(cloud.points).all()
+    assert surface_error(load_scene("room"), np.concatenate([c.points for c in clouds[1:]]))["rms"] < 0.03
+    log = procs.log(assembler)
+    assert "Traceback" not in log and "bad callback" not in log, log[-3000:]
