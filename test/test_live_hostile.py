@@ -115,6 +115,22 @@ def hostile_bag(path, start):
     return messages
 
 
+def burst_bag(path, count, start, beams=455, with_angles=False):
+    """``count`` LaserScans stamped on the wall clock from ``start`` (spread over a second, so that all are on
+    the timeline), received back to back: rosbag play sends them as fast as it goes."""
+    with rosbag.Bag(str(path), "w") as bag:
+        if with_angles:     # the servo's samples for the whole second first: every scan can be projected
+            for k in range(60):
+                bag.write("servo/angle", angle_msg(start - 0.1 + k * 0.02, 0.3 * math.sin(k * 0.02)),
+                          rospy.Time.from_sec(0.5 + k * 1e-3))
+        for k in range(count):
+            t = start + k * (1.0 / count)
+            scan = absurd_scan(t)
+            scan.ranges = np.full(beams, 2.0, dtype=np.float32)
+            scan.intensities = np.full(beams, 100.0, dtype=np.float32)
+            bag.write("scan", scan, rospy.Time.from_sec(1.0 + k * 1e-3))
+
+
 def test_unstamped_publisher_wild_stamps_and_absurd_fields_stop_no_cloud(roscore, procs, tmp_path):
     ns = "/hostile"
     node, recorder, recording = start_assembler(procs, tmp_path, ns, "hostile", voxel_size=0.02)
@@ -197,3 +213,58 @@ def test_fuzzed_messages_through_the_real_node(roscore, procs, tmp_path):
     assert surface_error(load_scene("room"), np.concatenate([c.points for c in clouds[1:]]))["rms"] < 0.03
     log = procs.log(assembler)
     assert "Traceback" not in log and "bad callback" not in log, log[-3000:]
+
+
+def rss_mb(pid):
+    with open("/proc/%d/status" % pid) as stream:
+        return int(next(line for line in stream if line.startswith("VmRSS:")).split()[1]) / 1024.0
+
+
+def test_a_burst_of_scans_leaves_no_memory_held(roscore, procs, tmp_path):
+    ns = "/burst"
+    node, recorder, recording = start_assembler(procs, tmp_path, ns, "burst")
+    assembler = [p for p in procs.procs if p.name == "assembler"][0]
+    time.sleep(2.0)
+    before = rss_mb(assembler.pid)
+    bag = tmp_path / "burst.bag"
+    burst_bag(bag, 5000, time.time() + 2.0)
+    player = procs.start("player", ["rosbag", "play", "-q", str(bag), "__name:=burst_player", "/scan:=%s/scan" % ns])
+    assert player.wait(120) == 0, procs.describe()
+    time.sleep(12.0)              # the node gives freed memory back every 10 s
+    after = rss_mb(assembler.pid)
+    procs.stop(recorder)
+    diagnostics = diagnostics_values(recording, node)
+    # Scans without angles wait, but no more than the cap: the oldest are dropped and counted.
+    assert int(diagnostics["scans waiting for angles"]) <= 600, diagnostics
+    assert int(diagnostics["scans dropped: too many scans waiting (oldest dropped)"]) >= 1000, diagnostics
+    assert after - before < 30.0, (before, after)
+
+
+def test_memory_stays_flat_over_an_accelerated_long_run(roscore, procs, tmp_path):
+    """Ten simulated minutes in about a minute: a simulated recording looped by rosbag play --clock -r 10,
+    the node on that clock (a time jump at every loop)."""
+    import rosgraph
+    bag = tmp_path / "sim.bag"
+    subprocess.run([PY, str(REPO / "scripts" / "sweep_sim"), "-o", str(bag), "--duration", "60", "--lag", str(LAG)],
+                   check=True, stdout=subprocess.DEVNULL, timeout=300)
+    master = rosgraph.Master("/lidar_sweep_live_test")
+    master.setParam("/use_sim_time", True)
+    try:
+        ns = "/soak"
+        node, recorder, recording = start_assembler(procs, tmp_path, ns, "soak")
+        assembler = [p for p in procs.procs if p.name == "assembler"][0]
+        procs.start("player", ["rosbag", "play", "--clock", "-q", "-r", "10", "--loop", str(bag),
+                               "__name:=soak_player", "/scan:=%s/scan" % ns, "/servo/angle:=%s/servo/angle" % ns])
+        time.sleep(20.0)           # two loops: every buffer has reached its working size
+        samples = []
+        for _ in range(8):
+            samples.append(rss_mb(assembler.pid))
+            time.sleep(5.0)
+        procs.stop(recorder)
+    finally:
+        master.deleteParam("/use_sim_time")
+    diagnostics = diagnostics_values(recording, node)
+    assert int(diagnostics["time jumps"]) >= 5, diagnostics
+    # 30 deg/s over 180 deg: a pass every 6 s, ten a loop (the loop's boundary costs at most one).
+    assert int(diagnostics["passes published"]) >= 8 * int(diagnostics["time jumps"]), diagnostics
+    assert max(samples[4:]) - min(samples[:4]) < 10.0, samples

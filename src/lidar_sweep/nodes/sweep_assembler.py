@@ -46,6 +46,7 @@ from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
 
 # Per-message timings kept for diagnostics (and the bench).
 TIMING_WINDOW = 200
+TRIM_PERIOD = 10.0    # s between returns of freed memory to the system
 
 
 def quaternion_from_matrix(matrix):
@@ -388,9 +389,12 @@ class SweepAssemblerNode:
     def spin(self):
         """Publish diagnostics on a wall-clock period until shutdown (sim time may stop or jump)."""
         period = self.params.diagnostic_period
-        next_time = time.monotonic()
+        next_time = next_trim = time.monotonic()
         while not self.rospy.is_shutdown():
             now = time.monotonic()
+            if now >= next_trim:
+                next_trim = now + TRIM_PERIOD
+                _give_back_memory()
             if now >= next_time:
                 try:
                     self.updater.force_update()
@@ -400,6 +404,23 @@ class SweepAssemblerNode:
                     self.rospy.logwarn_throttle(10, "diagnostics: %s" % error)
                 next_time = now + period
             time.sleep(min(0.1, max(0.0, next_time - now)))
+
+
+def _give_back_memory():
+    """Return freed heap to the system (glibc keeps what a burst's large temporaries left free; without this
+    the node stays at its peak size after a burst). A no-op where there is no glibc."""
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            import ctypes
+            _MALLOC_TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM = None
 
 
 def _keep(values, value):
