@@ -55,8 +55,9 @@ class Master:
     """A private roscore with the assembler node (and whatever else is started)."""
 
     def __init__(self, tmp, **node_params):
-        from test_live_support import Processes, assembler_argv, subscribed, wait_for
         import rosgraph
+
+        from test_live_support import Processes, assembler_argv, subscribed, wait_for
         port = _free_port()
         self.uri = "http://127.0.0.1:%d" % port
         os.environ.update(ROS_MASTER_URI=self.uri, ROS_HOSTNAME="127.0.0.1", ROS_LOG_DIR=str(tmp / "log"))
@@ -127,8 +128,9 @@ def bench_accelerated(tmp, minutes, rate, bag_seconds=600.0):
             samples.append(rss_mb(master.node.pid))
         rss1, cpu1, wall1 = rss_mb(master.node.pid), cpu_seconds(master.node.pid), time.monotonic()
         diagnostics = master.diagnostics()
-        return {"made_s": made, "loops": loops, "rss": (rss0, rss1, max(samples)), "cpu": (cpu1 - cpu0) / (wall1 - wall0),
-                "wall": wall1 - wall0, "diagnostics": diagnostics, "load": load()}
+        return {"made_s": made, "loops": loops, "rss": (rss0, rss1, max(samples)),
+                "cpu": (cpu1 - cpu0) / (wall1 - wall0), "wall": wall1 - wall0, "diagnostics": diagnostics,
+                "load": load()}
     finally:
         master.close()
 

@@ -56,8 +56,8 @@ def test_rolling_window_keeps_the_last_seconds():
 def offer_all(jumps, messages):
     """[(jump, [items])] for (topic, stamp, clock, wall) messages; the item is (topic, stamp)."""
     out = []
-    for topic, stamp, clock, wall in messages:
-        admission = jumps.offer(topic, stamp, (topic, stamp), clock, wall)
+    for topic, stamp, clock, now in messages:
+        admission = jumps.offer(topic, stamp, (topic, stamp), clock, now)
         out.append((admission.jump, [item for _, item in admission.items]))
     return out
 
@@ -87,8 +87,8 @@ def test_jump_detector_ignores_zero_and_wild_stamps_and_a_late_burst(clock_offse
     # An unstamped publisher (stamp 0) every 0.1 s, one wild stamp each way, a NaN.
     noise = [("servo/angle", 0.0, 0.05 + 0.1 * k) for k in range(20)]
     noise += [("servo/angle", 5e8, 0.51), ("scan", 1.0, 0.71), ("scan", float("nan"), 0.91)]
-    for topic, stamp, wall in noise:
-        messages.append((topic, stamp, 1000.0 + wall + clock_offset, wall))
+    for topic, stamp, at in noise:
+        messages.append((topic, stamp, 1000.0 + at + clock_offset, at))
     messages.sort(key=lambda m: m[3])
     results = offer_all(jumps, messages)
     assert not any(jump for jump, _ in results)
