@@ -22,7 +22,9 @@ into the node's namespace) and, for the node only:
                                  and at ~live_rate for the rolling cloud): projecting many scans at once is
                                  several times cheaper per scan than one by one
   ~hold_time (s, 1)              newer scans after which a scan still lacking angles is given up
-  ~jump_threshold (s, 1)         how far a stamp must go back to count as time jumping backwards
+  ~jump_threshold (s, 1)         how far stamps must go back (the ROS clock, or both topics together) to
+                                 count as time jumping backwards; a lone implausible stamp is dropped and
+                                 counted instead (lidar_sweep.live.JumpDetector)
   ~max_pass_time (s, 120)        a pass still open after this long (servo stopped) is published and restarted
   ~diagnostic_period (s, 1)
 """
