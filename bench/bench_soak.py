@@ -8,7 +8,7 @@
    the time jumps (one per loop).
 3. Real time: the simulator node at 10 Hz (as bench_live) for 30 s: pass latency and CPU share.
 
-Run (in the ROS environment): python3 bench/bench_soak.py [--minutes 60] [--rate 20] [--skip-realtime]
+Run (in the ROS environment): python3 bench/bench_soak.py [--minutes 60] [--rate 10] [--skip-realtime]
 The machine's load average is printed beside the figures: on a shared machine CPU and latency rise with it.
 """
 import argparse
@@ -138,7 +138,7 @@ def bench_accelerated(tmp, minutes, rate, bag_seconds=600.0):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--minutes", type=float, default=60.0, help="simulated minutes of the accelerated run")
-    parser.add_argument("--rate", type=float, default=20.0, help="rosbag play rate of the accelerated run")
+    parser.add_argument("--rate", type=float, default=10.0, help="rosbag play rate of the accelerated run")
     parser.add_argument("--skip-realtime", action="store_true")
     parser.add_argument("--skip-burst", action="store_true")
     args = parser.parse_args(argv)
@@ -161,8 +161,14 @@ def main(argv=None):
         print("  RSS %.1f MB at the start, %.1f MB at the end, %.1f MB at most" % soak["rss"])
         print("  CPU share %.1f %% of one core (%.2f %% per real-time x1); %s" % (
             100 * soak["cpu"], 100 * soak["cpu"] / args.rate, soak["load"]))
-        print("  passes published %d, time jumps %s, scans read %s used %s dropped %s, sweep period %s s" % (
-            passes, d.get("time jumps"), d.get("scans read"), d.get("scans used"), d.get("scans dropped"), reversals))
+        # sweep_sim's default rig: 180 deg at 30 deg/s, a pass every 6 s = 60 scans (the warm-up included:
+        # the counters run from the node's start); a loop's seam may cost one pass.
+        received = int(d.get("scans received", 0))
+        expected = received / 60.0
+        print("  passes published %d for %.0f passes' scans (%.3f clouds per pass), time jumps %s, scans received "
+              "%d, read %s, used %s, dropped %s, sweep period %s s" % (
+                  passes, expected, passes / max(expected, 1.0), d.get("time jumps"), received, d.get("scans read"),
+                  d.get("scans used"), d.get("scans dropped"), reversals))
         print("  pass latency mean %s ms max %s ms (on the bag's clock: scaled by the rate)" % (
             d.get("pass latency (ms) mean"), d.get("pass latency (ms) max")))
         if not args.skip_realtime:
