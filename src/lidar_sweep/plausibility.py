@@ -26,9 +26,30 @@ ANGLE_OUT_OF_RANGE = "angle outside the plausible range (angle_limit)"
 ANGLE_TOO_FAST = "angle jumps faster than the servo moves (max_servo_speed)"
 
 
+def scan_problem(count, angle_min, angle_increment, time_increment, scan_time):
+    """The reason one scan's header cannot be used, or None (the checks of scan_problems, in plain floats: a
+    live scan at a time costs a microsecond, not the NumPy calls' tens)."""
+    span = max(count - 1, 0)
+    if count > MAX_BEAMS:
+        return TOO_MANY_BEAMS
+    if not abs(angle_min) <= 4.0 * math.pi:
+        return BAD_ANGLE_MIN
+    if not (abs(angle_increment) <= 2.0 * math.pi and abs(angle_increment) * span <= 4.0 * math.pi):
+        return BAD_ANGLE_INCREMENT
+    if not abs(time_increment) * span <= MAX_SCAN_SECONDS:
+        return BAD_TIME_INCREMENT
+    if not 0.0 <= scan_time <= MAX_SCAN_SECONDS:
+        return BAD_SCAN_TIME
+    return None
+
+
 def scan_problems(batch):
     """Per scan of a ScanBatch, the reason it cannot be used (None where it can): an object array.
     Vectorised over the scans; the first failing check in the order above names the scan."""
+    if batch.size == 1:
+        return np.array([scan_problem(int(batch.counts[0]), float(batch.angle_min[0]),
+                                      float(batch.angle_increment[0]), float(batch.time_increment[0]),
+                                      float(batch.scan_time[0]))], dtype=object)
     counts = np.asarray(batch.counts)
     span = np.maximum(counts - 1, 0)
     with np.errstate(invalid="ignore", over="ignore"):
@@ -63,8 +84,8 @@ class AngleFilter:
     (plus ``slack`` rad for quantisation). A servo that really jumped (re-homed, restarted) is followed again
     after ``recover_after`` consecutive samples that agree with each other but not with the old one.
 
-    Good data costs one vectorised comparison per call; only a call with a suspect sample is looked at
-    sample by sample. ``dropped``: {reason: count}.
+    Good data costs one vectorised comparison per call (plain floats for a single sample); only a call with
+    a suspect sample is looked at sample by sample. ``dropped``: {reason: count}.
     """
 
     def __init__(self, limit=math.pi, max_speed=20.0, slack=0.05, recover_after=5):
@@ -92,6 +113,8 @@ class AngleFilter:
         """Boolean mask of the samples to use, for samples in time order (the caller sorts)."""
         times = np.asarray(times, dtype=np.float64)
         angles = np.asarray(angles, dtype=np.float64)
+        if times.size == 1:     # the live node's one sample at a time: plain floats
+            return np.array([self._keep_one(float(times[0]), float(angles[0]))])
         with np.errstate(invalid="ignore"):
             finite = np.isfinite(times) & np.isfinite(angles)
             in_range = finite & (np.abs(angles) <= self.limit + 1e-9)
@@ -109,20 +132,32 @@ class AngleFilter:
             return in_range
         keep = in_range.copy()
         for index, ti, ai in zip(candidates, t.tolist(), a.tolist()):
-            if self._last is None or self._agree(self._last[0], self._last[1], ti, ai):
-                self._last, self._run = (ti, ai), []
-                continue
-            if self._run and self._agree(self._run[-1][0], self._run[-1][1], ti, ai):
-                self._run.append((ti, ai))
-            else:
-                self._run = [(ti, ai)]
-            if len(self._run) >= self.recover_after:
-                # The servo really is elsewhere now: follow it (the run before this sample stays dropped).
-                self._last, self._run = (ti, ai), []
-                continue
-            keep[index] = False
-            self.count(ANGLE_TOO_FAST, 1)
+            keep[index] = self._keep_slow(ti, ai)
         return keep
+
+    def _keep_one(self, t, a):
+        if not (math.isfinite(t) and math.isfinite(a)):
+            self.count(ANGLE_NOT_FINITE)
+            return False
+        if not abs(a) <= self.limit + 1e-9:
+            self.count(ANGLE_OUT_OF_RANGE)
+            return False
+        return self._keep_slow(t, a)
+
+    def _keep_slow(self, t, a):
+        """One sample, in range, through the sample-by-sample rule."""
+        if self._last is None or self._agree(self._last[0], self._last[1], t, a):
+            self._last, self._run = (t, a), []
+            return True
+        if self._run and self._agree(self._run[-1][0], self._run[-1][1], t, a):
+            self._run.append((t, a))
+        else:
+            self._run = [(t, a)]
+        if len(self._run) >= self.recover_after:
+            self._last, self._run = (t, a), []
+            return True
+        self.count(ANGLE_TOO_FAST)
+        return False
 
 
 def angle_filter_from_config(config):
