@@ -25,6 +25,7 @@ sys.path.insert(0, str(REPO / "test"))
 sys.path.insert(0, str(REPO / "bench"))
 
 LAG = 0.05
+NODE_SRC = None     # --node-src
 
 
 def _free_port():
@@ -67,8 +68,12 @@ class Master:
         self.master = rosgraph.Master("/bench_soak")
         if node_params.pop("sim_time", False):
             self.master.setParam("/use_sim_time", True)
-        self.node = self.procs.start("assembler", assembler_argv("sweep_assembler", "/", servo_lag=LAG,
-                                                                 scan_stamp="start", **node_params))
+        argv = assembler_argv("sweep_assembler", "/", servo_lag=LAG, scan_stamp="start", **node_params)
+        env = None
+        if NODE_SRC:     # another checkout's node, for a before/after comparison (its src/ first on the path)
+            argv[1] = Path(NODE_SRC) / "scripts" / "sweep_assembler"
+            env = {"PYTHONPATH": "%s:%s" % (Path(NODE_SRC) / "src", os.environ.get("PYTHONPATH", ""))}
+        self.node = self.procs.start("assembler", argv, env=env)
         wait_for(subscribed("/scan", "/sweep_assembler"), 30, "the assembler", procs=self.procs)
 
     def diagnostics(self):
@@ -87,7 +92,7 @@ class Master:
         self.procs.close()
 
 
-def bench_burst(tmp, scans=5000, with_angles=False):
+def bench_burst(tmp, scans=5000, with_angles=None):
     from test_live_hostile import burst_bag
     master = Master(tmp)
     try:
@@ -141,17 +146,27 @@ def main(argv=None):
     parser.add_argument("--rate", type=float, default=10.0, help="rosbag play rate of the accelerated run")
     parser.add_argument("--skip-realtime", action="store_true")
     parser.add_argument("--skip-burst", action="store_true")
+    parser.add_argument("--skip-soak", action="store_true")
+    parser.add_argument("--with-angles", choices=("before", "after"), help="the servo's samples for the burst, "
+                        "before it or after it (after: all that is held is projected at once)")
+    parser.add_argument("--node-src", metavar="DIR", help="run the node of another checkout (DIR/scripts, DIR/src; "
+                        "its src/lidar_sweep/msg linked to this build's), e.g. to measure before a change")
     args = parser.parse_args(argv)
+    global NODE_SRC
+    NODE_SRC = args.node_src
     print("bench_soak: %s at the start" % load())
     with tempfile.TemporaryDirectory(prefix="bench_soak_") as folder:
         tmp = Path(folder)
         if not args.skip_burst:
             (tmp / "burst").mkdir()
-            burst = bench_burst(tmp / "burst")
+            burst = bench_burst(tmp / "burst", with_angles=args.with_angles)
             d = burst["diagnostics"]
             print("burst of 5000 scans in %.1f s: RSS %.1f MB before, %.1f MB at its end, %.1f MB 10 s later "
-                  "(%s received, %s dropped); %s" % (burst["sent_s"], burst["before"], burst["peak"], burst["after"],
-                                                       d.get("scans received"), d.get("scans dropped"), load()))
+                  "(%s received, %s used, %s dropped, %s waiting); %s" % (
+                      burst["sent_s"], burst["before"], burst["peak"], burst["after"], d.get("scans received"),
+                      d.get("scans used"), d.get("scans dropped"), d.get("scans waiting for angles"), load()))
+        if args.skip_soak:
+            return 0
         (tmp / "soak").mkdir()
         soak = bench_accelerated(tmp / "soak", args.minutes, args.rate)
         d = soak["diagnostics"]

@@ -115,20 +115,26 @@ def hostile_bag(path, start):
     return messages
 
 
-def burst_bag(path, count, start, beams=455, with_angles=False):
+def burst_bag(path, count, start, beams=455, with_angles=None):
     """``count`` LaserScans stamped on the wall clock from ``start`` (spread over a second, so that all are on
-    the timeline), received back to back: rosbag play sends them as fast as it goes."""
+    the timeline), received 1 ms apart; ``with_angles`` "before" or "after" the scans: the servo's samples
+    over that second (after: everything held is projected at once)."""
+    def angles(received):
+        for k in range(75):     # the servo's samples over the whole burst and past its last beam
+            bag.write("servo/angle", angle_msg(start - 0.1 + k * 0.02, 0.3 * math.sin(k * 0.02)),
+                      rospy.Time.from_sec(received + k * 1e-3))
+
     with rosbag.Bag(str(path), "w") as bag:
-        if with_angles:     # the servo's samples for the whole second first: every scan can be projected
-            for k in range(60):
-                bag.write("servo/angle", angle_msg(start - 0.1 + k * 0.02, 0.3 * math.sin(k * 0.02)),
-                          rospy.Time.from_sec(0.5 + k * 1e-3))
+        if with_angles == "before":
+            angles(0.5)
         for k in range(count):
             t = start + k * (1.0 / count)
             scan = absurd_scan(t)
             scan.ranges = np.full(beams, 2.0, dtype=np.float32)
             scan.intensities = np.full(beams, 100.0, dtype=np.float32)
             bag.write("scan", scan, rospy.Time.from_sec(1.0 + k * 1e-3))
+        if with_angles == "after":      # then every scan held so far can be projected at once
+            angles(1.0 + count * 1e-3 + 0.01)
 
 
 def test_unstamped_publisher_wild_stamps_and_absurd_fields_stop_no_cloud(roscore, procs, tmp_path):
