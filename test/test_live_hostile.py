@@ -173,6 +173,11 @@ def test_unstamped_publisher_wild_stamps_and_absurd_fields_stop_no_cloud(roscore
     assert int(diagnostics["scans dropped: time_increment not finite or absurd"]) == 2
     assert int(diagnostics["scans dropped: scan_time not finite or absurd"]) == 1
     assert int(diagnostics["scans waiting for angles"]) < 30
+    # While the stranger publishes, the summary says so (WARN), clouds coming all the same.
+    summaries = [status.message for _, msg in read_recording(recording, "/diagnostics") for status in msg.status
+                 if status.name.startswith(node.strip("/") + ":")]
+    assert any("assembling; dropping implausible input (stamp: stamp zero or not finite)" in m
+               for m in summaries), summaries
     log = procs.log([p for p in procs.procs if p.name == "assembler"][0])
     assert "Traceback" not in log and "bad callback" not in log and "servo stopped" not in log, log[-3000:]
 

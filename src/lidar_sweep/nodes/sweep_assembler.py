@@ -136,6 +136,7 @@ class SweepAssemblerNode:
         self.passes_published = 0
         self.time_jumps = 0
         self.node_drops = {}         # scans dropped before the assembler, by reason
+        self._implausible_seen = {}  # drop counts at the last diagnostics report
         self.last_pass = None        # (index, start, end, points) of the newest published pass
         self.last_pass_cloud = None
         self.last_live_publish = -math.inf
@@ -355,6 +356,17 @@ class SweepAssemblerNode:
                 level, message = DiagnosticStatus.WARN, "no servo angles"
             elif not self.passes_published:
                 message = "waiting for the first sweep pass"
+            # Implausible input dropped since the last report (a stranger's publisher, a broken driver): said
+            # in the summary, so that it shows beside the clouds still coming.
+            implausible = dict(self.node_drops)
+            implausible.update(("stamp: " + k, v) for k, v in self.jumps.dropped.items())
+            implausible.update(("angle: " + k, v) for k, v in self.assembler.angle_filter.dropped.items())
+            recent = {k: v - self._implausible_seen.get(k, 0) for k, v in implausible.items()
+                      if v > self._implausible_seen.get(k, 0)}
+            self._implausible_seen = implausible
+            if recent and level == DiagnosticStatus.OK:
+                level = DiagnosticStatus.WARN
+                message = "%s; dropping implausible input (%s)" % (message, max(recent, key=recent.get))
             stat.summary(level, message)
             stat.add("scan rate (Hz)", "%.2f" % scan_hz)
             stat.add("angle rate (Hz)", "%.2f" % angle_hz)
