@@ -3,6 +3,11 @@
 The scene is one wall, the plane x = WALL_X in the sweep base frame, seen by a perpendicular mount
 (perpendicular: x = r·cos a·cos φ). With the right pairing of beams and angles every point lies on the wall,
 so any timing mistake shows as spread in x.
+
+``scene="box"`` instead: the inside of an axis-aligned box that is not centred on the sweep
+(truth_rays.BoxRoom), seen by any rig (``rig``: configuration keys), its ranges cast with truth_rays'
+independent formula. Cosine is even, so the wall alone cannot show a flipped servo direction or bearing
+sign; the box's walls at different distances on every side show it in x, y and z.
 """
 import math
 
@@ -10,12 +15,24 @@ import numpy as np
 import rosbag
 import rospy
 from sensor_msgs.msg import LaserScan
-from std_msgs.msg import Float32, UInt16
+from std_msgs.msg import Float32, Float64, UInt16
 
 from lidar_sweep.msg import ServoAngle
 
+from truth_rays import BoxRoom, TruthRig
+
 WALL_X = 2.0
 T0 = 1700000000.0
+BOX = BoxRoom()
+
+
+def truth_rig(rig=None):
+    """The TruthRig of configuration keys ``rig`` (degrees as in the keys; only the geometric ones)."""
+    rig = dict(rig or {})
+    return TruthRig(rig.get("mount", "perpendicular"), axis=rig.get("servo_axis"),
+                    direction=rig.get("servo_direction", 1), zero=math.radians(rig.get("servo_zero", 0.0)),
+                    rpy=[math.radians(v) for v in rig.get("mount_rpy", (0.0, 0.0, 0.0))],
+                    offset=rig.get("mount_xyz", (0.0, 0.0, 0.0)))
 
 
 def servo_angle(t, speed_deg=30.0, limit_deg=60.0):
@@ -32,10 +49,15 @@ def wall_ranges(bearings, phi):
 
 
 def write_wall_bag(path, duration=20.0, lag=0.0, scan_stamp="end", angle_type="servo", angle_rate=50.0,
-                   seed=0, angles_until=None, extra=None, compression="none"):
-    """Write a sweep recording of the wall. ``angle_type``: servo (ServoAngle, rad), uint16 (degrees 0–180,
-    90 at the centre, unstamped), float32 (degrees, unstamped). ``angles_until``: stop the angles there
-    (seconds after the start). ``extra(bag)`` may write more messages. Returns the number of scans."""
+                   seed=0, angles_until=None, extra=None, compression="none", scene="wall", rig=None,
+                   angle_units="deg"):
+    """Write a sweep recording of the wall (or of the box, ``scene="box"``, seen by the rig of configuration
+    keys ``rig``). ``angle_type``: servo (ServoAngle, rad), uint16 (degrees 0–180, 90 at the centre,
+    unstamped), float32 / float64 (unstamped, in ``angle_units`` deg or rad). ``angles_until``: stop the angles
+    there (seconds after the start). ``extra(bag)`` may write more messages. Returns the number of scans."""
+    if scene not in ("wall", "box"):
+        raise ValueError(scene)
+    truth = truth_rig(rig) if scene == "box" else None
     rng = np.random.default_rng(seed)
     events = []
     for k in range(int(duration * angle_rate)):
@@ -61,13 +83,17 @@ def write_wall_bag(path, duration=20.0, lag=0.0, scan_stamp="end", angle_type="s
                 elif angle_type == "uint16":
                     msg = UInt16(int(round(math.degrees(value) + 90)))
                 else:
-                    msg = Float32(math.degrees(value))
+                    number = math.degrees(value) if angle_units == "deg" else float(value)
+                    msg = Float32(number) if angle_type == "float32" else Float64(number)
                 bag.write("/servo/angle", msg, rospy.Time.from_sec(t + 0.002))
             else:
                 first, scan_time, count = data
                 times = first + np.arange(count) * scan_time / (count - 1)
                 bearings = np.arange(count) * 2 * math.pi / (count - 1)
-                ranges = wall_ranges(bearings, servo_angle(times - lag))
+                if truth is None:
+                    ranges = wall_ranges(bearings, servo_angle(times - lag))
+                else:
+                    ranges = BOX.ranges(*truth.rays(bearings, servo_angle(times - lag)))
                 scan = LaserScan()
                 scan.header.stamp = rospy.Time.from_sec(first + scan_time if scan_stamp == "end" else first)
                 scan.header.frame_id = "laser"

@@ -45,7 +45,11 @@ def roscore(tmp_path_factory):
 
 @pytest.fixture
 def real_bag():
-    """The real LD19 recording in ../shared/data; skips, saying why, when it is absent."""
+    """The real LD19 recording in ../shared/data; skips, saying why, when it is absent, except under CI=true
+    (CI always has the shared data, so a missing file there is a failure nobody would notice as a skip)."""
     if not REAL_BAG.is_file():
-        pytest.skip("real recording %s is absent (shared data not laid out beside the repository)" % REAL_BAG)
+        message = "real recording %s is absent (shared data not laid out beside the repository)" % REAL_BAG
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(message + "; CI=true, so this is a failure, not a skip")
+        pytest.skip(message)
     return REAL_BAG

@@ -10,7 +10,7 @@ import rosbag
 from lidar_sweep.cloud_io import read_cloud
 from lidar_sweep.rosmsg import msg_to_cloud
 
-from bagtools import WALL_X, write_wall_bag
+from bagtools import BOX, write_wall_bag
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -25,13 +25,27 @@ def run(*args, timeout=120):
 
 @pytest.fixture(scope="module")
 def wall_bag(tmp_path_factory):
-    path = tmp_path_factory.mktemp("b2c") / "wall.bag"
-    write_wall_bag.scans = write_wall_bag(str(path), duration=16.0, lag=0.03)
+    """16 s of the off-centre box room (walls at different distances on every side), perpendicular mount."""
+    path = tmp_path_factory.mktemp("b2c") / "box.bag"
+    write_wall_bag.scans = write_wall_bag(str(path), duration=16.0, lag=0.03, scene="box")
     return path
 
 
 def wall_rms(points):
-    return float(np.sqrt(np.mean((points[:, 0] - WALL_X) ** 2)))
+    """RMS distance of the points from the box's walls (all three coordinates count)."""
+    return float(np.sqrt(np.mean(BOX.distance(points) ** 2)))
+
+
+def assert_fills_the_box(points, tolerance=0.01):
+    """The cloud reaches each of the six walls where it is, not where a mirror image would put it."""
+    np.testing.assert_allclose(points.min(axis=0), BOX.low, atol=tolerance)
+    np.testing.assert_allclose(points.max(axis=0), BOX.high, atol=tolerance)
+    assert min(BOX.faces(points, tolerance)) > 0.003 * len(points)     # the far side -y is seen least
+
+
+def beams_in(path):
+    with rosbag.Bag(str(path)) as bag:
+        return sum(int(np.sum(np.isfinite(m.ranges))) for _, m, _ in bag.read_messages(topics=["/scan"]))
 
 
 def test_merged_ply_with_summary(wall_bag, tmp_path):
@@ -39,8 +53,10 @@ def test_merged_ply_with_summary(wall_bag, tmp_path):
     status, stdout, stderr = run(wall_bag, "-o", out, "--scan-stamp", "end", "--servo-lag", "0.03")
     assert status == 0, stderr
     cloud = read_cloud(str(out))
-    assert cloud.size > 20000
-    assert wall_rms(cloud.points) < 2e-3
+    # The box is closed and every scan has angles around it: every beam makes its point.
+    assert cloud.size == beams_in(wall_bag)
+    assert wall_rms(cloud.points) < 1e-3             # float32 angles and ranges: well under a millimetre
+    assert_fills_the_box(cloud.points)
     assert "scans: %d read, %d used, 0 dropped" % (write_wall_bag.scans, write_wall_bag.scans) in stdout
     assert "passes" in stdout and "time span" in stdout and "points: %d" % cloud.size in stdout
 
@@ -50,6 +66,21 @@ def test_stamp_convention_matters(wall_bag, tmp_path):
     status, _, stderr = run(wall_bag, "-o", out, "--scan-stamp", "start", "--servo-lag", "0.03")
     assert status == 0, stderr
     assert wall_rms(read_cloud(str(out)).points) > 5e-3      # a whole revolution off: visibly wrong
+
+
+@pytest.mark.parametrize("wrong", [
+    "servo_direction: -1",          # the sweep mirrored: y changes sign
+    "mount_rpy: [180, 0, 0]",       # the bearing sign flipped: z changes sign
+    "servo_zero: 2",                # 2 degrees about the axis
+])
+def test_the_recording_shows_a_sign_or_zero_error(wall_bag, tmp_path, wrong):
+    # The box is not centred on the sweep, so mirror images do not land on walls: the check is sign-sensitive.
+    config = tmp_path / "wrong.yaml"
+    config.write_text("mount: perpendicular\nservo_lag: 0.03\nscan_stamp: end\n%s\n" % wrong)
+    out = tmp_path / "wrong.ply"
+    status, _, stderr = run(wall_bag, "-o", out, "--config", config)
+    assert status == 0, stderr
+    assert wall_rms(read_cloud(str(out)).points) > 0.01      # ten times the right cloud's bound
 
 
 def test_per_sweep_bag_out_and_preview(wall_bag, tmp_path):
@@ -70,7 +101,7 @@ def test_per_sweep_bag_out_and_preview(wall_bag, tmp_path):
         from_file = read_cloud(str(tmp_path / files[i]), stamp=record.message.header.stamp.to_sec())
         assert from_bag.frame_id == "sweep_base"
         np.testing.assert_allclose(from_bag.points, from_file.points, atol=1e-5)
-        assert wall_rms(from_bag.points) < 2e-3
+        assert wall_rms(from_bag.points) < 1e-3
     assert preview.stat().st_size > 10000
     assert not [f for f in os.listdir(str(tmp_path)) if ".part" in f]
 
@@ -82,23 +113,25 @@ def test_config_file_and_flags(wall_bag, tmp_path):
     status, _, stderr = run(wall_bag, "-o", out, "--config", config)
     assert status == 0, stderr
     cloud = read_cloud(str(out))
-    assert np.linalg.norm(cloud.points, axis=1).max() <= 2.3 + 1e-5
-    assert wall_rms(cloud.points) < 2e-3
+    distances = np.linalg.norm(cloud.points, axis=1)
+    assert distances.max() <= 2.3 + 1e-5 and distances.max() > 2.25     # the cut is at range_max, not below
+    assert wall_rms(cloud.points) < 1e-3
 
 
 @pytest.mark.parametrize("angle_type", ["uint16", "float32"])
 def test_student_project_format(tmp_path, angle_type):
     bag = tmp_path / "student.bag"
-    write_wall_bag(str(bag), duration=12.0, angle_type=angle_type)
+    write_wall_bag(str(bag), duration=12.0, angle_type=angle_type, scene="box")
     out = tmp_path / "student.ply"
     extra = ["--servo-zero", "-90"] if angle_type == "uint16" else []
     status, stdout, stderr = run(bag, "-o", out, "--angle-units", "deg", "--scan-stamp", "end", *extra)
     assert status == 0, stderr
     assert "std_msgs/" in stdout and "in deg" in stdout
     cloud = read_cloud(str(out))
-    # Whole-degree angles stamped at receive time: within a few centimetres, not metres.
-    assert wall_rms(cloud.points) < (0.05 if angle_type == "uint16" else 0.01)
-    assert abs(np.median(cloud.points[:, 0]) - WALL_X) < 0.02
+    # Whole-degree angles (rounding: sigma 1/sqrt(12) deg, 2.4 mm RMS in this box) and float32 degrees
+    # stamped at receive time (0.6 mm): bounds at about 1.5 times what a correct reader gets.
+    assert wall_rms(cloud.points) < (0.004 if angle_type == "uint16" else 0.001)
+    assert_fills_the_box(cloud.points, tolerance=0.02)
 
 
 def test_angles_that_stop_mid_recording_are_counted(tmp_path):
@@ -251,12 +284,20 @@ def test_help():
 
 
 def test_python_module_entry_point_matches(wall_bag, tmp_path):
+    # The script run by the interpreter directly writes the same cloud as rosrun does, and prints nothing.
     out = tmp_path / "m.ply"
     result = subprocess.run([sys.executable, os.path.join(REPO, "scripts", "bag_to_cloud"), str(wall_bag), "-o",
-                             str(out), "--quiet", "--scan-stamp", "end"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
-    assert result.returncode == 0 and result.stdout == ""
-    assert out.exists()
+                             str(out), "--quiet", "--scan-stamp", "end", "--servo-lag", "0.03"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
+    assert result.returncode == 0 and result.stdout == "", result.stderr
+    reference = tmp_path / "r.ply"
+    status, _, stderr = run(wall_bag, "-o", reference, "--scan-stamp", "end", "--servo-lag", "0.03")
+    assert status == 0, stderr
+    mine, theirs = read_cloud(str(out)), read_cloud(str(reference))
+    assert mine.size == theirs.size == beams_in(wall_bag)
+    np.testing.assert_array_equal(mine.points, theirs.points)
+    np.testing.assert_array_equal(mine.intensity, theirs.intensity)
+    assert wall_rms(mine.points) < 1e-3
 
 
 def test_progress_bar_on_request(wall_bag, tmp_path):
