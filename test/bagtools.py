@@ -16,10 +16,9 @@ import rosbag
 import rospy
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float32, Float64, UInt16
+from truth_rays import BoxRoom, TruthRig
 
 from lidar_sweep.msg import ServoAngle
-
-from truth_rays import BoxRoom, TruthRig
 
 WALL_X = 2.0
 T0 = 1700000000.0

@@ -5,12 +5,11 @@ import math
 
 import numpy as np
 import pytest
+from truth_rays import BoxRoom, TruthRig
 
 from lidar_sweep.geometry import Mount
 from lidar_sweep.scene import load_scene
 from lidar_sweep.sim import LD19Model, RigSimulator, ServoModel
-
-from truth_rays import BoxRoom, TruthRig
 
 DEG = math.pi / 180.0
 RNG = np.random.default_rng(14)
