@@ -49,14 +49,23 @@ def wall_ranges(bearings, phi):
 
 def write_wall_bag(path, duration=20.0, lag=0.0, scan_stamp="end", angle_type="servo", angle_rate=50.0,
                    seed=0, angles_until=None, extra=None, compression="none", scene="wall", rig=None,
-                   angle_units="deg"):
+                   angle_units="deg", wiggle=None):
     """Write a sweep recording of the wall (or of the box, ``scene="box"``, seen by the rig of configuration
     keys ``rig``). ``angle_type``: servo (ServoAngle, rad), uint16 (degrees 0–180, 90 at the centre,
     unstamped), float32 / float64 (unstamped, in ``angle_units`` deg or rad). ``angles_until``: stop the angles
-    there (seconds after the start). ``extra(bag)`` may write more messages. Returns the number of scans."""
+    there (seconds after the start). ``wiggle``: (amplitude_deg, hz) of a sinusoid added to the sweep (the
+servo jerking back and forth on its way). ``extra(bag)`` may write more messages. Returns the number of
+scans."""
     if scene not in ("wall", "box"):
         raise ValueError(scene)
     truth = truth_rig(rig) if scene == "box" else None
+
+    def angle_at(t):
+        angle = servo_angle(t)
+        if wiggle is not None:
+            angle = angle + math.radians(wiggle[0]) * np.sin(2 * math.pi * wiggle[1] * (np.asarray(t) - T0))
+        return angle
+
     rng = np.random.default_rng(seed)
     events = []
     for k in range(int(duration * angle_rate)):
@@ -74,7 +83,7 @@ def write_wall_bag(path, duration=20.0, lag=0.0, scan_stamp="end", angle_type="s
     with rosbag.Bag(path, "w", compression=compression) as bag:
         for t, kind, data in events:
             if kind == "angle":
-                value = servo_angle(t)
+                value = float(angle_at(t))
                 if angle_type == "servo":
                     msg = ServoAngle()
                     msg.header.stamp = rospy.Time.from_sec(t)
@@ -90,9 +99,9 @@ def write_wall_bag(path, duration=20.0, lag=0.0, scan_stamp="end", angle_type="s
                 times = first + np.arange(count) * scan_time / (count - 1)
                 bearings = np.arange(count) * 2 * math.pi / (count - 1)
                 if truth is None:
-                    ranges = wall_ranges(bearings, servo_angle(times - lag))
+                    ranges = wall_ranges(bearings, angle_at(times - lag))
                 else:
-                    ranges = BOX.ranges(*truth.rays(bearings, servo_angle(times - lag)))
+                    ranges = BOX.ranges(*truth.rays(bearings, angle_at(times - lag)))
                 scan = LaserScan()
                 scan.header.stamp = rospy.Time.from_sec(first + scan_time if scan_stamp == "end" else first)
                 scan.header.frame_id = "laser"

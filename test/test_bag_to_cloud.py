@@ -134,6 +134,182 @@ def test_student_project_format(tmp_path, angle_type):
     assert_fills_the_box(cloud.points, tolerance=0.02)
 
 
+RIGS = {
+    "parallel": {"mount": "parallel"},
+    "nodding": {"mount": "parallel", "servo_axis": [0, 1, 0], "mount_xyz": [0.06, 0.0, 0.03],
+                "mount_rpy": [1.5, -2.0, 3.0]},
+    "perpendicular_offset": {"mount": "perpendicular", "servo_direction": -1, "servo_zero": 12.0,
+                             "mount_xyz": [0.04, -0.02, 0.01], "mount_rpy": [2.0, 3.0, -4.0]},
+}
+
+
+@pytest.mark.parametrize("name", sorted(RIGS))
+def test_other_rigs_against_the_box(tmp_path, name):
+    # The recording is cast by the independent formula (truth_rays) for this rig; bag_to_cloud, told the
+    # rig by --config, must put every beam back on the box's walls, in all three coordinates.
+    import yaml
+    bag = tmp_path / "rig.bag"
+    write_wall_bag(str(bag), duration=8.0, lag=0.02, scene="box", rig=RIGS[name])
+    config = tmp_path / "rig.yaml"
+    config.write_text(yaml.safe_dump(dict(RIGS[name], servo_lag=0.02, scan_stamp="end")))
+    out = tmp_path / "rig.ply"
+    status, stdout, stderr = run(bag, "-o", out, "--config", config)
+    assert status == 0, stderr
+    cloud = read_cloud(str(out))
+    assert cloud.size == beams_in(bag)
+    assert wall_rms(cloud.points) < 1e-3
+    np.testing.assert_allclose(cloud.points.min(axis=0), BOX.low, atol=0.01)
+    np.testing.assert_allclose(cloud.points.max(axis=0), BOX.high, atol=0.01)
+    assert "mount: %s" % RIGS[name]["mount"] in stdout
+
+
+@pytest.mark.parametrize("angle_type, units", [("float64", "deg"), ("float64", "rad"), ("float32", "rad")])
+def test_float_angles_in_degrees_and_radians(tmp_path, angle_type, units):
+    bag = tmp_path / "float.bag"
+    write_wall_bag(str(bag), duration=8.0, angle_type=angle_type, angle_units=units, scene="box")
+    out = tmp_path / "float.ply"
+    status, stdout, stderr = run(bag, "-o", out, "--angle-units", units, "--scan-stamp", "end")
+    assert status == 0, stderr
+    assert "std_msgs/%s" % angle_type.capitalize() in stdout and "in %s" % units in stdout
+    cloud = read_cloud(str(out))
+    # Unstamped angles take the receive time (2 ms late here): 0.6 mm RMS; the bound is 1.5 times that.
+    assert wall_rms(cloud.points) < 1e-3
+    assert_fills_the_box(cloud.points, tolerance=0.02)
+    # The other unit is visibly wrong, so the units were really applied.
+    other = "deg" if units == "rad" else "rad"
+    status, _, stderr = run(bag, "-o", tmp_path / "other.ply", "--angle-units", other, "--scan-stamp", "end")
+    assert status == 0, stderr
+    assert wall_rms(read_cloud(str(tmp_path / "other.ply")).points) > 0.05
+
+
+def test_voxels_merge_across_passes(wall_bag, tmp_path):
+    size = 0.047        # no wall of the noise-free box on a voxel boundary (where float32 rounding decides)
+    full_path, voxel_path = tmp_path / "full.ply", tmp_path / "voxels.ply"
+    status, _, stderr = run(wall_bag, "-o", full_path, "--scan-stamp", "end", "--servo-lag", "0.03")
+    assert status == 0, stderr
+    status, stdout, stderr = run(wall_bag, "-o", voxel_path, "--scan-stamp", "end", "--servo-lag", "0.03",
+                                 "--voxel", str(size))
+    assert status == 0, stderr
+    full, voxels = read_cloud(str(full_path)), read_cloud(str(voxel_path))
+    assert "points: %d after %.3f m voxels" % (voxels.size, size) in stdout
+    # One point per occupied voxel of the whole recording: the passes (which see the same walls) are merged,
+    # not concatenated, so no two points share a voxel and the count is that of the full cloud's voxels.
+    occupied = np.unique(np.floor(full.points / size).astype(np.int64), axis=0)
+    cells = np.unique(np.floor(voxels.points / size).astype(np.int64), axis=0)
+    assert len(cells) == voxels.size
+    assert abs(voxels.size - len(occupied)) <= 0.005 * len(occupied)
+    assert voxels.size < 0.2 * full.size
+    # Centroids of points on a wall lie on that wall (voxels straddling an edge of the box excepted).
+    assert np.median(BOX.distance(voxels.points)) < 1e-3
+    assert np.percentile(BOX.distance(voxels.points), 90) < 0.5 * size
+    # Each voxel's point lies near the centroid of the full cloud's points in it. (Not exactly at it: each
+    # pass is reduced to its voxels' centroids first and the merged voxel is the unweighted mean of the passes'
+    # centroids, which differs by up to a few mm here; reported in issue 14's notes.)
+    keys_full = [tuple(k) for k in np.floor(full.points / size).astype(np.int64)]
+    sample = {tuple(k): i for i, k in enumerate(np.floor(voxels.points / size).astype(np.int64)[::97])}
+    sums = {k: [np.zeros(3), 0] for k in sample}
+    for point, key in zip(full.points, keys_full):
+        if key in sums:
+            sums[key][0] += point
+            sums[key][1] += 1
+    errors = np.array([np.linalg.norm(voxels.points[i * 97] - sums[key][0] / sums[key][1])
+                       for key, i in sample.items()])
+    assert np.median(errors) < 1e-4 and errors.max() < 0.25 * size, np.sort(errors)[-10:]
+
+
+def passes_written(bag, tmp_path, hysteresis):
+    config = tmp_path / ("h%g.yaml" % hysteresis)
+    config.write_text("mount: perpendicular\nscan_stamp: end\nreversal_hysteresis: %g\n" % hysteresis)
+    out = tmp_path / ("h%g" % hysteresis) / "pass.ply"
+    out.parent.mkdir()
+    status, stdout, stderr = run(bag, "-o", out, "--config", config, "--per-sweep")
+    assert status == 0, stderr
+    return len(os.listdir(str(out.parent))), stdout
+
+
+def test_reversal_hysteresis(tmp_path):
+    # The sweep jerks back by up to 3.6 deg three times a second on its way (a wiggle of 4 deg at 3 Hz).
+    bag = tmp_path / "wiggle.bag"
+    write_wall_bag(str(bag), duration=16.0, scene="box", wiggle=(4.0, 3.0))
+    # With the default 2 deg every jerk counts as a reversal; with 6 deg only the real ones at +-60 deg do.
+    jerky, _ = passes_written(bag, tmp_path, 2.0)
+    real, stdout = passes_written(bag, tmp_path, 6.0)
+    assert real == 5, stdout
+    assert jerky > 30
+
+
+def test_summary_counts_beams_without_a_point_by_reason(wall_bag, tmp_path):
+    config = tmp_path / "cut.yaml"
+    config.write_text("mount: perpendicular\nscan_stamp: end\nservo_lag: 0.03\nrange_max: 2.3\n"
+                      "keep_bearings: [[-80, 80]]\n")
+    status, stdout, stderr = run(wall_bag, "-o", tmp_path / "cut.ply", "--config", config)
+    assert status == 0, stderr
+    total = too_far = outside = 0
+    with rosbag.Bag(str(wall_bag)) as bag:
+        for _, scan, _ in bag.read_messages(topics=["/scan"]):
+            ranges = np.asarray(scan.ranges, dtype=np.float64)
+            bearings = np.degrees(scan.angle_min + np.arange(ranges.size) * scan.angle_increment)
+            valid = ranges <= 2.3
+            inside = (bearings <= 80) | (bearings >= 280)
+            total += ranges.size
+            too_far += int(np.sum(~valid))
+            outside += int(np.sum(valid & ~inside))
+    used = total - too_far - outside
+    assert "beams: %d, %d made points; without a point: invalid range: %d, outside bearing windows: %d" % (
+        total, used, too_far, outside) in stdout, stdout
+    assert read_cloud(str(tmp_path / "cut.ply")).size == used
+
+
+def test_preview_is_drawn_from_above_without_the_ceiling(wall_bag, tmp_path):
+    import open3d as o3d
+    preview = tmp_path / "box.png"
+    status, _, stderr = run(wall_bag, "-o", tmp_path / "box.ply", "--scan-stamp", "end", "--servo-lag", "0.03",
+                            "--preview", preview)
+    assert status == 0, stderr
+    image = np.asarray(o3d.io.read_image(str(preview))).astype(np.float64)[:, :, :3] / 255.0
+    assert image.shape == (960, 1280, 3)
+    drawn = np.any(image < 0.97, axis=2)
+    # The height ramp runs from blue (lowest) to red (highest points left). With the ceiling (z = 1.7) in the
+    # picture, seen from above it would cover the room in red (14 % of the drawn pixels when the cut is off);
+    # without it the floor shows blue (18 %) and red only at the tops of the walls (2 %).
+    blue = np.linalg.norm(image - [0.15, 0.25, 0.85], axis=2) < 0.12
+    red = np.linalg.norm(image - [0.9, 0.15, 0.1], axis=2) < 0.12
+    assert drawn.mean() > 0.05
+    assert blue.sum() > 0.14 * drawn.sum()
+    assert red.sum() < 0.05 * drawn.sum()
+    # Looking down at the room: the floor fills the lower part of the picture, the walls' tops the upper.
+    rows = np.broadcast_to(np.arange(image.shape[0])[:, None], drawn.shape)
+    assert rows[blue].mean() > rows[red].mean() + 100
+
+
+def peak_rss_mib(*args):
+    """Peak resident memory (MiB) of bag_to_cloud with ``args``, measured in a fresh parent process."""
+    code = ("import resource, subprocess, sys\n"
+            "status = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL).returncode\n"
+            "print(status, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n")
+    result = subprocess.run([sys.executable, "-c", code, "rosrun", "lidar_sweep", "bag_to_cloud"]
+                            + [str(a) for a in args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            universal_newlines=True, timeout=300)
+    status, kib = result.stdout.split()
+    assert status == "0", result.stderr
+    return int(kib) / 1024.0
+
+
+def test_memory_follows_the_output_not_the_recording(tmp_path):
+    # 20 s and 200 s of the box (82 k and 910 k points). Kept whole, the long one's points cost about 70 MiB
+    # more; with voxels both outputs have the same size, and so must the peak memory (Open3D's 200 MiB aside).
+    short, long = tmp_path / "short.bag", tmp_path / "long.bag"
+    write_wall_bag(str(short), duration=20.0, scene="box")
+    write_wall_bag(str(long), duration=200.0, scene="box")
+    out = tmp_path / "out.ply"
+    voxel_short = peak_rss_mib(short, "-o", out, "--scan-stamp", "end", "--voxel", "0.1")
+    voxel_long = peak_rss_mib(long, "-o", out, "--scan-stamp", "end", "--voxel", "0.1")
+    all_short = peak_rss_mib(short, "-o", out, "--scan-stamp", "end")
+    all_long = peak_rss_mib(long, "-o", out, "--scan-stamp", "end")
+    assert all_long > all_short + 40, (all_short, all_long)          # the measurement sees kept points
+    assert voxel_long < voxel_short + 15, (voxel_short, voxel_long)  # and voxels do not keep them
+
+
 def test_angles_that_stop_mid_recording_are_counted(tmp_path):
     bag = tmp_path / "stops.bag"
     write_wall_bag(str(bag), duration=12.0, angles_until=6.0)
