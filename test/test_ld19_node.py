@@ -168,6 +168,13 @@ class Rig:
         return codes
 
 
+def assert_recording_since(rig, since, timeout=3.0):
+    """The recorder is alive and has recorded diagnostics (1 Hz) from after ``since``: so a check that nothing
+    was published since then means something (a dead recorder records nothing at all)."""
+    assert rig.recorder.poll() is None, (rig.tmp / "recorder.err").read_text()
+    assert wait_for(lambda: [d for d in rig.diagnostics() if d["recv"] > since], timeout), rig.diagnostics()[-3:]
+
+
 @pytest.fixture
 def rig(roscore, tmp_path, request):
     r = Rig(tmp_path, "/" + request.node.name.replace("[", "_").replace("]", "").replace("-", "_"))
@@ -226,6 +233,21 @@ def test_fixed_bins_sensor_order_and_crop_windows(rig):
         ok = ~np.isnan(s.ranges) & (s.ranges > 0)
         assert np.max(angle_err[ok]) < 0.25 + ANGLE_TOL and np.max(time_err[ok]) < 0.002
         assert np.all(s.ranges[ok] <= truth.ranges[best][ok] + 0.3)  # nearest of the beams near the bin centre
+        # Two-sided: each bin's range is one of the ranges measured inside it (0.5 deg wide, packet angles to
+        # 0.01 deg), and none of its beams measured nearer.
+        revolution = (truth.times > s.stamp - 0.01) & (truth.times < s.stamp + 0.11)
+        times, theta, measured = truth.times[revolution], truth.theta[revolution], truth.ranges[revolution]
+        centres, bin_times = np.mod(-np.degrees(s.beam_angles()), 360.0), s.beam_times()
+        checked = 0
+        for j in np.flatnonzero(ok):
+            offset = np.abs((theta - centres[j] + 180.0) % 360.0 - 180.0)
+            now = np.abs(times - bin_times[j]) < 0.002
+            inside = measured[(offset <= 0.27) & now & (measured > 0)]
+            core = measured[(offset <= 0.23) & now & (measured > 0)]
+            assert inside.size and np.min(np.abs(inside - s.ranges[j])) <= RANGE_TOL, (j, s.ranges[j], inside)
+            assert not np.any(core < s.ranges[j] - RANGE_TOL), (j, s.ranges[j], core)
+            checked += 1
+        assert checked > 350          # ~455 beams into 680 uncropped bins
 
 
 def test_unplug_and_replug_recovers_without_stale_scans(rig):
@@ -242,6 +264,7 @@ def test_unplug_and_replug_recovers_without_stale_scans(rig):
     time.sleep(1.0)
     assert rig.node.poll() is None
     t_replug = time.time()
+    assert_recording_since(rig, t_unplug + 0.3)
     during = [s for s in rig.scans() if s.recv > t_unplug + 0.3]
     assert not during                                    # nothing published while unplugged
     rig.port.plug()
@@ -273,6 +296,7 @@ def test_random_bytes_publish_nothing_then_real_data_does(rig):
         stop_noise.set()
         thread.join(5)
     assert warned, rig.diagnostics()[-3:]
+    assert_recording_since(rig, warned[-1]["recv"])
     assert rig.node.poll() is None and not rig.scans()
     # The same node, port and recorder publish as soon as the bytes are an LD19's.
     rig.emit(stream.synthetic_revolutions(time.time() + 0.2, duration=3.0, seed=6))
@@ -404,6 +428,7 @@ def test_device_falling_silent_is_reported_and_recovers(rig):
     silent = wait_for(lambda: [d for d in rig.diagnostics() if "silent" in d["message"] and d["level"] == 2], 6.0)
     assert silent, rig.diagnostics()[-3:]
     assert wait_for(lambda: "reopening the port" in rig.node_log(), 6.0)  # 3 s without a byte
+    assert_recording_since(rig, t_silent + 0.3)
     assert not [s for s in rig.scans() if s.recv > t_silent + 0.3]
     t_back = time.time()
     revs = list(stream.synthetic_revolutions(t_back + 0.2, duration=3.0, seed=9))
@@ -412,3 +437,63 @@ def test_device_falling_silent_is_reported_and_recovers(rig):
     assert back and all(s.stamp > t_back for s in back), rig.node_log()
     check_native_scans(back, Truth(revs), time_tol=0.002)
     assert rig.node.poll() is None and "Traceback" not in rig.node_log()
+
+
+def log_times(log, text):
+    """Wall times of the node's log lines containing ``text`` (rospy: "[LEVEL] [seconds]: message")."""
+    import re
+    return [float(m.group(1)) for line in log.splitlines() if text in line
+            for m in [re.search(r"\[(\d+\.\d+)\]", line)] if m]
+
+
+def test_reconnect_backoff_doubles_up_to_reconnect_max(rig):
+    # No device: the node tries to open the port after waits of 0.5, 1, 2, 2, 2 ... s (doubling, capped by
+    # reconnect_max = 2), i.e. at 0, 0.5, 1.5, 3.5, 5.5, 7.5, 9.5 s after its first try. The device appears
+    # at 7.7 s: the next try, at 9.5 s, opens it (without backoff it would open at once; uncapped, at 15.5 s).
+    rig.port.unplug()
+    rig.start_node("_reconnect_max:=2.0")
+    assert wait_for(lambda: log_times(rig.node_log(), "cannot open LD19 port"), 15.0), rig.node_log()
+    first_try = log_times(rig.node_log(), "cannot open LD19 port")[0]
+    time.sleep(max(first_try + 7.7 - time.time(), 0.0))
+    assert not log_times(rig.node_log(), "opened LD19 port")
+    rig.port.plug()
+    assert wait_for(lambda: log_times(rig.node_log(), "opened LD19 port"), 10.0), rig.node_log()
+    opened = log_times(rig.node_log(), "opened LD19 port")[0] - first_try
+    assert 9.5 - 0.1 < opened < 9.5 + 0.5, opened
+    assert rig.node.poll() is None and "Traceback" not in rig.node_log()
+
+
+def test_ld19_launch_and_the_simulated_stream_on_a_link(roscore, tmp_path):
+    # What the README tells a user without hardware: python3 -m lidar_sweep.ld19_stream --scene room --link L,
+    # then roslaunch lidar_sweep ld19.launch port:=L (here with bins:=720). Scans come out on /scan, 720 bins,
+    # with the simulated room's ranges.
+    rig = Rig(tmp_path, "")
+    link = tmp_path / "ttySim"
+    procs = []
+    try:
+        env = dict(os.environ)
+        stream_proc = subprocess.Popen([sys.executable, "-m", "lidar_sweep.ld19_stream", "--scene", "room", "--link",
+                                        str(link), "--duration", "8", "--seed", "3"], stdout=subprocess.PIPE,
+                                       stderr=subprocess.PIPE, universal_newlines=True, start_new_session=True)
+        procs.append(stream_proc)
+        assert wait_for(lambda: os.path.islink(str(link)), 10.0)
+        launch = subprocess.Popen(["roslaunch", "--wait", "lidar_sweep", "ld19.launch", "port:=%s" % link,
+                                   "bins:=720", "frame_id:=ld19_sim"], stdout=open(str(tmp_path / "launch.out"), "w"),
+                                  stderr=subprocess.STDOUT, start_new_session=True, env=env)
+        procs.append(launch)
+        assert wait_for(lambda: len(rig.scans()) >= 15, 25.0), (tmp_path / "launch.out").read_text()
+        scans = rig.scans()
+        for s in scans:
+            assert s.frame_id == "ld19_sim" and len(s.ranges) == 720
+            assert s.angle_increment == pytest.approx(2 * np.pi / 720)
+            finite = np.isfinite(s.ranges) & (s.ranges > 0)
+            # The room's walls, floor and ceiling, as the perpendicular rig sees them: 0.2 .. 12 m, most bins lit.
+            assert finite.mean() > 0.5 and s.ranges[finite].min() > 0.2 and s.ranges[finite].max() < 12.0
+        stream_proc.wait(20)
+        assert stream_proc.returncode == 0, stream_proc.stderr.read()
+        assert "LD19 stream on %s" % link in stream_proc.stderr.read()
+        assert not os.path.lexists(str(link))                  # the link is removed when the stream ends
+    finally:
+        for proc in procs:
+            stop(proc)
+        rig.close()

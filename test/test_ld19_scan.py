@@ -128,6 +128,8 @@ def test_direction_convention_obstacle_on_the_right():
         assert scans
         for scan in scans:
             near = scan.ranges < 2.0
+            # The object spans 10 deg: about 12 of the ~450 beams (the check below must not pass on none).
+            assert 10 <= np.count_nonzero(near) <= 14, np.count_nonzero(near)
             bearings = np.degrees(scan.beam_angles()[near])
             assert np.all((bearings > 264.9) & (bearings < 275.1))
             y = scan.ranges[near] * np.sin(scan.beam_angles()[near])
