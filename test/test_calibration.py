@@ -57,20 +57,20 @@ def test_cli_estimates_lag_offset_and_tilt(perpendicular):
     text = perpendicular["out"].read_text()
     calibrated = configuration.validate(yaml.safe_load(text))     # loads unchanged
     assert calibrated["mount"] == "perpendicular" and calibrated["scan_stamp"] == "end"
-    assert abs(calibrated["servo_lag"] - truth["servo_lag"]) < 2e-3
+    # README: lag errors within 0.21 ms measured (60 s recordings; goal 2 ms), offsets within 3 mm, tilt
+    # within 0.2 deg. This 20 s recording: the lag to 1.5 times the measured figure, the rest to the goals.
+    assert abs(calibrated["servo_lag"] - truth["servo_lag"]) < 1.5 * 0.21e-3
     true_mount, mount = mount_from_config(truth), mount_from_config(calibrated)
-    # Perpendicular: offset_radial is x, offset_normal is y (the offset along the vertical axis is gauge). A
-    # 20 s recording may leave offset_normal unconstrained: then the tool must say so and keep the start.
+    # Perpendicular: offset_radial is x, offset_normal is y; both are across the servo axis, so the physics
+    # lets the walls show them (the bench finds both within 0.74 mm): neither may be left out as "not
+    # observable" (which would keep the start, 0, and pass a 10 mm error). Along the vertical axis is gauge.
     stderr = perpendicular["result"].stderr
-    for axis, name in ((0, "in the scan plane"), (1, "along the scan plane's normal")):
-        if "offset across the axis, %s is not observable" % name in stderr:
-            assert axis == 1 and mount.offset[axis] == 0.0, stderr
-        else:
-            assert abs(mount.offset[axis] - true_mount.offset[axis]) < 4e-3, (mount.offset, stderr)
+    assert "not observable" not in stderr, stderr
+    np.testing.assert_allclose(mount.offset[:2], true_mount.offset[:2], atol=3e-3, err_msg=stderr)
     # Tilt: the rotation between estimated and true R_m, leaving out the part about the axis (gauge).
     relative = mount.rotation @ true_mount.rotation.T
     tilt = math.degrees(math.hypot(relative[2, 1] - relative[1, 2], relative[0, 2] - relative[2, 0]) / 2)
-    assert tilt < 0.25
+    assert tilt < 0.2
     # The report: each estimate with an uncertainty, the consistency and planarity before and after.
     stdout = perpendicular["result"].stdout
     assert "lag" in stdout and "+/-" in stdout
@@ -85,9 +85,22 @@ def test_consistency_improves_and_is_reported(perpendicular):
 
 
 def test_bag_to_cloud_loads_the_calibration(perpendicular):
-    cloud = perpendicular["folder"] / "cloud.ply"
-    run("bag_to_cloud", perpendicular["bag"], "--config", perpendicular["out"], "-o", cloud)
-    assert cloud.stat().st_size > 1000
+    # The calibrated cloud is as close to the room as the cloud made with the true rig (README: within 5 %;
+    # measured within 0.4 %), and that one is at the published noise floor (8.1 mm, bound 1.5 times it).
+    from lidar_sweep.cloud_io import read_cloud
+    from lidar_sweep.scene import load_scene, surface_error
+    folder = perpendicular["folder"]
+    true_config = folder / "true_config.yaml"
+    true_config.write_text(yaml.safe_dump(perpendicular["truth"]["config"]))
+    scene = load_scene("room")
+    errors = {}
+    for name, config in (("calibrated", perpendicular["out"]), ("true", true_config)):
+        cloud = folder / ("cloud_%s.ply" % name)
+        run("bag_to_cloud", perpendicular["bag"], "--config", config, "-o", cloud)
+        errors[name] = surface_error(scene, read_cloud(str(cloud)).points)
+    assert errors["true"]["rms"] < 1.5 * 0.0081, errors
+    assert errors["calibrated"]["rms"] <= 1.05 * errors["true"]["rms"], errors
+    assert errors["calibrated"]["p95"] <= 1.05 * errors["true"]["p95"], errors
 
 
 def test_too_short_recording_warns_and_keeps_the_lag(tmp_path):
@@ -127,9 +140,10 @@ def test_parallel_mount_zero_from_level_floor(tmp_path):
                  "--estimate", "tilt", "--lag-range", "0", "0.2", "--servo-zero-from", "level-floor", "-o", out)
     calibrated = configuration.validate(yaml.safe_load(out.read_text()))
     assert calibrated["mount"] == "parallel"
-    assert abs(calibrated["servo_lag"] - 0.03) < 2e-3
-    assert abs(calibrated["servo_zero"] - 2.0) < 0.3, result.stdout
-    assert abs(calibrated["mount_rpy"][1] - 0.8) < 0.25
+    # Lag to 1.5 times the README's measured 0.21 ms; the zero and the tilt to its 0.2 deg goal.
+    assert abs(calibrated["servo_lag"] - 0.03) < 1.5 * 0.21e-3, result.stdout
+    assert abs(calibrated["servo_zero"] - 2.0) < 0.2, result.stdout
+    assert abs(calibrated["mount_rpy"][1] - 0.8) < 0.2, result.stdout
 
 
 @pytest.mark.parametrize("arguments, message", [
@@ -184,5 +198,6 @@ def test_student_recording_zero_from_sweep_centre(tmp_path):
         "--lag-range", "0", "0.2", "--servo-zero-from", "sweep-centre", "-o", out)
     calibrated = configuration.validate(yaml.safe_load(out.read_text()))
     assert calibrated["angle_units"] == "deg"
-    assert calibrated["servo_zero"] == pytest.approx(-90.0, abs=0.5)
-    assert abs(calibrated["servo_lag"] - truth["config"]["servo_lag"]) < 3e-3
+    assert calibrated["servo_zero"] == pytest.approx(-90.0, abs=0.2)
+    # Whole-degree angles stamped on receipt: the README's 2 ms goal (measured here 1.4 ms).
+    assert abs(calibrated["servo_lag"] - truth["config"]["servo_lag"]) < 2e-3

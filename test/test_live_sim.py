@@ -103,7 +103,10 @@ def test_simulated_clouds_match_the_truth_as_well_as_offline(live_run):
     offline_error = surface_error(scene, np.concatenate([c.points for c in offline]))
     assert live_error["rms"] <= 1.2 * offline_error["rms"] + 0.001, (live_error, offline_error)
     assert live_error["p95"] <= 1.2 * offline_error["p95"] + 0.002, (live_error, offline_error)
-    assert live_error["rms"] < 0.03
+    # The published figure (README, bench_offline: perpendicular, per beam, true lag) is 8.1 / 16.5 mm at every
+    # speed; the bound is 1.5 times that.
+    assert live_error["rms"] < 1.5 * 0.0081 and live_error["p95"] < 1.5 * 0.0165, (live_error, offline_error)
+    assert offline_error["rms"] < 1.5 * 0.0081 and offline_error["p95"] < 1.5 * 0.0165, offline_error
     # Per pass too: no pass is bad (a timing slip shows as one smeared pass).
     for cloud in live:
         assert surface_error(scene, cloud.points)["p95"] <= 1.5 * offline_error["p95"] + 0.003
