@@ -131,6 +131,7 @@ class SweepAssemblerNode:
         self.pass_seconds = []       # per-pass publishing time (s)
         self.latencies = []          # pass's last beam to its cloud published (s, ROS clock)
         self.passes_published = 0
+        self.restarted_at = -math.inf   # scan time of the last max_pass_time restart: opens the next pass
         self.time_jumps = 0
         self.stale_after_jump = 0    # messages of the old timeline dropped just after a jump
         self.node_drops = {}         # scans dropped before the assembler, by reason
@@ -205,8 +206,10 @@ class SweepAssemblerNode:
         if not passes and self._pass_too_long():
             self.rospy.logwarn("sweep pass open for more than %.0f s (servo stopped?): publishing it and "
                                "starting over", self.params.max_pass_time)
+            restarted_at = self.assembler.newest_scan_end
             passes = self.assembler.process(final=True)
             self.assembler.reset()
+            self.restarted_at = restarted_at
         for sweep_pass in passes:
             started = time.perf_counter()
             self._publish_pass(sweep_pass)
@@ -224,6 +227,8 @@ class SweepAssemblerNode:
 
     def _pass_too_long(self):
         opened = self.assembler.unpublished_since()
+        if not math.isfinite(opened):
+            opened = self.restarted_at   # a pass begun by a restart has no reversal (the servo still stands)
         newest = self.assembler.newest_scan_end
         return math.isfinite(opened) and newest - opened > self.params.max_pass_time
 
@@ -310,6 +315,7 @@ class SweepAssemblerNode:
         self.rospy.logwarn("time jumped backwards (a %s stamped %.3f, more than %.3f s before the newest): "
                            "clearing the sweep state and going on", topic, stamp, self.jumps.threshold)
         self.assembler.reset()
+        self.restarted_at = -math.inf
         if self.rolling is not None:
             self.rolling.clear()
         self.last_pass_cloud = None
