@@ -49,18 +49,22 @@ def wall_ranges(bearings, phi):
 
 def write_wall_bag(path, duration=20.0, lag=0.0, scan_stamp="end", angle_type="servo", angle_rate=50.0,
                    seed=0, angles_until=None, extra=None, compression="none", scene="wall", rig=None,
-                   angle_units="deg", wiggle=None):
+                   angle_units="deg", wiggle=None, hold_from=None, receive_delay=None):
     """Write a sweep recording of the wall (or of the box, ``scene="box"``, seen by the rig of configuration
     keys ``rig``). ``angle_type``: servo (ServoAngle, rad), uint16 (degrees 0–180, 90 at the centre,
     unstamped), float32 / float64 (unstamped, in ``angle_units`` deg or rad). ``angles_until``: stop the angles
     there (seconds after the start). ``wiggle``: (amplitude_deg, hz) of a sinusoid added to the sweep (the
-servo jerking back and forth on its way). ``extra(bag)`` may write more messages. Returns the number of
+servo jerking back and forth on its way). ``hold_from``: the servo stops there (seconds after the start) and
+stays. ``receive_delay(t_start)``: seconds after its end a scan is received (default 1 ms; more makes scans
+arrive out of order). ``extra(bag)`` may write more messages. Returns the number of
 scans."""
     if scene not in ("wall", "box"):
         raise ValueError(scene)
     truth = truth_rig(rig) if scene == "box" else None
 
     def angle_at(t):
+        if hold_from is not None:
+            t = np.minimum(t, T0 + hold_from)
         angle = servo_angle(t)
         if wiggle is not None:
             angle = angle + math.radians(wiggle[0]) * np.sin(2 * math.pi * wiggle[1] * (np.asarray(t) - T0))
@@ -112,7 +116,8 @@ scans."""
                 scan.range_min, scan.range_max = 0.02, 12.0
                 scan.ranges = ranges.astype(np.float32)
                 scan.intensities = np.full(count, 100.0, dtype=np.float32)
-                bag.write("/scan", scan, rospy.Time.from_sec(first + scan_time + 0.001))
+                delay = 0.001 if receive_delay is None else receive_delay(first - T0)
+                bag.write("/scan", scan, rospy.Time.from_sec(first + scan_time + delay))
         if extra is not None:
             extra(bag)
     return scans

@@ -96,8 +96,8 @@ def sorted_points(cloud):
 
 
 def test_replayed_bag_gives_the_same_points_as_bag_to_cloud(roscore, sim_time, procs, tmp_path):
-    bag = tmp_path / "wall.bag"
-    scans = bagtools.write_wall_bag(str(bag), duration=18.0, lag=LAG, scan_stamp="end")
+    bag = tmp_path / "box.bag"
+    scans = bagtools.write_wall_bag(str(bag), duration=18.0, lag=LAG, scan_stamp="end", scene="box")
     offline = tmp_path / "offline.bag"
     result = subprocess.run([PY, str(REPO / "scripts" / "bag_to_cloud"), str(bag), "-o", str(tmp_path / "all.ply"),
                              "--bag-out", str(offline), "--scan-stamp", "end", "--servo-lag", str(LAG), "--quiet"],
@@ -121,8 +121,11 @@ def test_replayed_bag_gives_the_same_points_as_bag_to_cloud(roscore, sim_time, p
         np.testing.assert_allclose(got_t, want_t, atol=2e-6)     # float32 t after the stamp
         np.testing.assert_allclose(got_p, want_p, atol=1e-5)
         assert got.frame_id == "sweep_base"
-    # The points are right, not just equal: they lie on the wall.
-    assert np.abs(np.concatenate([c.points[:, 0] for c in live]) - bagtools.WALL_X).max() < 0.01
+    # The points are right, not just equal: they lie on the off-centre box's walls, in x, y and z.
+    points = np.concatenate([c.points for c in live])
+    assert bagtools.BOX.distance(points).max() < 2e-3
+    np.testing.assert_allclose(points.min(axis=0), bagtools.BOX.low, atol=0.01)
+    np.testing.assert_allclose(points.max(axis=0), bagtools.BOX.high, atol=0.01)
     diagnostics = diagnostics_values(recording, node)
     assert int(diagnostics["passes published"]) == len(live)
     assert int(diagnostics["scans dropped"]) == 0
