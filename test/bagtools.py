@@ -49,15 +49,15 @@ def wall_ranges(bearings, phi):
 
 def write_wall_bag(path, duration=20.0, lag=0.0, scan_stamp="end", angle_type="servo", angle_rate=50.0,
                    seed=0, angles_until=None, extra=None, compression="none", scene="wall", rig=None,
-                   angle_units="deg", wiggle=None, hold_from=None, receive_delay=None):
+                   angle_units="deg", wiggle=None, hold_from=None, receive_delay=None, ranges_of=None):
     """Write a sweep recording of the wall (or of the box, ``scene="box"``, seen by the rig of configuration
     keys ``rig``). ``angle_type``: servo (ServoAngle, rad), uint16 (degrees 0–180, 90 at the centre,
     unstamped), float32 / float64 (unstamped, in ``angle_units`` deg or rad). ``angles_until``: stop the angles
     there (seconds after the start). ``wiggle``: (amplitude_deg, hz) of a sinusoid added to the sweep (the
-servo jerking back and forth on its way). ``hold_from``: the servo stops there (seconds after the start) and
-stays. ``receive_delay(t_start)``: seconds after its end a scan is received (default 1 ms; more makes scans
-arrive out of order). ``extra(bag)`` may write more messages. Returns the number of
-scans."""
+    servo jerking back and forth on its way). ``hold_from``: the servo stops there (seconds after the start)
+    and stays. ``receive_delay(t_start)``: seconds after its end a scan is received (default 1 ms; more makes
+    scans arrive out of order). ``extra(bag)`` may write more messages. ``ranges_of(bearings, phi, times)``
+    replaces the scene's ranges (a rig that moves). Returns the number of scans."""
     if scene not in ("wall", "box"):
         raise ValueError(scene)
     truth = truth_rig(rig) if scene == "box" else None
@@ -102,10 +102,13 @@ scans."""
                 first, scan_time, count = data
                 times = first + np.arange(count) * scan_time / (count - 1)
                 bearings = np.arange(count) * 2 * math.pi / (count - 1)
-                if truth is None:
-                    ranges = wall_ranges(bearings, angle_at(times - lag))
+                phi = angle_at(times - lag)
+                if ranges_of is not None:
+                    ranges = ranges_of(bearings, phi, times)
+                elif truth is None:
+                    ranges = wall_ranges(bearings, phi)
                 else:
-                    ranges = BOX.ranges(*truth.rays(bearings, angle_at(times - lag)))
+                    ranges = BOX.ranges(*truth.rays(bearings, phi))
                 scan = LaserScan()
                 scan.header.stamp = rospy.Time.from_sec(first + scan_time if scan_stamp == "end" else first)
                 scan.header.frame_id = "laser"

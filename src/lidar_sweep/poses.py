@@ -1,0 +1,358 @@
+"""Poses over time from TF samples: where the sweep base frame was, in the fixed frame, at each beam's own time
+(DESIGN.md, Motion: clouds in a fixed frame).
+
+A pose is a rotation (unit quaternion x, y, z, w) and a translation: ``p_parent = R(q)·p_child + t``, the
+convention of a TF transform from ``parent`` (header.frame_id) to ``child`` (child_frame_id). Everything is
+vectorised over query times: the assembler asks for one pose per beam.
+
+- ``PoseTrack``: the samples of one moving transform, interpolated as tf2 does (position linearly, rotation
+  by slerp), never extrapolated, and not across a jump (an odometry reset: a step no robot can make).
+- ``TransformStore``: every link of a recording's /tf and /tf_static; ``lookup(target, source, times)``
+  gives what tf2's lookup_transform does, from the chain composed once at the links' sample times.
+- ``FixedFramePoses``: the hook the assembler calls (pose of a frame in the fixed frame at given times).
+Nothing here imports ROS; the live node fills a PoseTrack from a tf2 buffer instead.
+"""
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+# A step between two TF samples faster than this is a jump (an odometry reset, a relocalisation), not motion:
+# nothing is interpolated across it.
+MAX_LINEAR_SPEED = 10.0      # m/s
+MAX_ANGULAR_SPEED = 4.0 * math.pi   # rad/s
+
+IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+class PoseError(ValueError):
+    """No chain of transforms between two frames; the message names the frames there are and what is missing."""
+
+
+# --- quaternions (x, y, z, w), vectorised over the first axis --------------------------------------------
+def quaternion_multiply(a, b):
+    """a·b (the rotation b, then a) for quaternions of shape (4,) or (N, 4), broadcast."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def quaternion_conjugate(q):
+    q = np.array(q, dtype=np.float64)
+    q[..., :3] *= -1.0
+    return q
+
+
+def rotate(q, v):
+    """Vectors v (N×3 or 3) rotated by unit quaternions q (N×4 or 4), broadcast: v + 2w(u×v) + 2u×(u×v).
+    Written out per coordinate (np.cross costs several times as much on long arrays); the result is stored
+    coordinate by coordinate, so its columns are contiguous like the projection's."""
+    q = np.asarray(q, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    cx = 2.0 * (y * vz - z * vy)
+    cy = 2.0 * (z * vx - x * vz)
+    cz = 2.0 * (x * vy - y * vx)
+    shape = np.broadcast(x, vx).shape
+    out = np.empty((3,) + shape)
+    out[0] = vx + w * cx + (y * cz - z * cy)
+    out[1] = vy + w * cy + (z * cx - x * cz)
+    out[2] = vz + w * cz + (x * cy - y * cx)
+    return np.moveaxis(out, 0, -1)
+
+
+def quaternion_to_matrix(q):
+    """3×3 rotation matrix of one unit quaternion."""
+    x, y, z, w = (float(c) for c in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def normalise(q):
+    q = np.asarray(q, dtype=np.float64)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def slerp(q0, q1, s):
+    """Spherical linear interpolation between unit quaternions q0 and q1 (N×4) at fractions s (N,), along the
+    shorter arc."""
+    dot = np.sum(q0 * q1, axis=1)
+    q1 = np.where((dot < 0)[:, None], -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.minimum(dot, 1.0))
+    sin_theta = np.sin(theta)
+    # Close quaternions: the linear blend, renormalised, is slerp to far below a micro-radian.
+    close = sin_theta < 1e-6
+    safe = np.where(close, 1.0, sin_theta)
+    w0 = np.where(close, 1.0 - s, np.sin((1.0 - s) * theta) / safe)
+    w1 = np.where(close, s, np.sin(s * theta) / safe)
+    return normalise(w0[:, None] * q0 + w1[:, None] * q1)
+
+
+# --- one moving transform ----------------------------------------------------------------------------------
+class Poses(NamedTuple):
+    """Poses at query times: ``rotations`` N×4 quaternions, ``translations`` N×3, ``ok`` where there is one
+    (elsewhere the rotation is the identity and the translation 0)."""
+    rotations: np.ndarray
+    translations: np.ndarray
+    ok: np.ndarray
+
+    def select(self, index):
+        return Poses(self.rotations[index], self.translations[index], self.ok[index])
+
+    def apply(self, points):
+        """Points (N×3, one per pose) moved by their poses."""
+        moved = rotate(self.rotations, points)
+        moved += self.translations
+        return moved
+
+    def inverse(self):
+        conjugate = quaternion_conjugate(self.rotations)
+        return Poses(conjugate, -rotate(conjugate, self.translations), self.ok)
+
+    def compose(self, other):
+        """self·other: the pose ``other`` expressed through ``self`` (T_a←b · T_b←c = T_a←c)."""
+        return Poses(quaternion_multiply(self.rotations, other.rotations),
+                     rotate(self.rotations, other.translations) + self.translations, self.ok & other.ok)
+
+
+def constant_poses(count, rotation=IDENTITY, translation=(0.0, 0.0, 0.0)):
+    return Poses(np.tile(np.asarray(rotation, dtype=np.float64), (count, 1)),
+                 np.tile(np.asarray(translation, dtype=np.float64), (count, 1)), np.ones(count, dtype=bool))
+
+
+class PoseTrack:
+    """The samples of one transform over time (sorted by time; a later sample at the same time replaces the
+    earlier), interpolated between samples and never beyond them or across a jump. ``static``: one pose that
+    holds at every time (a /tf_static link).
+
+    ``at`` is the per-beam hot path: each segment's slerp angle is worked out once here, so a query costs a
+    search, two sines and a few products per beam."""
+
+    def __init__(self, times, translations, rotations, static=False):
+        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        translations = np.asarray(translations, dtype=np.float64).reshape(-1, 3)
+        rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 4)
+        finite = np.isfinite(times) & np.isfinite(translations).all(1) & np.isfinite(rotations).all(1)
+        norms = np.linalg.norm(rotations, axis=1)
+        finite &= norms > 1e-9
+        times, translations, rotations = times[finite], translations[finite], rotations[finite] / norms[finite, None]
+        order = np.argsort(times, kind="stable")
+        times, translations, rotations = times[order], translations[order], rotations[order]
+        if times.size > 1:   # the last of equal stamps wins, as in tf2
+            last = np.concatenate([np.diff(times) > 0, [True]])
+            times, translations, rotations = times[last], translations[last], rotations[last]
+        if static and times.size:
+            times, translations, rotations = times[-1:], translations[-1:], rotations[-1:]
+        # One hemisphere from sample to sample, so slerp takes the short way.
+        if rotations.shape[0] > 1:
+            flips = np.sum(rotations[1:] * rotations[:-1], axis=1) < 0
+            sign = np.cumprod(np.concatenate([[1.0], np.where(flips, -1.0, 1.0)]))
+            rotations = rotations * sign[:, None]
+        self.static = bool(static)
+        self.times, self.translations, self.rotations = times, translations, rotations
+        # Per segment: the slerp angle and 1/sin of it, and the segments no robot can cover (a jump), inside
+        # which there is no pose. Kept as 1-D columns: gathering from 1-D arrays is the cheapest per beam.
+        self._columns = [np.ascontiguousarray(rotations[:, k]) for k in range(4)]
+        self._positions_xyz = [np.ascontiguousarray(translations[:, k]) for k in range(3)]
+        if times.size > 1:
+            dt = np.diff(times)
+            dot = np.minimum(np.sum(rotations[1:] * rotations[:-1], axis=1), 1.0)
+            # A tiny angle stands in for 0: sin(sθ)/sin θ is then s to machine precision.
+            self._theta = np.maximum(np.arccos(dot), 1e-9)
+            self._inverse_sin = 1.0 / np.sin(self._theta)
+            distance = np.linalg.norm(np.diff(translations, axis=0), axis=1)
+            self.jumps = (distance > MAX_LINEAR_SPEED * dt) | (2.0 * self._theta > MAX_ANGULAR_SPEED * dt)
+            self._positions = np.arange(times.size, dtype=np.float64)
+        else:
+            self.jumps = np.zeros(0, dtype=bool)
+
+    @property
+    def size(self):
+        return int(self.times.size)
+
+    @property
+    def start(self):
+        if self.static and self.size:
+            return -math.inf
+        return float(self.times[0]) if self.size else math.inf
+
+    @property
+    def end(self):
+        if self.static and self.size:
+            return math.inf
+        return float(self.times[-1]) if self.size else -math.inf
+
+    def at(self, times):
+        """Poses at ``times`` (N,): ok only within [first, last] sample and not inside a jump."""
+        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        n = times.size
+        if self.size == 0:
+            return Poses(np.tile(IDENTITY, (n, 1)), np.zeros((n, 3)), np.zeros(n, dtype=bool))
+        if self.size == 1:
+            ok = np.ones(n, dtype=bool) if self.static else times == self.times[0]
+            return Poses(np.tile(self.rotations[0], (n, 1)), np.tile(self.translations[0], (n, 1)), ok)
+        ok = (times >= self.times[0]) & (times <= self.times[-1])
+        # The fractional sample index of each time (np.interp's C loop), split into segment and fraction.
+        position = np.interp(times, self.times, self._positions)
+        lower = np.minimum(position.astype(np.int64), self.size - 2)
+        s = position - lower
+        if self.jumps.any():
+            ok &= ~self.jumps[lower]
+        theta, inverse_sin = self._theta[lower], self._inverse_sin[lower]
+        w0 = np.sin((1.0 - s) * theta) * inverse_sin
+        w1 = np.sin(s * theta) * inverse_sin
+        upper = lower + 1
+        # Coordinate-major storage (N×4 and N×3 views of 4×N and 3×N): the per-beam arithmetic reads columns.
+        rotations = np.empty((4, n)).T
+        for k, column in enumerate(self._columns):
+            rotations[:, k] = w0 * column[lower] + w1 * column[upper]
+        translations = np.empty((3, n)).T
+        for k, column in enumerate(self._positions_xyz):
+            start = column[lower]
+            translations[:, k] = start + s * (column[upper] - start)
+        if not ok.all():
+            rotations[~ok], translations[~ok] = IDENTITY, 0.0
+        return Poses(rotations, translations, ok)
+
+
+# --- a recording's TF tree -----------------------------------------------------------------------------------
+class TransformStore:
+    """Every link of a TF tree, each a PoseTrack (moving, /tf) or one fixed pose (/tf_static). Samples are added
+    in any order; the tracks are built once on first use.
+
+    ``track(target, source)`` composes a chain once for the whole recording: at every sample time of any
+    moving link on it (the knots), each link is interpolated and the chain composed exactly, as tf2 does;
+    between knots the composed pose is interpolated again (slerp is invariant under the static links'
+    rotations, so only a static lever arm on a turning link makes it differ from tf2's per-link result, by
+    r·θ²/8: micrometres at TF rates)."""
+
+    def __init__(self):
+        self._samples = {}      # (parent, child) -> [(times, translations, rotations, static), ...]
+        self._tracks = None
+        self._chains = {}
+
+    def add(self, parent, child, times, translations, rotations, static=False):
+        """Samples of the transform parent → child (p_parent = R·p_child + t), quaternions x, y, z, w."""
+        parent, child = parent.lstrip("/"), child.lstrip("/")
+        self._samples.setdefault((parent, child), []).append(
+            (np.asarray(times, dtype=np.float64).reshape(-1), np.asarray(translations, dtype=np.float64),
+             np.asarray(rotations, dtype=np.float64), bool(static)))
+        self._tracks = None
+        self._chains = {}
+
+    def _build(self):
+        if self._tracks is None:
+            self._tracks = {}
+            for link, parts in self._samples.items():
+                # A link sent on /tf_static is static, even if it was also sent on /tf.
+                static = any(p[3] for p in parts)
+                parts = [p for p in parts if p[3]] if static else parts
+                self._tracks[link] = PoseTrack(np.concatenate([p[0] for p in parts]),
+                                               np.concatenate([np.reshape(p[1], (-1, 3)) for p in parts]),
+                                               np.concatenate([np.reshape(p[2], (-1, 4)) for p in parts]),
+                                               static=static)
+            # The parent of each child: a frame has one parent in a TF tree (a later definition wins).
+            self._parent = {child: parent for parent, child in self._tracks}
+        return self._tracks
+
+    @property
+    def empty(self):
+        return not self._samples
+
+    def frames(self):
+        frames = set()
+        for parent, child in self._samples:
+            frames.update((parent, child))
+        return frames
+
+    def describe(self):
+        """One line of the tree's links, for messages: ``odom -> base_link (moving, 500 samples), ...``."""
+        tracks = self._build()
+        links = ["%s -> %s (%s)" % (p, c, "static" if tracks[(p, c)].static else
+                                    "moving, %d samples" % tracks[(p, c)].size) for p, c in sorted(tracks)]
+        return ", ".join(links) if links else "none"
+
+    def _path_to_root(self, frame):
+        path = [frame]
+        while path[-1] in self._parent and len(path) <= len(self._parent):
+            path.append(self._parent[path[-1]])
+        return path
+
+    def chain(self, target, source):
+        """The links from ``source`` up to the common ancestor and from ``target`` up to it: (up, down) lists
+        of (parent, child). Raises PoseError naming what is missing."""
+        self._build()
+        target, source = target.lstrip("/"), source.lstrip("/")
+        frames = self.frames()
+        if self.empty:
+            raise PoseError("no transform from %s to %s: the recording has no TF (/tf, /tf_static)"
+                            % (target, source))
+        missing = [f for f in (target, source) if f not in frames]
+        if missing:
+            raise PoseError("no transform from %s to %s: %s not in the recording's TF (frames: %s; links: %s)"
+                            % (target, source, " and ".join(missing), ", ".join(sorted(frames)), self.describe()))
+        up, down = self._path_to_root(source), self._path_to_root(target)
+        common = next((f for f in up if f in down), None)
+        if common is None:
+            raise PoseError("no transform from %s to %s: their TF trees are not connected (%s ends at %s, %s at %s;"
+                            " the link between them is missing; links: %s)"
+                            % (target, source, source, up[-1], target, down[-1], self.describe()))
+        up_links = [(up[i + 1], up[i]) for i in range(up.index(common))]
+        down_links = [(down[i + 1], down[i]) for i in range(down.index(common))]
+        return up_links, down_links
+
+    def _compose(self, links, times):
+        """T_ancestor←frame at ``times`` for the links from the ancestor's side down (each link interpolated)."""
+        pose = None
+        for link in reversed(links):      # root side first: T_anc←a · T_a←b · … · T_y←frame
+            step = self._tracks[link].at(times)
+            pose = step if pose is None else pose.compose(step)
+        return constant_poses(times.size) if pose is None else pose
+
+    def track(self, target, source):
+        """The PoseTrack of ``source`` in ``target`` (p_target = R·p_source + t) over the whole recording."""
+        key = (target.lstrip("/"), source.lstrip("/"))
+        if key not in self._chains:
+            up_links, down_links = self.chain(target, source)
+            links = up_links + down_links
+            moving = [self._tracks[link] for link in links if not self._tracks[link].static]
+            knots = (np.unique(np.concatenate([track.times for track in moving])) if moving
+                     else np.zeros(1))
+            poses = self._compose(down_links, knots).inverse().compose(self._compose(up_links, knots))
+            ok = poses.ok
+            self._chains[key] = PoseTrack(knots[ok], poses.translations[ok], poses.rotations[ok],
+                                          static=not moving)
+        return self._chains[key]
+
+    def lookup(self, target, source, times):
+        """Poses of ``source`` in ``target`` at ``times`` (tf2's lookup_transform(target, source, time))."""
+        return self.track(target, source).at(times)
+
+    def coverage(self, target, source):
+        """(first, last) time at which there is a pose of ``source`` in ``target``."""
+        track = self.track(target, source)
+        return track.start, track.end
+
+
+class FixedFramePoses:
+    """The assembler's pose hook for a recording: poses of a frame in ``fixed_frame`` from a TransformStore."""
+
+    def __init__(self, store, fixed_frame):
+        self.store = store
+        self.fixed_frame = fixed_frame
+
+    def check(self, frame):
+        """Raises PoseError when ``frame`` has no chain to the fixed frame."""
+        self.store.chain(self.fixed_frame, frame)
+
+    def poses(self, frame, times):
+        return self.store.lookup(self.fixed_frame, frame, times)
+
+    def covered_until(self, frame):
+        return self.store.coverage(self.fixed_frame, frame)[1]
