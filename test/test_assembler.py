@@ -1,4 +1,4 @@
-"""The assembler on recordings with an analytic truth (a wall at x = 2 m)."""
+"""The assembler on recordings with an analytic truth (an off-centre box room, so signs show in x, y and z)."""
 import math
 
 import numpy as np
@@ -8,7 +8,7 @@ from lidar_sweep import config as configuration
 from lidar_sweep.assembler import NO_ANGLE, SweepAssembler
 from lidar_sweep.cloud import Cloud
 
-from bagtools import WALL_X, write_wall_bag
+from bagtools import BOX, write_wall_bag
 from test_bagread import read_all
 
 
@@ -31,22 +31,28 @@ def assemble(batch, times, values, chunks=1, streaming=True, **overrides):
 @pytest.fixture(scope="module")
 def wall(tmp_path_factory):
     path = tmp_path_factory.mktemp("wall") / "wall.bag"
-    write_wall_bag(str(path), duration=20.0, lag=0.04)
+    write_wall_bag(str(path), duration=20.0, lag=0.04, scene="box")
     return read_all(path)
+
+
+def box_rms(cloud):
+    return float(np.sqrt(np.mean(BOX.distance(cloud.points) ** 2)))
 
 
 def test_points_lie_on_the_wall_with_the_true_lag(wall):
     _, passes = assemble(*wall, servo_lag=0.04)
     cloud = Cloud.concatenate(p.cloud for p in passes)
-    assert cloud.size > 20000
-    # Only interpolation between 50 Hz samples of a triangle sweep separates these from the wall.
-    assert np.sqrt(np.mean((cloud.points[:, 0] - WALL_X) ** 2)) < 2e-3
+    assert cloud.size > 0.99 * wall[0].ranges.size     # a closed box: every beam with an angle makes a point
+    # Only interpolation between 50 Hz samples of a triangle sweep (and float32) separates these from the walls.
+    assert box_rms(cloud) < 1e-3
+    np.testing.assert_allclose(cloud.points.min(axis=0), BOX.low, atol=0.01)
+    np.testing.assert_allclose(cloud.points.max(axis=0), BOX.high, atol=0.01)
 
 
 def test_a_wrong_lag_spreads_the_wall(wall):
     _, passes = assemble(*wall, servo_lag=0.0)
     cloud = Cloud.concatenate(p.cloud for p in passes)
-    assert np.sqrt(np.mean((cloud.points[:, 0] - WALL_X) ** 2)) > 5e-3
+    assert box_rms(cloud) > 5e-3
 
 
 def test_passes_split_at_reversals(wall):
@@ -109,7 +115,7 @@ def test_beams_without_angles_are_dropped_not_extrapolated(wall):
     assert cloud.times.max() - 0.04 <= times[keep][-1] + 1e-9
     assert assembler.scans[NO_ANGLE] > 80
     assert assembler.beams["no servo angle"] > 0
-    assert np.sqrt(np.mean((cloud.points[:, 0] - WALL_X) ** 2)) < 2e-3
+    assert box_rms(cloud) < 1e-3
 
 
 def test_a_gap_in_the_angles_drops_the_beams_inside_it(wall):

@@ -133,10 +133,11 @@ def test_replayed_bag_gives_the_same_points_as_bag_to_cloud(roscore, sim_time, p
 
 
 def write_perturbed_bag(path, duration=16.0, gap=(6.0, 7.6), seed=4):
-    """The wall recording with angles late and out of order (each received 0-150 ms after its stamp) and
+    """The box recording with angles late and out of order (each received 0-150 ms after its stamp) and
     missing from gap[0] to gap[1] s. Returns (scans whose every beam lies between the samples around the gap,
     those samples' times after the start, the number of scans)."""
     rng = np.random.default_rng(seed)
+    rig = bagtools.truth_rig({"mount": "perpendicular"})
     events = []
     t0 = bagtools.T0
     for k in range(int(duration * 50)):
@@ -171,7 +172,8 @@ def write_perturbed_bag(path, duration=16.0, gap=(6.0, 7.6), seed=4):
                 scan.time_increment = 0.1 / (count - 1)
                 scan.scan_time = 0.1
                 scan.range_min, scan.range_max = 0.02, 12.0
-                scan.ranges = bagtools.wall_ranges(bearings, bagtools.servo_angle(times - LAG)).astype(np.float32)
+                phi = bagtools.servo_angle(times - LAG)
+                scan.ranges = bagtools.BOX.ranges(*rig.rays(bearings, phi)).astype(np.float32)
                 bag.write("/scan", scan, rospy.Time.from_sec(received))
     return in_gap, around, sum(1 for e in events if e[1] == "scan")
 
@@ -198,9 +200,9 @@ def test_late_out_of_order_and_missing_angles_then_a_time_jump(roscore, sim_time
         stamps, procs.describe())
     for a, b in zip(first, second):
         np.testing.assert_allclose(sorted_points(a)[1], sorted_points(b)[1], atol=1e-6)
-    # Late, shuffled angles still place every point on the wall.
-    x = np.concatenate([c.points[:, 0] for c in clouds])
-    assert np.abs(x - bagtools.WALL_X).max() < 0.03
+    # Late, shuffled angles still place every point on the box's walls (in x, y and z).
+    points = np.concatenate([c.points for c in clouds])
+    assert bagtools.BOX.distance(points).max() < 2e-3
     # No point from the 1.6 s without angles (wider than max_angle_gap, so never interpolated across), and
     # points right up to its edges.
     times = np.concatenate([c.times for c in first]) - bagtools.T0 - LAG
