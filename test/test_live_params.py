@@ -42,7 +42,7 @@ def procs(tmp_path):
     processes.close()
 
 
-def run_nodes(procs, tmp_path, bag, namespace, nodes, scans):
+def run_nodes(procs, tmp_path, bag, namespace, nodes, scans, rate=RATE):
     """Play ``bag`` into ``namespace`` for every node of ``nodes`` ({name: params}); each node's outputs are
     remapped to ``namespace/NAME/...``. Returns the recording (outputs, /tf, /diagnostics)."""
     recording = tmp_path / "recorded.bag"
@@ -62,7 +62,7 @@ def run_nodes(procs, tmp_path, bag, namespace, nodes, scans):
         node = "%s/%s" % (namespace, name)
         wait_for(subscribed("%s/scan" % namespace, node), 30, "%s to subscribe" % node, procs=procs)
         wait_for(subscribed("%s/servo/angle" % namespace, node), 30, "%s to subscribe" % node, procs=procs)
-    player = procs.start("player", ["rosbag", "play", "--clock", "-q", "--wait-for-subscribers", "-r", str(RATE),
+    player = procs.start("player", ["rosbag", "play", "--clock", "-q", "--wait-for-subscribers", "-r", str(rate),
                                     str(bag), "/scan:=%s/scan" % namespace,
                                     "/servo/angle:=%s/servo/angle" % namespace])
     try:
@@ -175,7 +175,7 @@ def test_reorder_window_max_pass_time_and_hold_time(roscore, sim_time, procs, tm
         "patient": {"scan_stamp": "end", "reorder_window": 0.4, "max_pass_time": 4.5, "hold_time": 0.5},
         "strict": {"scan_stamp": "end", "hold_time": 3.0},        # reorder 0, max_pass_time 120
     }
-    recording = run_nodes(procs, tmp_path, bag, "/lq", nodes, scans)
+    recording = run_nodes(procs, tmp_path, bag, "/lq", nodes, scans, rate=4.0)
     patient, strict = clouds(recording, "/lq/patient/cloud"), clouds(recording, "/lq/strict/cloud")
 
     # The passes [0, 2] and [2, 6] s: with the reorder window they hold every beam of their scans, late ones
