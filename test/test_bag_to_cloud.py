@@ -163,6 +163,35 @@ def test_other_rigs_against_the_box(tmp_path, name):
     assert "mount: %s" % RIGS[name]["mount"] in stdout
 
 
+def test_nodding_rig_in_the_simulated_room(tmp_path):
+    # The common nodding rig (parallel preset tilted about +y) through the whole offline path: sweep_sim (whose
+    # rays test_truth_rays checks beam for beam against the independent formula) and bag_to_cloud with the
+    # truth's settings; the cloud against the room's exact surfaces at the published parallel-mount figure
+    # (7.8 / 16.0 mm) times 1.5.
+    import yaml
+
+    from lidar_sweep.scene import load_scene, surface_error
+    rig = tmp_path / "nod.yaml"
+    rig.write_text("mount: parallel\nservo_axis: [0, 1, 0]\nmount_xyz: [0.03, 0.0, 0.02]\n")
+    bag = tmp_path / "nod.bag"
+    result = subprocess.run(["rosrun", "lidar_sweep", "sweep_sim", "--scene", "room", "--config", str(rig),
+                             "--duration", "10", "--limits", "-45", "45", "--lag", "0.05", "-o", str(bag)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    truth = yaml.safe_load(bag.with_suffix(".truth.yaml").read_text())
+    assert truth["config"]["servo_axis"] == [0, 1, 0]
+    config = tmp_path / "truth.yaml"
+    config.write_text(yaml.safe_dump(truth["config"]))
+    out = tmp_path / "nod.ply"
+    status, _, stderr = run(bag, "-o", out, "--config", config)
+    assert status == 0, stderr
+    points = read_cloud(str(out)).points
+    error = surface_error(load_scene("room"), points)
+    assert error["rms"] < 1.5 * 0.0078 and error["p95"] < 1.5 * 0.016, error
+    # Nodding +-45 deg about y: the floor ahead and the ceiling are both seen, the side walls level only.
+    assert points[:, 2].min() < -0.3 and points[:, 2].max() > 1.0
+
+
 @pytest.mark.parametrize("angle_type, units", [("float64", "deg"), ("float64", "rad"), ("float32", "rad")])
 def test_float_angles_in_degrees_and_radians(tmp_path, angle_type, units):
     bag = tmp_path / "float.bag"
