@@ -64,3 +64,88 @@ def test_voxel_grid_refuses_points_beyond_its_keys():
     import pytest
     with pytest.raises(ValueError, match="do not fit"):
         VoxelGrid(0.001).add(np.array([[5000.0, 0, 0]]), [0.0], [0.0])
+
+
+class _ReferenceVoxelGrid:
+    """VoxelGrid as it was before its runs (one sorted array re-reduced with everything on every part):
+    the semantics the faster one keeps."""
+
+    def __init__(self, size):
+        self.size = float(size)
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._sums = np.zeros((0, 3))
+        self._intensity = np.zeros(0)
+        self._count = np.zeros(0)
+        self._earliest = np.zeros(0)
+
+    def add(self, points, intensity, times):
+        points = np.asarray(points, dtype=np.float64)
+        if not len(points):
+            return
+        cells = np.floor(points / self.size).astype(np.int64) + (1 << 20)
+        keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+        keys = np.concatenate([self._keys, keys])
+        unique, inverse = np.unique(keys, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        count = unique.size
+
+        def reduce(previous, new):
+            return np.bincount(inverse, np.concatenate([previous, new]), count)
+
+        self._sums = np.stack([reduce(self._sums[:, k], points[:, k]) for k in range(3)], axis=1)
+        self._intensity = reduce(self._intensity, np.asarray(intensity, dtype=np.float64))
+        self._count = reduce(self._count, np.ones(len(points)))
+        earliest = np.full(count, np.inf)
+        np.minimum.at(earliest, inverse, np.concatenate([self._earliest, np.asarray(times, dtype=np.float64)]))
+        self._earliest = earliest
+        self._keys = unique
+
+    def result(self):
+        return (self._sums / self._count[:, None], (self._intensity / self._count).astype(np.float32),
+                self._earliest.copy())
+
+
+def test_voxel_grid_matches_the_reference_on_a_growing_and_revisited_map():
+    """Random parts of different sizes, each partly over new ground and partly over voxels seen before
+    (some in the oldest runs, some in the newest), some empty: the same voxels, in the same (key) order,
+    with the same centroids, mean intensities and earliest times as the reference."""
+    rng = np.random.default_rng(12)
+    grid, reference = VoxelGrid(0.05), _ReferenceVoxelGrid(0.05)
+    for part in range(60):
+        size = int(rng.choice([0, 1, 7, 300, 2000, 6000]))
+        ahead = rng.uniform(-1, 1, (size, 3)) + [0.5 * part, 0, 0]            # new ground
+        back = rng.uniform(-1, 1, (size // 2, 3)) * [0.5 * part + 1, 1, 1]    # anywhere seen so far
+        points = np.concatenate([ahead, back])
+        intensity = rng.uniform(0, 255, len(points)).astype(np.float32)
+        times = rng.uniform(0, 100, len(points))
+        grid.add(points, intensity, times)
+        reference.add(points, intensity, times)
+        if part % 20 == 19:           # reading the result midway changes nothing
+            assert grid.occupied == len(reference.result()[0])
+            for got, expected in zip(grid.result(), reference.result()):
+                np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+    assert len(grid._runs) == 1
+    points, intensity, times = grid.result()
+    expected_points, expected_intensity, expected_times = reference.result()
+    assert grid.occupied == len(expected_points) > 100000
+    np.testing.assert_allclose(points, expected_points, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(intensity, expected_intensity)
+    np.testing.assert_array_equal(times, expected_times)
+
+
+def test_voxel_grid_keeps_several_runs_while_fed():
+    """A growing map is held as runs (else each part would cost the whole map): after many parts over new
+    ground there is more than one run, each sorted, no key in two."""
+    rng = np.random.default_rng(3)
+    grid = VoxelGrid(0.1)
+    for part in range(50):
+        grid.add(rng.uniform(0, 1, (1000, 3)) + [part, 0, 0], np.zeros(1000), np.zeros(1000))
+    assert len(grid._runs) > 1
+    keys = np.concatenate([run.keys for run in grid._runs])
+    assert np.unique(keys).size == keys.size == grid.occupied
+    assert all((np.diff(run.keys) > 0).all() for run in grid._runs)
+
+
+def test_empty_voxel_grid_gives_an_empty_cloud():
+    points, intensity, times = VoxelGrid(0.1).result()
+    assert points.shape == (0, 3) and intensity.size == 0 and times.size == 0
