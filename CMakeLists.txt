@@ -20,3 +20,15 @@ catkin_install_python(PROGRAMS
   DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
 
 install(DIRECTORY launch config DESTINATION ${CATKIN_PACKAGE_SHARE_DESTINATION})
+
+# `catkin_make run_tests` (or run_tests_lidar_sweep) runs the ROS-free core's unit tests (test/core_tests.txt)
+# with pytest; catkin_test_results reads the JUnit file. The rest of test/ needs a roscore, the shared
+# recordings and the development machine's tools: run it with `make test`.
+if(CATKIN_ENABLE_TESTING)
+  file(STRINGS ${PROJECT_SOURCE_DIR}/test/core_tests.txt lidar_sweep_core_tests REGEX "^test/test_.*\\.py$")
+  string(REPLACE ";" " " lidar_sweep_core_tests "${lidar_sweep_core_tests}")
+  # catkin's run_tests.py takes the command as one string (as rostest's and nosetests' targets pass it).
+  catkin_run_tests_target(pytest core pytest-core.xml
+    COMMAND "${PYTHON_EXECUTABLE} -m pytest -q -p no:cacheprovider --junitxml=${CATKIN_TEST_RESULTS_DIR}/${PROJECT_NAME}/pytest-core.xml ${lidar_sweep_core_tests}"
+    WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+endif()

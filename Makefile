@@ -13,7 +13,7 @@ APT_PACKAGES := $(shell grep -v '^\#' $(ROOT)/apt-packages.txt)
 # (the python3 first on PATH here may be one that cannot see Debian's ROS packages).
 ROSENV := source $(WS)/devel/setup.bash && export PATH=$(VENV)/bin:$$PATH &&
 
-.PHONY: all setup apt venv build demo test lint bench clean
+.PHONY: all setup apt venv build demo test test-noetic lint bench clean
 all: build
 
 setup: apt venv build
@@ -49,11 +49,36 @@ lint: venv
 	$(VENV)/bin/vermin --target=3.8- --no-tips --violations --eval-annotations src scripts bench
 	$(VENV)/bin/ruff check --target-version py38 src scripts test bench
 
-test: build lint
+test: build lint test-noetic
 	$(ROSENV) $(PY) -m pytest -q test
+
+# The Noetic floor, run: the ROS-free core's unit tests (test/core_tests.txt) under Python 3.8 with Ubuntu
+# 20.04's NumPy 1.17.4 (test/requirements-noetic.txt, from PyPI) in a venv of their own, .venv38/ (made once).
+# Where no Python 3.8 is here (pyenv's, or python3.8 on PATH), it says so and skips.
+VENV38 := $(ROOT)/.venv38
+NOETIC_REQUIREMENTS := $(ROOT)/test/requirements-noetic.txt
+CORE_TESTS := $(shell grep -v '^\#' $(ROOT)/test/core_tests.txt)
+test-noetic:
+	@py38=; for candidate in $$(ls -d $$(pyenv root 2>/dev/null)/versions/3.8*/bin/python3.8 2>/dev/null) \
+	    $$(command -v python3.8); do \
+	  if "$$candidate" -c 'import sys; assert sys.version_info[:2] == (3, 8)' 2>/dev/null; then py38=$$candidate; fi; \
+	done; \
+	if [ -z "$$py38" ]; then \
+	  echo "test-noetic: no Python 3.8 interpreter on this machine: SKIPPED the core's tests under Python 3.8 / NumPy 1.17"; \
+	  exit 0; \
+	fi; \
+	if [ ! $(VENV38)/.installed -nt $(NOETIC_REQUIREMENTS) ]; then \
+	  echo "test-noetic: making $(VENV38) from $$py38"; rm -rf $(VENV38); \
+	  "$$py38" -m venv $(VENV38) \
+	  && $(VENV38)/bin/pip install -q --disable-pip-version-check -r $(NOETIC_REQUIREMENTS) \
+	  && touch $(VENV38)/.installed || { echo "test-noetic: could not make $(VENV38)"; exit 1; }; \
+	fi; \
+	echo "test-noetic: the core's unit tests under $$($(VENV38)/bin/python -c 'import sys, numpy; \
+	  print("Python %d.%d.%d, NumPy %s" % (sys.version_info[:3] + (numpy.__version__,)))')"; \
+	cd $(ROOT) && PYTHONPATH=$(ROOT)/src $(VENV38)/bin/python -m pytest -q -p no:cacheprovider $(CORE_TESTS)
 
 bench: build
 	@set -e; for b in bench/bench_*.py; do echo "== $$b"; $(ROSENV) $(PY) $$b; done
 
 clean:
-	rm -rf $(WS) $(DEMO_DIR) .pytest_cache
+	rm -rf $(WS) $(DEMO_DIR) .pytest_cache $(VENV38)
