@@ -141,11 +141,26 @@ def test_voxel_grid_keeps_several_runs_while_fed():
     for part in range(50):
         grid.add(rng.uniform(0, 1, (1000, 3)) + [part, 0, 0], np.zeros(1000), np.zeros(1000))
     assert len(grid._runs) > 1
-    keys = np.concatenate([run.keys for run in grid._runs])
+    keys = np.concatenate([run[0] for run in grid._runs])
     assert np.unique(keys).size == keys.size == grid.occupied
-    assert all((np.diff(run.keys) > 0).all() for run in grid._runs)
+    assert all((np.diff(run[0]) > 0).all() for run in grid._runs)
 
 
 def test_empty_voxel_grid_gives_an_empty_cloud():
     points, intensity, times = VoxelGrid(0.1).result()
     assert points.shape == (0, 3) and intensity.size == 0 and times.size == 0
+
+
+def test_voxel_grid_store_spans_blocks():
+    """More voxels than one block of the store holds, revisited across blocks: the same as the reference."""
+    rng = np.random.default_rng(8)
+    grid, reference = VoxelGrid(0.01), _ReferenceVoxelGrid(0.01)
+    for part in range(4):
+        points = rng.uniform(0, 1, (60000, 3))         # 10^6 cells: nearly every point a voxel of its own
+        points[:20000] = points[:20000] * 0.05         # ... but these crowd into few voxels, seen again
+        times = rng.uniform(0, 10, len(points))
+        grid.add(points, np.full(len(points), part), times)
+        reference.add(points, np.full(len(points), part), times)
+    assert grid.occupied > 2 << 16
+    for got, expected in zip(grid.result(), reference.result()):
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)

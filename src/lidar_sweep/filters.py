@@ -38,21 +38,23 @@ class VoxelGrid:
     Each voxel of edge ``size`` yields the centroid of its points, their mean intensity and their earliest
     time.
 
-    The voxels are kept as a few runs sorted by key, each key in exactly one run (a log-structured merge):
-    a part costs a sort of its own points, a binary search of its voxels in each run, and, amortised, a
-    few merges of runs (``_FANOUT`` runs of one level make one of the next), so the cost per point stays
-    near constant however large the map grows, where one sorted array re-sorted with every part costs the
-    whole map each time.
+    Each voxel's sums have a slot of their own in one store that only grows at its end; the voxels' keys are
+    kept with their slots as a few runs sorted by key, each key in exactly one run (a log-structured merge):
+    a part costs a sort of its own points, a binary search of its voxels in each run and, amortised, a few
+    merges of runs (``_FANOUT`` runs of one level make one of the next), which move keys and slots only. So
+    the cost per point stays near constant however large the map grows, where one sorted array re-sorted with
+    every part costs the whole map each time.
     """
 
     _BITS = 21                       # per axis in the packed key: ±2^20 voxels (±10 km at 1 cm)
-    _FANOUT = 4
+    _FANOUT = 8
 
     def __init__(self, size):
         if size <= 0:
             raise ValueError("voxel size must be positive")
         self.size = float(size)
-        self._runs = []              # _VoxelRun objects, oldest (highest level) first
+        self._runs = []              # (keys, slots, level), oldest (highest level) first
+        self._store = _Store()
 
     def _keys(self, points):
         cells = np.floor(points / self.size).astype(np.int64)
@@ -67,87 +69,132 @@ class VoxelGrid:
         points = np.asarray(points, dtype=np.float64)
         if not len(points):
             return
-        part = _VoxelRun.reduce(self._keys(points), points, np.asarray(intensity, dtype=np.float64),
-                                np.asarray(times, dtype=np.float64))
-        # Voxels already in a run take the part's sums there; the rest make a new run.
-        new = np.ones(part.keys.size, dtype=bool)
-        for run in self._runs:
-            run.absorb(part, new)
-        if new.any():
-            self._runs.append(part if new.all() else part.subset(new))
+        keys, sums = _reduce(self._keys(points), points, np.asarray(intensity, dtype=np.float64),
+                             np.asarray(times, dtype=np.float64))
+        # Voxels already in a run take the part's sums in their slots; the rest get new slots and a new run.
+        new = np.ones(keys.size, dtype=bool)
+        for run_keys, run_slots, _ in self._runs:
+            at = np.minimum(np.searchsorted(run_keys, keys), run_keys.size - 1)
+            held = new & (run_keys[at] == keys)
+            if held.any():
+                self._store.absorb(run_slots[at[held]], sums[:, held])
+                new &= ~held
+        count = int(np.count_nonzero(new))
+        if count:
+            slots = self._store.append(sums[:, new])
+            self._runs.append((keys[new], slots, 0))
         runs = self._runs
-        while len(runs) >= self._FANOUT and len({run.level for run in runs[-self._FANOUT:]}) == 1:
-            runs[-self._FANOUT:] = [_VoxelRun.merge(runs[-self._FANOUT:])]
+        while len(runs) >= self._FANOUT and len({run[2] for run in runs[-self._FANOUT:]}) == 1:
+            runs[-self._FANOUT:] = [_merge(runs[-self._FANOUT:])]
 
     @property
     def occupied(self):
-        return int(sum(run.keys.size for run in self._runs))
+        return self._store.used
 
     def result(self):
         """(centroids N×3, mean intensity (float32), earliest time) of every occupied voxel, in key order."""
         if len(self._runs) > 1:
-            self._runs = [_VoxelRun.merge(self._runs)]
+            self._runs = [_merge(self._runs)]
         if not self._runs:
             return np.zeros((0, 3)), np.zeros(0, dtype=np.float32), np.zeros(0)
-        values = self._runs[0].values
-        count = values[:, _COUNT]
-        return (values[:, _SUMS] / count[:, None], (values[:, _INTENSITY] / count).astype(np.float32),
-                values[:, _EARLIEST].copy())
+        return self._store.results(self._runs[0][1])
 
 
-# Columns of a _VoxelRun's values: one array, so that merging runs moves two arrays, not five.
-_SUMS, _INTENSITY, _COUNT, _EARLIEST = slice(0, 3), 3, 4, 5
+# Rows of a VoxelGrid's store (one column per voxel): sums of x, y, z and of intensities, count, earliest time.
+_SUMS, _INTENSITY, _COUNT, _EARLIEST, _ROWS = slice(0, 3), 3, 4, 5, 6
 
 
-class _VoxelRun:
-    """Voxels sorted by key, with per voxel the sums of points (x, y, z) and intensities, the count of
-    points and the earliest time (columns of ``values``); ``level``: how many merges made it."""
+class _Store:
+    """The voxels' sums, one column per voxel, in blocks of a fixed size filled in turn: a voxel keeps its
+    slot (column) for good, and growing never copies what is stored (nor leaves more than a block unused)."""
 
-    __slots__ = ("keys", "values", "level")
+    SHIFT = 16                       # 2^16 voxels (3 MiB) a block
 
-    def __init__(self, keys, values, level=0):
-        self.keys, self.values, self.level = keys, values, level
+    def __init__(self):
+        self.blocks = []
+        self.used = 0
 
-    @classmethod
-    def reduce(cls, keys, points, intensity, times):
-        """The voxels of one part: its points grouped by key (a stable sort keeps each voxel's points in the
-        order fed, so each sum adds them in that order)."""
-        order = np.argsort(keys, kind="stable")
-        keys = keys[order]
-        starts = np.flatnonzero(np.concatenate(([True], keys[1:] != keys[:-1])))
-        values = np.empty((starts.size, 6))
-        values[:, _SUMS] = np.add.reduceat(np.take(points, order, axis=0), starts, axis=0)
-        values[:, _INTENSITY] = np.add.reduceat(intensity[order], starts)
-        values[:, _COUNT] = np.diff(np.append(starts, keys.size))
-        values[:, _EARLIEST] = np.minimum.reduceat(times[order], starts)
-        return cls(keys[starts], values)
+    def absorb(self, slots, sums):
+        """Add ``sums`` (store columns) into the voxels at ``slots`` (distinct)."""
+        blocks = slots >> self.SHIFT
+        first, last = int(blocks.min()), int(blocks.max())
+        for block in range(first, last + 1):
+            if first == last:
+                where, add = slots - (block << self.SHIFT), sums
+            else:
+                mask = blocks == block
+                if not mask.any():
+                    continue
+                where, add = slots[mask] - (block << self.SHIFT), sums[:, mask]
+            stored = self.blocks[block]
+            for row in range(_EARLIEST):
+                stored[row, where] += add[row]
+            stored[_EARLIEST, where] = np.minimum(stored[_EARLIEST, where], add[_EARLIEST])
 
-    def absorb(self, part, pending):
-        """Add into this run the voxels of ``part`` still ``pending`` that it holds, and clear them there."""
-        if not self.keys.size:
-            return
-        at = np.minimum(np.searchsorted(self.keys, part.keys), self.keys.size - 1)
-        held = pending & (self.keys[at] == part.keys)
-        if not held.any():
-            return
-        at = at[held]                 # distinct, as the part's keys are
-        mine, theirs = np.take(self.values, at, axis=0), np.compress(held, part.values, axis=0)
-        mine[:, :_COUNT + 1] += theirs[:, :_COUNT + 1]
-        np.minimum(mine[:, _EARLIEST], theirs[:, _EARLIEST], out=mine[:, _EARLIEST])
-        self.values[at] = mine
-        pending &= ~held
+    def append(self, sums):
+        """Store the columns ``sums`` in new slots; returns the slots."""
+        size = 1 << self.SHIFT
+        start, end = self.used, self.used + sums.shape[1]
+        while len(self.blocks) << self.SHIFT < end:
+            self.blocks.append(np.empty((_ROWS, size)))
+        position = start
+        while position < end:
+            block, offset = position >> self.SHIFT, position & (size - 1)
+            take = min(end - position, size - offset)
+            self.blocks[block][:, offset:offset + take] = sums[:, position - start:position - start + take]
+            position += take
+        self.used = end
+        return np.arange(start, end)
 
-    def subset(self, mask):
-        return _VoxelRun(self.keys[mask], np.compress(mask, self.values, axis=0), self.level)
+    def results(self, slots):
+        """(centroids N×3, mean intensity (float32), earliest time) of the voxels at ``slots`` (all of them), in
+        that order: written block by block straight to their places, with no copy of the store."""
+        used = self.used
+        place = np.empty(used, dtype=np.intp)
+        place[slots] = np.arange(used)
+        centroids = np.empty((used, 3))
+        intensity = np.empty(used, dtype=np.float32)
+        earliest = np.empty(used)
+        for number, block in enumerate(self.blocks):
+            start = number << self.SHIFT
+            end = min(start + (1 << self.SHIFT), used)
+            if start >= end:
+                break
+            at, stored = place[start:end], block[:, :end - start]
+            count = stored[_COUNT]
+            for axis in range(3):
+                centroids[at, axis] = stored[axis] / count
+            intensity[at] = stored[_INTENSITY] / count
+            earliest[at] = stored[_EARLIEST]
+        return centroids, intensity, earliest
 
-    @staticmethod
-    def merge(runs):
-        """One run of the voxels of runs with no key in common (a stable sort of sorted runs merges them)."""
-        keys = np.concatenate([run.keys for run in runs])
-        order = np.argsort(keys, kind="stable")
-        # np.take, not values[order]: fancy indexing of rows is many times slower.
-        return _VoxelRun(keys[order], np.take(np.concatenate([run.values for run in runs]), order, axis=0),
-                         max(run.level for run in runs) + 1)
+
+def _reduce(keys, points, intensity, times):
+    """(sorted distinct keys, their sums as store columns) of one part. Sums by bincount, which adds each
+    voxel's points in the order fed (so the sort needs no stability), and the earliest time by reduceat."""
+    order = np.argsort(keys)
+    keys = keys[order]
+    first = np.empty(keys.size, dtype=bool)
+    first[0] = True
+    np.not_equal(keys[1:], keys[:-1], out=first[1:])
+    starts = np.flatnonzero(first)
+    voxel = np.empty(keys.size, dtype=np.intp)            # each point's voxel, in the order fed
+    voxel[order] = np.cumsum(first) - 1
+    count = starts.size
+    sums = np.empty((_ROWS, count))
+    for row in range(3):
+        sums[row] = np.bincount(voxel, points[:, row], count)
+    sums[_INTENSITY] = np.bincount(voxel, intensity, count)
+    sums[_COUNT] = np.diff(np.append(starts, keys.size))
+    sums[_EARLIEST] = np.minimum.reduceat(times[order], starts)
+    return keys[starts], sums
+
+
+def _merge(runs):
+    """One run (keys, slots, level) of runs with no key in common (a stable sort of sorted runs merges them)."""
+    keys = np.concatenate([run[0] for run in runs])
+    order = np.argsort(keys, kind="stable")
+    return keys[order], np.concatenate([run[1] for run in runs])[order], max(run[2] for run in runs) + 1
 
 
 def voxel_downsample(points, voxel_size, intensity=None, times=None):

@@ -1,0 +1,231 @@
+"""Scale bench (make bench): bag_to_cloud's marginal cost per scan beside rosbag's raw iteration of the same
+bags, --voxel on a map that keeps growing, a second thread for the reader, and peak memory against recording
+length up to one hour for the merged cloud, --per-sweep and --voxel.
+
+The recordings are simulated once into bench_out/ (about 30 MB per 10 min) and reused. Every figure is printed
+from this run; nothing is asserted. Usage: bench/bench_scale.py [--quick] [--out DIR]
+"""
+import argparse
+import os
+import queue
+import shutil
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import rosbag
+import yaml
+
+from lidar_sweep import bagread
+from lidar_sweep import config as configuration
+from lidar_sweep.filters import VoxelGrid
+from lidar_sweep.tools import bag_to_cloud, sweep_sim
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+VOXEL = "0.05"
+# A robot mapping a building never comes back to what it saw: each pass's points are moved to ground of their
+# own, 25 m apart (the room is smaller), in rows of 40, so no voxel is seen by two passes.
+SPACING, ROW = 25.0, 40
+
+
+class GrowingMapVoxelGrid(VoxelGrid):
+    """A VoxelGrid fed each part somewhere new: bag_to_cloud's --voxel on a scene that keeps growing."""
+
+    def __init__(self, size):
+        super().__init__(size)
+        self.parts = 0
+
+    def add(self, points, intensity, times):
+        offset = np.array([SPACING * (self.parts % ROW), SPACING * (self.parts // ROW), 0.0])
+        self.parts += 1
+        super().add(np.asarray(points) + offset, intensity, times)
+
+
+def recording(folder, seconds):
+    """(bag path, rig config path, scans) of a simulated recording of ``seconds``, made once and kept."""
+    path = os.path.join(folder, "scale_%d.bag" % seconds)
+    truth_path = path[:-4] + ".truth.yaml"
+    if not (os.path.isfile(path) and os.path.isfile(truth_path)):
+        started = time.perf_counter()
+        with open(os.devnull, "w") as null:
+            stdout, sys.stdout = sys.stdout, null
+            try:
+                status = sweep_sim.main(["--duration", str(seconds), "--seed", "5", "-o", path])
+            finally:
+                sys.stdout = stdout
+        if status:
+            raise SystemExit("sweep_sim failed for %d s" % seconds)
+        print("  (simulated %s: %.0f s)" % (path, time.perf_counter() - started), flush=True)
+    with open(truth_path) as stream:
+        truth = yaml.safe_load(stream)
+    config_path = os.path.join(folder, "scale_rig.yaml")
+    with open(config_path, "w") as stream:
+        yaml.safe_dump({k: v for k, v in truth["config"].items() if k in configuration.DEFAULTS}, stream)
+    return path, config_path, truth["counts"]["scans"]
+
+
+def raw_read(path):
+    with rosbag.Bag(path) as bag:
+        for _ in bag.read_messages(raw=True):
+            pass
+
+
+def convert(path, config_path, out, *extra):
+    status = bag_to_cloud.main([path, "-o", out, "--config", config_path, "--quiet"] + list(extra))
+    if status:
+        raise SystemExit("bag_to_cloud failed on %s" % path)
+
+
+def growing_map_convert(*args):
+    """bag_to_cloud --voxel with GrowingMapVoxelGrid in place of VoxelGrid (in this process)."""
+    original = bag_to_cloud.VoxelGrid
+    bag_to_cloud.VoxelGrid = GrowingMapVoxelGrid
+    try:
+        convert(*args)
+    finally:
+        bag_to_cloud.VoxelGrid = original
+
+
+def prefetched_chunks(chunks, depth=2):
+    """The reader's chunks decoded in a second thread, ``depth`` ahead of their use."""
+    ready = queue.Queue(depth)
+    done = object()
+
+    def read():
+        try:
+            for chunk in chunks:
+                ready.put(chunk)
+            ready.put(done)
+        except BaseException as error:         # handed to the consumer
+            ready.put(error)
+
+    threading.Thread(target=read, daemon=True).start()
+    while True:
+        item = ready.get()
+        if item is done:
+            return
+        if isinstance(item, BaseException):
+            raise item
+        yield item
+
+
+def prefetching_convert(*args):
+    """bag_to_cloud with its reader in a second thread (in this process)."""
+    original = bagread.SweepRecording.chunks
+    bagread.SweepRecording.chunks = lambda self, *a, **k: prefetched_chunks(original(self, *a, **k))
+    try:
+        convert(*args)
+    finally:
+        bagread.SweepRecording.chunks = original
+
+
+def marginal(folder, short, long):
+    """Marginal cost per scan (long − short recording) of each way, best of 3, side by side."""
+    (short_path, config_path, short_scans), (long_path, _, long_scans) = (recording(folder, short),
+                                                                           recording(folder, long))
+    out = os.path.join(folder, "scale_out")
+    os.makedirs(out, exist_ok=True)
+    import open3d  # noqa: F401  (loaded once, as a warm process would have it)
+    ways = [
+        ("rosbag Python API, read_messages(raw=True), iterating only", lambda p: raw_read(p)),
+        ("bag_to_cloud: merged PLY", lambda p: convert(p, config_path, os.path.join(out, "m.ply"))),
+        ("bag_to_cloud: merged PLY, reader in a second thread",
+         lambda p: prefetching_convert(p, config_path, os.path.join(out, "m.ply"))),
+        ("bag_to_cloud: --voxel %s (room: the map stops growing)" % VOXEL,
+         lambda p: convert(p, config_path, os.path.join(out, "v.ply"), "--voxel", VOXEL)),
+        ("bag_to_cloud: --voxel %s, map growing (a pass 25 m on)" % VOXEL,
+         lambda p: growing_map_convert(p, config_path, os.path.join(out, "g.ply"), "--voxel", VOXEL)),
+    ]
+    print("\nMarginal cost per scan: recordings of %d and %d scans (%.0f and %.0f s), best of 3 rounds, "
+          "this run" % (short_scans, long_scans, short, long))
+    print("  %-62s %8s %8s %14s %9s" % ("", "short s", "long s", "marginal/s", "vs raw"))
+    # Rounds of every way in turn, the best of each kept: the machine's other load falls on all alike.
+    best = {}
+    for _ in range(3):
+        for name, function in ways:
+            for path in (short_path, long_path):
+                started = time.perf_counter()
+                function(path)
+                elapsed = time.perf_counter() - started
+                best[name, path] = min(elapsed, best.get((name, path), elapsed))
+    rates = {}
+    for name, _ in ways:
+        t_short, t_long = best[name, short_path], best[name, long_path]
+        rates[name] = (long_scans - short_scans) / max(t_long - t_short, 1e-9)
+        print("  %-62s %8.2f %8.2f %8.0f scans/s %8.2fx" % (name, t_short, t_long, rates[name],
+                                                           rates[name] / rates[ways[0][0]]))
+    merged = rates[ways[1][0]]
+    for name, _ in ways[3:]:
+        print("  %-62s %.2fx the merged PLY's cost per scan" % (name[14:], merged / rates[name]))
+    shutil.rmtree(out)
+
+
+def peak_rss_of(command):
+    """Run a command; (its peak resident memory in MiB, wall time). A fresh wrapper process waits for it,
+    so the kernel's peak for the wrapper's children is this command's alone."""
+    wrapper = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
+               "subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL); "
+               "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, time.perf_counter() - t)")
+    output = subprocess.run([sys.executable, "-c", wrapper] + command, check=True, stdout=subprocess.PIPE,
+                            universal_newlines=True).stdout.split()
+    return int(output[0]) / 1024.0, float(output[1])
+
+
+def file_points(path):
+    """Points in a PLY file, from its header (no need to load the cloud)."""
+    with open(path, "rb") as stream:
+        for line in stream:
+            if line.startswith(b"element vertex"):
+                return int(line.split()[2])
+            if line.startswith(b"end_header"):
+                break
+    return -1
+
+
+def memory(folder, durations):
+    print("\nPeak memory (child's ru_maxrss, MiB) and wall time of the bag_to_cloud command against recording "
+          "length; points in the output")
+    print("  %7s %7s %8s | %-22s | %-22s | %-25s | %-25s" % (
+        "seconds", "scans", "bag MB", "merged PLY", "--per-sweep PLY", "--voxel %s (room)" % VOXEL,
+        "--voxel %s (growing map)" % VOXEL))
+    out = os.path.join(folder, "scale_out")
+    for seconds in durations:
+        path, config_path, scans = recording(folder, seconds)
+        os.makedirs(out, exist_ok=True)
+        cells = []
+        base = [sys.executable, "-m", "lidar_sweep.tools.bag_to_cloud", path, "--config", config_path, "--quiet"]
+        grow = [sys.executable, os.path.abspath(__file__), "--growing-map-child", path, "--config", config_path,
+                "--quiet"]
+        for command, output in ((base, "m.ply"), (base + ["--per-sweep"], "s.ply"),
+                                (base + ["--voxel", VOXEL], "v.ply"), (grow + ["--voxel", VOXEL], "g.ply")):
+            rss, wall = peak_rss_of(command + ["-o", os.path.join(out, output)])
+            if output == "s.ply":
+                files = [f for f in os.listdir(out) if f.startswith("s_")]
+                points = "%d files" % len(files)
+            else:
+                points = "%d pts" % file_points(os.path.join(out, output))
+            cells.append("%5.0f %5.1fs %10s" % (rss, wall, points))
+        shutil.rmtree(out)
+        print("  %7d %7d %8.1f | %s" % (seconds, scans, os.path.getsize(path) / 1e6, " | ".join(cells)),
+              flush=True)
+
+
+def main():
+    if sys.argv[1:2] == ["--growing-map-child"]:
+        bag_to_cloud.VoxelGrid = GrowingMapVoxelGrid
+        return bag_to_cloud.main(sys.argv[2:])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="recordings up to 10 min only")
+    parser.add_argument("--out", default=os.path.join(ROOT, "bench_out"),
+                        help="folder for the recordings, kept for the next run (default bench_out/)")
+    args = parser.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    marginal(args.out, 200, 1000)
+    memory(args.out, (60, 600) if args.quick else (60, 600, 1800, 3600))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
