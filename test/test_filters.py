@@ -164,3 +164,17 @@ def test_voxel_grid_store_spans_blocks():
     assert grid.occupied > 2 << 16
     for got, expected in zip(grid.result(), reference.result()):
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_voxel_downsample_equals_the_grid_fed_once():
+    rng = np.random.default_rng(5)
+    points = rng.uniform(-2, 2, (20000, 3))
+    intensity, times = rng.uniform(0, 255, 20000).astype(np.float32), rng.uniform(0, 9, 20000)
+    grid = VoxelGrid(0.1)
+    grid.add(points, intensity, times)
+    for got, expected in zip(voxel_downsample(points, 0.1, intensity, times), grid.result()):
+        np.testing.assert_array_equal(got, expected)
+    reference = _ReferenceVoxelGrid(0.1)
+    reference.add(points, intensity, times)
+    for got, expected in zip(voxel_downsample(points, 0.1, intensity, times), reference.result()):
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)

@@ -203,8 +203,12 @@ def voxel_downsample(points, voxel_size, intensity=None, times=None):
     points = np.asarray(points, dtype=np.float64)
     if voxel_size <= 0 or len(points) == 0:
         return points, intensity, times
-    grid = VoxelGrid(voxel_size)
-    grid.add(points, np.zeros(len(points)) if intensity is None else intensity,
-             np.zeros(len(points)) if times is None else times)
-    centroids, mean_intensity, earliest = grid.result()
-    return centroids, None if intensity is None else mean_intensity, None if times is None else earliest
+    # One part: VoxelGrid's reduction alone, its sums turned into the cloud with no store in between.
+    _, sums = _reduce(VoxelGrid(voxel_size)._keys(points), points,
+                      np.zeros(len(points)) if intensity is None else np.asarray(intensity, dtype=np.float64),
+                      np.zeros(len(points)) if times is None else np.asarray(times, dtype=np.float64))
+    count = sums[_COUNT]
+    centroids = np.empty((count.size, 3))
+    np.divide(sums[_SUMS].T, count[:, None], out=centroids)
+    return (centroids, None if intensity is None else (sums[_INTENSITY] / count).astype(np.float32),
+            None if times is None else sums[_EARLIEST].copy())    # not a view keeping all the sums
