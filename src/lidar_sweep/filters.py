@@ -171,8 +171,9 @@ class _Store:
 
 def _reduce(keys, points, intensity, times):
     """(sorted distinct keys, their sums as store columns) of one part. Sums by bincount, which adds each
-    voxel's points in the order fed (so the sort needs no stability), and the earliest time by reduceat."""
-    order = np.argsort(keys)
+    voxel's points in the order fed, and the earliest time by reduceat. (A stable sort: not for the sums,
+    for speed, as a pass's keys come in runs that timsort finds.)"""
+    order = np.argsort(keys, kind="stable")
     keys = keys[order]
     first = np.empty(keys.size, dtype=bool)
     first[0] = True
