@@ -138,27 +138,33 @@ def marginal(folder, short, long):
         ("bag_to_cloud: --voxel %s, map growing (a pass 25 m on)" % VOXEL,
          lambda p: growing_map_convert(p, config_path, os.path.join(out, "g.ply"), "--voxel", VOXEL)),
     ]
-    print("\nMarginal cost per scan: recordings of %d and %d scans (%.0f and %.0f s), best of 3 rounds, "
-          "this run" % (short_scans, long_scans, short, long))
-    print("  %-62s %8s %8s %14s %9s" % ("", "short s", "long s", "marginal/s", "vs raw"))
+    print("\nMarginal cost per scan: recordings of %d and %d scans (%.0f and %.0f s), in this process, best of 3 "
+          "rounds, this run; wall time, and CPU time (all threads: the machine is shared)" % (
+              short_scans, long_scans, short, long))
+    print("  %-58s %7s %7s %15s %7s | %14s %7s" % ("", "short s", "long s", "wall marginal", "vs raw",
+                                                 "CPU marginal", "vs raw"))
     # Rounds of every way in turn, the best of each kept: the machine's other load falls on all alike.
     best = {}
     for _ in range(3):
         for name, function in ways:
             for path in (short_path, long_path):
-                started = time.perf_counter()
+                started, cpu = time.perf_counter(), time.process_time()
                 function(path)
-                elapsed = time.perf_counter() - started
-                best[name, path] = min(elapsed, best.get((name, path), elapsed))
+                for clock, elapsed in (("wall", time.perf_counter() - started), ("cpu", time.process_time() - cpu)):
+                    best[name, path, clock] = min(elapsed, best.get((name, path, clock), elapsed))
     rates = {}
     for name, _ in ways:
-        t_short, t_long = best[name, short_path], best[name, long_path]
-        rates[name] = (long_scans - short_scans) / max(t_long - t_short, 1e-9)
-        print("  %-62s %8.2f %8.2f %8.0f scans/s %8.2fx" % (name, t_short, t_long, rates[name],
-                                                           rates[name] / rates[ways[0][0]]))
-    merged = rates[ways[1][0]]
+        for clock in ("wall", "cpu"):
+            rates[name, clock] = (long_scans - short_scans) / max(
+                best[name, long_path, clock] - best[name, short_path, clock], 1e-9)
+        raw = ways[0][0]
+        print("  %-58s %7.2f %7.2f %7.0f scans/s %6.2fx | %6.0f scans/s %6.2fx" % (
+            name, best[name, short_path, "wall"], best[name, long_path, "wall"], rates[name, "wall"],
+            rates[name, "wall"] / rates[raw, "wall"], rates[name, "cpu"], rates[name, "cpu"] / rates[raw, "cpu"]))
+    merged = ways[1][0]
     for name, _ in ways[3:]:
-        print("  %-62s %.2fx the merged PLY's cost per scan" % (name[14:], merged / rates[name]))
+        print("  %-58s %.2fx (wall) %.2fx (CPU) the merged PLY's cost per scan" % (
+            name[14:], rates[merged, "wall"] / rates[name, "wall"], rates[merged, "cpu"] / rates[name, "cpu"]))
     shutil.rmtree(out)
 
 
