@@ -178,3 +178,17 @@ def test_voxel_downsample_equals_the_grid_fed_once():
     reference.add(points, intensity, times)
     for got, expected in zip(voxel_downsample(points, 0.1, intensity, times), reference.result()):
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_voxel_grid_fed_voxelled_passes_matches_the_reference():
+    """Parts of one point a voxel in key order (passes the assembler has voxelled) take the grid's short way:
+    the same result as the reference."""
+    rng = np.random.default_rng(21)
+    grid, reference = VoxelGrid(0.1), _ReferenceVoxelGrid(0.1)
+    for part in range(12):
+        points, intensity, times = voxel_downsample(rng.uniform(-1, 1, (4000, 3)) + [0.3 * part, 0, 0], 0.1,
+                                                    rng.uniform(0, 255, 4000), rng.uniform(0, 5, 4000))
+        grid.add(points, intensity, times)
+        reference.add(points, intensity, times)
+    for got, expected in zip(grid.result(), reference.result()):
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)

@@ -173,6 +173,11 @@ def _reduce(keys, points, intensity, times):
     """(sorted distinct keys, their sums as store columns) of one part. Sums by bincount, which adds each
     voxel's points in the order fed, and the earliest time by reduceat. (A stable sort: not for the sums,
     for speed, as a pass's keys come in runs that timsort finds.)"""
+    if keys.size < 2 or (keys[1:] > keys[:-1]).all():
+        # One point a voxel, in key order (a pass already voxelled, as the assembler hands them on): as is.
+        sums = np.empty((_ROWS, keys.size))
+        sums[_SUMS], sums[_INTENSITY], sums[_COUNT], sums[_EARLIEST] = points.T, intensity, 1.0, times
+        return keys, sums
     order = np.argsort(keys, kind="stable")
     keys = keys[order]
     first = np.empty(keys.size, dtype=bool)
