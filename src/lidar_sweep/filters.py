@@ -74,10 +74,16 @@ class VoxelGrid:
         # Voxels already in a run take the part's sums in their slots; the rest get new slots and a new run.
         new = np.ones(keys.size, dtype=bool)
         for run_keys, run_slots, _ in self._runs:
-            at = np.minimum(np.searchsorted(run_keys, keys), run_keys.size - 1)
-            held = new & (run_keys[at] == keys)
+            # Only the run's keys between the part's first and last can match (none, on new ground).
+            low = int(np.searchsorted(run_keys, keys[0]))
+            high = int(np.searchsorted(run_keys, keys[-1], side="right"))
+            if low == high:
+                continue
+            candidates = run_keys[low:high]
+            at = np.minimum(np.searchsorted(candidates, keys), candidates.size - 1)
+            held = new & (candidates[at] == keys)
             if held.any():
-                self._store.absorb(run_slots[at[held]], sums[:, held])
+                self._store.absorb(run_slots[low + at[held]], sums[:, held])
                 new &= ~held
         count = int(np.count_nonzero(new))
         if count:
