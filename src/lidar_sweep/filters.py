@@ -37,55 +37,176 @@ class VoxelGrid:
 
     Each voxel of edge ``size`` yields the centroid of its points, their mean intensity and their earliest
     time.
+
+    Each voxel's sums have a slot of their own in one store that only grows at its end; the voxels' keys are
+    kept with their slots as a few runs sorted by key, each key in exactly one run (a log-structured merge):
+    a part costs a sort of its own points, a binary search of its voxels in each run and, amortised, a few
+    merges of runs (``_FANOUT`` runs of one level make one of the next), which move keys and slots only. So
+    the cost per point stays near constant however large the map grows, where one sorted array re-sorted with
+    every part costs the whole map each time.
     """
 
     _BITS = 21                       # per axis in the packed key: ±2^20 voxels (±10 km at 1 cm)
+    _FANOUT = 8
 
     def __init__(self, size):
         if size <= 0:
             raise ValueError("voxel size must be positive")
         self.size = float(size)
-        self._keys = np.zeros(0, dtype=np.int64)
-        self._sums = np.zeros((0, 3))
-        self._intensity = np.zeros(0)
-        self._count = np.zeros(0)
-        self._earliest = np.zeros(0)
+        self._runs = []              # (keys, slots, level), oldest (highest level) first
+        self._store = _Store()
 
-    def add(self, points, intensity, times):
-        points = np.asarray(points, dtype=np.float64)
-        if not len(points):
-            return
+    def _keys(self, points):
         cells = np.floor(points / self.size).astype(np.int64)
         half = 1 << (self._BITS - 1)
         if cells.min() < -half or cells.max() >= half:
             raise ValueError("points more than %.0f m from the origin do not fit voxels of %g m"
                              % (half * self.size, self.size))
         cells += half
-        keys = (cells[:, 0] << (2 * self._BITS)) | (cells[:, 1] << self._BITS) | cells[:, 2]
-        keys = np.concatenate([self._keys, keys])
-        unique, inverse = np.unique(keys, return_inverse=True)
-        inverse = inverse.reshape(-1)
-        count = unique.size
+        return (cells[:, 0] << (2 * self._BITS)) | (cells[:, 1] << self._BITS) | cells[:, 2]
 
-        def reduce(previous, new, weights=None):
-            return np.bincount(inverse, np.concatenate([previous, new if weights is None else weights]), count)
-
-        self._sums = np.stack([reduce(self._sums[:, k], points[:, k]) for k in range(3)], axis=1)
-        self._intensity = reduce(self._intensity, np.asarray(intensity, dtype=np.float64))
-        self._count = reduce(self._count, np.ones(len(points)))
-        earliest = np.full(count, np.inf)
-        np.minimum.at(earliest, inverse, np.concatenate([self._earliest, np.asarray(times, dtype=np.float64)]))
-        self._earliest = earliest
-        self._keys = unique
+    def add(self, points, intensity, times):
+        points = np.asarray(points, dtype=np.float64)
+        if not len(points):
+            return
+        keys, sums = _reduce(self._keys(points), points, np.asarray(intensity, dtype=np.float64),
+                             np.asarray(times, dtype=np.float64))
+        # Voxels already in a run take the part's sums in their slots; the rest get new slots and a new run.
+        new = np.ones(keys.size, dtype=bool)
+        for run_keys, run_slots, _ in self._runs:
+            # Only the run's keys between the part's first and last can match (none, on new ground).
+            low = int(np.searchsorted(run_keys, keys[0]))
+            high = int(np.searchsorted(run_keys, keys[-1], side="right"))
+            if low == high:
+                continue
+            candidates = run_keys[low:high]
+            at = np.minimum(np.searchsorted(candidates, keys), candidates.size - 1)
+            held = new & (candidates[at] == keys)
+            if held.any():
+                self._store.absorb(run_slots[low + at[held]], sums[:, held])
+                new &= ~held
+        count = int(np.count_nonzero(new))
+        if count:
+            slots = self._store.append(sums[:, new])
+            self._runs.append((keys[new], slots, 0))
+        runs = self._runs
+        while len(runs) >= self._FANOUT and len({run[2] for run in runs[-self._FANOUT:]}) == 1:
+            runs[-self._FANOUT:] = [_merge(runs[-self._FANOUT:])]
 
     @property
     def occupied(self):
-        return int(self._keys.size)
+        return self._store.used
 
     def result(self):
-        """(centroids N×3, mean intensity (float32), earliest time) of every occupied voxel."""
-        return (self._sums / self._count[:, None], (self._intensity / self._count).astype(np.float32),
-                self._earliest.copy())
+        """(centroids N×3, mean intensity (float32), earliest time) of every occupied voxel, in key order."""
+        if len(self._runs) > 1:
+            self._runs = [_merge(self._runs)]
+        if not self._runs:
+            return np.zeros((0, 3)), np.zeros(0, dtype=np.float32), np.zeros(0)
+        return self._store.results(self._runs[0][1])
+
+
+# Rows of a VoxelGrid's store (one column per voxel): sums of x, y, z and of intensities, count, earliest time.
+_SUMS, _INTENSITY, _COUNT, _EARLIEST, _ROWS = slice(0, 3), 3, 4, 5, 6
+
+
+class _Store:
+    """The voxels' sums, one column per voxel, in blocks of a fixed size filled in turn: a voxel keeps its
+    slot (column) for good, and growing never copies what is stored (nor leaves more than a block unused)."""
+
+    SHIFT = 16                       # 2^16 voxels (3 MiB) a block
+
+    def __init__(self):
+        self.blocks = []
+        self.used = 0
+
+    def absorb(self, slots, sums):
+        """Add ``sums`` (store columns) into the voxels at ``slots`` (distinct)."""
+        blocks = slots >> self.SHIFT
+        first, last = int(blocks.min()), int(blocks.max())
+        for block in range(first, last + 1):
+            if first == last:
+                where, add = slots - (block << self.SHIFT), sums
+            else:
+                mask = blocks == block
+                if not mask.any():
+                    continue
+                where, add = slots[mask] - (block << self.SHIFT), sums[:, mask]
+            stored = self.blocks[block]
+            for row in range(_EARLIEST):
+                stored[row, where] += add[row]
+            stored[_EARLIEST, where] = np.minimum(stored[_EARLIEST, where], add[_EARLIEST])
+
+    def append(self, sums):
+        """Store the columns ``sums`` in new slots; returns the slots."""
+        size = 1 << self.SHIFT
+        start, end = self.used, self.used + sums.shape[1]
+        while len(self.blocks) << self.SHIFT < end:
+            self.blocks.append(np.empty((_ROWS, size)))
+        position = start
+        while position < end:
+            block, offset = position >> self.SHIFT, position & (size - 1)
+            take = min(end - position, size - offset)
+            self.blocks[block][:, offset:offset + take] = sums[:, position - start:position - start + take]
+            position += take
+        self.used = end
+        return np.arange(start, end)
+
+    def results(self, slots):
+        """(centroids N×3, mean intensity (float32), earliest time) of the voxels at ``slots`` (all of them), in
+        that order: written block by block straight to their places, with no copy of the store."""
+        used = self.used
+        place = np.empty(used, dtype=np.intp)
+        place[slots] = np.arange(used)
+        centroids = np.empty((used, 3))
+        intensity = np.empty(used, dtype=np.float32)
+        earliest = np.empty(used)
+        for number, block in enumerate(self.blocks):
+            start = number << self.SHIFT
+            end = min(start + (1 << self.SHIFT), used)
+            if start >= end:
+                break
+            at, stored = place[start:end], block[:, :end - start]
+            count = stored[_COUNT]
+            for axis in range(3):
+                centroids[at, axis] = stored[axis] / count
+            intensity[at] = stored[_INTENSITY] / count
+            earliest[at] = stored[_EARLIEST]
+        return centroids, intensity, earliest
+
+
+def _reduce(keys, points, intensity, times):
+    """(sorted distinct keys, their sums as store columns) of one part. Sums by bincount, which adds each
+    voxel's points in the order fed, and the earliest time by reduceat. (A stable sort: not for the sums,
+    for speed, as a pass's keys come in runs that timsort finds.)"""
+    if keys.size < 2 or (keys[1:] > keys[:-1]).all():
+        # One point a voxel, in key order (a pass already voxelled, as the assembler hands them on): as is.
+        sums = np.empty((_ROWS, keys.size))
+        sums[_SUMS], sums[_INTENSITY], sums[_COUNT], sums[_EARLIEST] = points.T, intensity, 1.0, times
+        return keys, sums
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    first = np.empty(keys.size, dtype=bool)
+    first[0] = True
+    np.not_equal(keys[1:], keys[:-1], out=first[1:])
+    starts = np.flatnonzero(first)
+    voxel = np.empty(keys.size, dtype=np.intp)            # each point's voxel, in the order fed
+    voxel[order] = np.cumsum(first) - 1
+    count = starts.size
+    sums = np.empty((_ROWS, count))
+    for row in range(3):
+        sums[row] = np.bincount(voxel, points[:, row], count)
+    sums[_INTENSITY] = np.bincount(voxel, intensity, count)
+    sums[_COUNT] = np.diff(np.append(starts, keys.size))
+    sums[_EARLIEST] = np.minimum.reduceat(times[order], starts)
+    return keys[starts], sums
+
+
+def _merge(runs):
+    """One run (keys, slots, level) of runs with no key in common (a stable sort of sorted runs merges them)."""
+    keys = np.concatenate([run[0] for run in runs])
+    order = np.argsort(keys, kind="stable")
+    return keys[order], np.concatenate([run[1] for run in runs])[order], max(run[2] for run in runs) + 1
 
 
 def voxel_downsample(points, voxel_size, intensity=None, times=None):
@@ -94,8 +215,12 @@ def voxel_downsample(points, voxel_size, intensity=None, times=None):
     points = np.asarray(points, dtype=np.float64)
     if voxel_size <= 0 or len(points) == 0:
         return points, intensity, times
-    grid = VoxelGrid(voxel_size)
-    grid.add(points, np.zeros(len(points)) if intensity is None else intensity,
-             np.zeros(len(points)) if times is None else times)
-    centroids, mean_intensity, earliest = grid.result()
-    return centroids, None if intensity is None else mean_intensity, None if times is None else earliest
+    # One part: VoxelGrid's reduction alone, its sums turned into the cloud with no store in between.
+    _, sums = _reduce(VoxelGrid(voxel_size)._keys(points), points,
+                      np.zeros(len(points)) if intensity is None else np.asarray(intensity, dtype=np.float64),
+                      np.zeros(len(points)) if times is None else np.asarray(times, dtype=np.float64))
+    count = sums[_COUNT]
+    centroids = np.empty((count.size, 3))
+    np.divide(sums[_SUMS].T, count[:, None], out=centroids)
+    return (centroids, None if intensity is None else (sums[_INTENSITY] / count).astype(np.float32),
+            None if times is None else sums[_EARLIEST].copy())    # not a view keeping all the sums
