@@ -503,7 +503,9 @@ def _best_per_slot(slot, ranges, intensities, n):
         out_r[slot] = ranges    # one point a slot (the native layout, usually): nothing to choose
         out_i[slot] = intensities
         return out_r, out_i
-    key = np.where(np.isnan(ranges), 3e9, np.where(ranges <= 0, 2e9, ranges))
+    missing = np.isnan(ranges)
+    # NaN compared with 0 warns under NumPy 1.17 (the robots' version): compare the real ranges only.
+    key = np.where(missing, 3e9, np.where(np.where(missing, 1.0, ranges) <= 0, 2e9, ranges))
     order = np.lexsort((key, slot))
     first = np.concatenate(([True], np.diff(slot[order]) != 0))
     chosen = order[first]
