@@ -233,9 +233,7 @@ def test_voxels_merge_across_passes(wall_bag, tmp_path):
     # Centroids of points on a wall lie on that wall (voxels straddling an edge of the box excepted).
     assert np.median(BOX.distance(voxels.points)) < 1e-3
     assert np.percentile(BOX.distance(voxels.points), 90) < 0.5 * size
-    # Each voxel's point lies near the centroid of the full cloud's points in it. (Not exactly at it: each
-    # pass is reduced to its voxels' centroids first and the merged voxel is the unweighted mean of the passes'
-    # centroids, which differs by up to a few mm here; reported in issue 14's notes.)
+    # Each voxel's point is the centroid of the full cloud's points in it (the grid is fed every raw point).
     keys_full = [tuple(k) for k in np.floor(full.points / size).astype(np.int64)]
     sample = {tuple(k): i for i, k in enumerate(np.floor(voxels.points / size).astype(np.int64)[::97])}
     sums = {k: [np.zeros(3), 0] for k in sample}
@@ -245,7 +243,7 @@ def test_voxels_merge_across_passes(wall_bag, tmp_path):
             sums[key][1] += 1
     errors = np.array([np.linalg.norm(voxels.points[i * 97] - sums[key][0] / sums[key][1])
                        for key, i in sample.items()])
-    assert np.median(errors) < 1e-4 and errors.max() < 0.25 * size, np.sort(errors)[-10:]
+    assert errors.max() < 1e-5, np.sort(errors)[-10:]
 
 
 def passes_written(bag, tmp_path, hysteresis):
@@ -327,8 +325,9 @@ def peak_rss_mib(*args):
 
 
 def test_memory_follows_the_output_not_the_recording(tmp_path):
-    # 20 s and 200 s of the box (82 k and 910 k points). Kept whole, the long one's points cost about 70 MiB
-    # more; with voxels both outputs have the same size, and so must the peak memory (Open3D's 200 MiB aside).
+    # 20 s and 200 s of the box (82 k and 910 k points). Kept whole, the long one's points would cost at least
+    # 31 MiB more (36 bytes a point as a Cloud; the old merge measured +70 MiB); the merged file is written as
+    # the passes come, and with voxels both outputs have the same size: the peak memory must not follow.
     short, long = tmp_path / "short.bag", tmp_path / "long.bag"
     write_wall_bag(str(short), duration=20.0, scene="box")
     write_wall_bag(str(long), duration=200.0, scene="box")
@@ -337,8 +336,8 @@ def test_memory_follows_the_output_not_the_recording(tmp_path):
     voxel_long = peak_rss_mib(long, "-o", out, "--scan-stamp", "end", "--voxel", "0.1")
     all_short = peak_rss_mib(short, "-o", out, "--scan-stamp", "end")
     all_long = peak_rss_mib(long, "-o", out, "--scan-stamp", "end")
-    assert all_long > all_short + 40, (all_short, all_long)          # the measurement sees kept points
-    assert voxel_long < voxel_short + 15, (voxel_short, voxel_long)  # and voxels do not keep them
+    assert all_long < all_short + 20, (all_short, all_long)          # the merged file is streamed
+    assert voxel_long < voxel_short + 15, (voxel_short, voxel_long)  # and voxels do not keep the points
 
 
 def test_angles_that_stop_mid_recording_are_counted(tmp_path):

@@ -417,10 +417,6 @@ def test_remove_pending_after_an_interrupt(tmp_path):
 
 # ------------------------------------------------------------------------------- misleading messages
 
-@pytest.mark.xfail(reason="the per-pass voxel filter (assembler.py -> filters.VoxelGrid, not this branch's files) "
-                          "still raises 'points more than 52429 m from the origin' for NaN points made from a NaN "
-                          "angle_increment; passes once such scans are dropped (issue 10 point 5) or the filter "
-                          "names non-finite points")
 def test_non_finite_points_with_voxels_are_named_as_such(tmp_path):
     import rospy
     from sensor_msgs.msg import LaserScan

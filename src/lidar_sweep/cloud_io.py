@@ -247,12 +247,15 @@ def interrupt_on_signals():
 
 # ---------------------------------------------------------------------------------------------- cloud files
 
-def cloud_header(suffix, count, cloud=None):
-    """The header of a binary little-endian PLY or PCD file of ``count`` points of POINT_DTYPE."""
+def cloud_header(suffix, count, cloud=None, stamp=None, frame_id=None):
+    """The header of a binary little-endian PLY or PCD file of ``count`` points of POINT_DTYPE; its comment
+    names the stamp and frame of ``cloud`` (or those given)."""
     note = ""
     if cloud is not None:
-        frame = "".join(c if " " < c <= "~" else "_" for c in cloud.frame_id or "-")   # one ASCII word
-        note = "stamp %.9f frame_id %s; t: seconds after the stamp" % (cloud.stamp, frame)
+        stamp, frame_id = cloud.stamp, cloud.frame_id
+    if stamp is not None:
+        frame = "".join(c if " " < c <= "~" else "_" for c in frame_id or "-")   # one ASCII word
+        note = "stamp %.9f frame_id %s; t: seconds after the stamp" % (stamp, frame)
     if suffix == ".ply":
         lines = ["ply", "format binary_little_endian 1.0", "comment lidar_sweep %s" % note if note else None,
                  "element vertex %d" % count] + ["property float %s" % name for name in FIELDS] + ["end_header"]
@@ -327,6 +330,76 @@ def stage_cloud(path, cloud):
         out.discard()
         raise
     return out
+
+
+class CloudStream:
+    """A merged cloud written as its parts come, so memory stays that of one part however long the recording:
+    each part's points go to a spool file beside ``path`` (float32 x, y, z, intensity and the float64 time,
+    since the merged cloud's stamp, its earliest point, is known only at the end); ``stage()`` then writes the
+    PLY/PCD block by block from the spool, checks it like stage_cloud and returns the AtomicPath to commit.
+    The spool is a pending temporary file too: removed on every way out."""
+
+    SPOOL_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("time", "<f8")])
+    BLOCK = 1 << 18              # points converted at a time when the file is written (12 MiB of buffers)
+
+    def __init__(self, path):
+        self.path = path
+        self.suffix = check_output_path(path, CLOUD_SUFFIXES)
+        self.count = 0
+        self.stamp = math.inf
+        self.frame_id = None
+        self._spool = AtomicPath(path + ".points")
+        with _naming(self.path):
+            self._stream = open(self._spool.temp, "wb")
+
+    def add(self, cloud):
+        if not cloud.size:
+            return
+        records = np.empty(cloud.size, dtype=self.SPOOL_DTYPE)
+        records["x"], records["y"], records["z"] = cloud.points[:, 0], cloud.points[:, 1], cloud.points[:, 2]
+        records["intensity"], records["time"] = cloud.intensity, cloud.times
+        with _naming(self.path):
+            self._stream.write(records.view(np.uint8))
+        self.count += cloud.size
+        self.stamp = min(self.stamp, float(cloud.times.min()))
+        self.frame_id = self.frame_id or cloud.frame_id
+
+    def stage(self):
+        """The finished file, checked, as an AtomicPath for the caller to commit."""
+        with _naming(self.path):
+            self._stream.close()
+        out = AtomicPath(self.path)
+        try:
+            stamp = self.stamp if self.count else 0.0
+            with _naming(self.path):
+                with open(self._spool.temp, "rb") as spool, open(out.temp, "wb") as stream:
+                    stream.write(cloud_header(self.suffix, self.count, stamp=stamp,
+                                              frame_id=self.frame_id or "sweep_base"))
+                    left = self.count
+                    while left:
+                        block = np.fromfile(spool, dtype=self.SPOOL_DTYPE, count=min(left, self.BLOCK))
+                        if block.size == 0:
+                            raise OSError(5, "the spool of points came back short")
+                        records = np.empty(block.size, dtype=POINT_DTYPE)
+                        for name in ("x", "y", "z", "intensity"):
+                            records[name] = block[name]
+                        records["t"] = block["time"] - stamp
+                        stream.write(records.view(np.uint8))
+                        left -= block.size
+                    stream.flush()
+                    os.fsync(stream.fileno())
+            _check_cloud_file(out, self.count)
+        except BaseException:
+            out.discard()
+            raise
+        finally:
+            self._spool.discard()
+        return out
+
+    def discard(self):
+        if not self._stream.closed:
+            self._stream.close()
+        self._spool.discard()
 
 
 def write_cloud(path, cloud):

@@ -87,8 +87,8 @@ class PassRecord(NamedTuple):
     points: int
 
 
-def pass_record(sweep_pass):
-    cloud = sweep_pass.cloud
+def pass_record(sweep_pass, cloud):
+    """The record of a pass whose points were written as ``cloud``."""
     return PassRecord(sweep_pass.index, sweep_pass.complete, float(cloud.times.min()), float(cloud.times.max()),
                       cloud.size)
 
@@ -101,9 +101,13 @@ class Outputs:
     def __init__(self, args, voxel_size):
         from lidar_sweep.filters import VoxelGrid
         self.args = args
+        self.voxel_size = voxel_size
         self.staged = []       # AtomicPath objects to commit
-        self.merged = []       # clouds for the merged output / preview
-        # With voxels the merged cloud is reduced as passes come, so memory follows the output's size.
+        self.merged = []       # clouds for the preview (kept only when one is asked for)
+        self.stream = None     # the merged file, written as passes come (no voxels)
+        # With voxels the merged cloud is reduced as passes come, so memory follows the output's size. The
+        # grid is fed each pass's raw points, so a voxel's point is the centroid of all its points (averaging
+        # the passes' own centroids would weigh a voxel's few points in one pass as much as its many in another).
         self.voxels = VoxelGrid(voxel_size) if voxel_size > 0 else None
         self.bag = None
         self.bag_path = None
@@ -112,6 +116,7 @@ class Outputs:
         self.replaced = []     # existing files this run replaced
         self.removed = []      # stale per-sweep files of an earlier, longer run
         self.messages = 0
+        self.merged_points = 0
 
     @contextlib.contextmanager
     def _bag_errors(self):
@@ -134,10 +139,19 @@ class Outputs:
             self.staged.append(self.bag_path)
             with self._bag_errors():
                 self.bag = rosbag.Bag(self.bag_path.temp, "w")
+        if not self.args.per_sweep and self.voxels is None:
+            from lidar_sweep.cloud_io import CloudStream
+            self.stream = CloudStream(self.args.output)
 
     def add(self, sweep_pass):
+        """Write one pass (its raw points; voxelled here where voxels are asked for); returns the cloud of the
+        pass as written."""
+        from lidar_sweep.cloud import Cloud
         from lidar_sweep.cloud_io import stage_cloud
-        cloud = sweep_pass.cloud
+        from lidar_sweep.filters import voxel_downsample
+        raw = sweep_pass.cloud
+        cloud = raw if self.voxels is None else Cloud(*voxel_downsample(raw.points, self.voxel_size, raw.intensity,
+                                                                        raw.times), raw.frame_id)
         if self.args.per_sweep:
             path = per_sweep_path(self.args.output, sweep_pass.index)
             self.staged.append(stage_cloud(path, cloud))
@@ -149,23 +163,33 @@ class Outputs:
             with self._bag_errors():
                 self.bag.write("/sweep/cloud", cloud_to_msg(cloud, seq=self.messages), to_ros_time(end))
             self.messages += 1
-        if self.args.per_sweep and not self.args.preview:
-            return      # nothing needs the merged cloud
-        if self.voxels is not None:
-            self.voxels.add(cloud.points, cloud.intensity, cloud.times)
-            self.frame_id = cloud.frame_id
-        else:
+        if self.stream is not None:
+            self.stream.add(cloud)
+        if self.voxels is not None and (self.args.preview or not self.args.per_sweep):
+            self.voxels.add(raw.points, raw.intensity, raw.times)
+            self.frame_id = raw.frame_id
+        elif self.args.preview:
             self.merged.append(cloud)
+        return cloud
 
     def finish(self):
         from lidar_sweep.cloud import Cloud
         from lidar_sweep.cloud_io import OutputError, numbered_files, stage_cloud, stage_preview
+        merged = None
         if self.voxels is not None and self.voxels.occupied:
             merged = Cloud(*self.voxels.result(), self.frame_id)
-        else:
+            self.voxels = None      # the grid's sums are not needed while the file is written
+        elif self.args.preview:
             merged = Cloud.concatenate(self.merged)
-        if not self.args.per_sweep:
+            self.merged = []
+        if self.stream is not None:
+            self.staged.append(self.stream.stage())
+            self.merged_points = self.stream.count
+            self.stream = None
+            self.files.append(self.args.output)
+        elif not self.args.per_sweep:
             self.staged.append(stage_cloud(self.args.output, merged))
+            self.merged_points = merged.size
             self.files.append(self.args.output)
         if self.args.preview:
             self.staged.append(stage_preview(self.args.preview, merged))
@@ -191,7 +215,7 @@ class Outputs:
                 pass
             except OSError as error:
                 raise OutputError("%s: cannot remove this stale per-sweep file: %s" % (path, error.strerror))
-        return merged
+        return self.merged_points
 
     def _close_bag(self):
         """Close --bag-out and read its index back: every cloud written must be in it."""
@@ -218,6 +242,9 @@ class Outputs:
         return lines
 
     def abandon(self):
+        if self.stream is not None:
+            self.stream.discard()
+            self.stream = None
         if self.bag is not None:
             try:
                 self.bag.close()
@@ -246,7 +273,8 @@ def convert(args, config, progress):
         # is read whole first.
         streaming = recording.time_ordered(REORDER_WINDOW)
         poses = fixed_frame_poses(args.bag, config)
-        assembler = SweepAssembler(config, streaming=streaming, hold_time=HOLD_TIME,
+        # Voxels are made by Outputs (per pass for the per-sweep files, over all raw points for the merged one).
+        assembler = SweepAssembler(dict(config, voxel_size=0.0), streaming=streaming, hold_time=HOLD_TIME,
                                    reorder_window=REORDER_WINDOW, poses=poses)
         outputs = Outputs(args, config["voxel_size"])
         angle_count = skipped_angles = 0
@@ -262,16 +290,14 @@ def convert(args, config, progress):
                     assembler.count_dropped(reason, count)
                 assembler.add_scans(chunk.scans.batch)
                 for sweep_pass in assembler.process():
-                    outputs.add(sweep_pass)
-                    passes.append(pass_record(sweep_pass))
+                    passes.append(pass_record(sweep_pass, outputs.add(sweep_pass)))
                 progress.update(chunk.chunks_done)
             for sweep_pass in assembler.process(final=True):
-                outputs.add(sweep_pass)
-                passes.append(pass_record(sweep_pass))
+                passes.append(pass_record(sweep_pass, outputs.add(sweep_pass)))
             progress.done()
             if not passes:
                 raise InputError(no_points_reason(args, assembler, angle_count))
-            merged = outputs.finish()
+            merged_points = outputs.finish()
         except BaseException:
             progress.done()
             outputs.abandon()
@@ -279,7 +305,7 @@ def convert(args, config, progress):
     finally:
         recording.close()
     elapsed = time.perf_counter() - started
-    return summary(args, config, assembler, passes, merged, outputs.files, angle_type, units, angle_count,
+    return summary(args, config, assembler, passes, merged_points, outputs.files, angle_type, units, angle_count,
                    skipped_angles, elapsed, streaming) + outputs.notes()
 
 
@@ -316,7 +342,7 @@ def format_reasons(counts, exclude):
     return ", ".join("%s: %d" % item for item in items) or "none"
 
 
-def summary(args, config, assembler, passes, merged, files, angle_type, units, angle_count, skipped_angles,
+def summary(args, config, assembler, passes, merged_points, files, angle_type, units, angle_count, skipped_angles,
             elapsed, streaming):
     scans, beams = assembler.scans, assembler.beams
     read = scans.get("read", 0)
@@ -346,7 +372,7 @@ def summary(args, config, assembler, passes, merged, files, angle_type, units, a
         "  sweeps: %d passes (%d complete between two reversals), %d reversals" % (
             len(passes), complete, len(assembler.reversals)),
         ("  points: %d in %d per-sweep files%s" % (sum(p.points for p in passes), len(passes), voxels)
-         if args.per_sweep else "  points: %d%s" % (merged.size, voxels)),
+         if args.per_sweep else "  points: %d%s" % (merged_points, voxels)),
         "  time span: %.3f s (%.3f to %.3f)" % (last - first, first, last),
         "  took %.2f s, %s" % (elapsed, "read as a stream" if streaming else
                                "read whole first (its chunks are not in time order)"),
