@@ -5,6 +5,11 @@ more than everything else bag_to_cloud does with a scan. This reader walks a bag
 decompresses each once, and decodes LaserScans and servo angles straight into NumPy arrays, one chunk at a
 time, so memory stays bounded by a chunk. Tests check it against rosbag on the same files.
 
+SweepRecording is the one reader of sweep recordings for the tools: a rosbag v2 file through BagReader, or a
+rosbag2 folder through lidar_sweep.rosbags_io; LaserScans and angles of the known types through the fast
+decoders here, any other type (a JointState, a custom message carrying the scan or the angle) through rosbags
+from the recording's own message definitions (lidar_sweep.msgpath picks the field).
+
 Format: http://wiki.ros.org/Bags/Format/2.0 (records of a length-prefixed header of name=value fields and a
 length-prefixed data block; messages live in chunks, optionally bz2 or lz4 compressed; the index section at
 the end lists connections and chunks).
@@ -16,6 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lidar_sweep import clocks, msgpath
 from lidar_sweep.timing import ScanBatch, empty_batch
 
 MAGIC = b"#ROSBAG V2.0\n"
@@ -52,6 +58,8 @@ class Connection(NamedTuple):
     topic: str
     type: str
     md5sum: str
+    definition: str = ""          # the message definition the recorder stored (ROS 1: in the connection)
+    definition_format: str = "msg"
 
 
 class ScanChunk(NamedTuple):
@@ -118,6 +126,8 @@ class BagReader:
     """Open a rosbag v2 file and read the index. Raises BagError with a clear reason (not a bag, truncated,
     unindexed, corrupt)."""
 
+    format = "ros1"
+
     def __init__(self, path):
         self.path = path
         try:
@@ -176,7 +186,8 @@ class BagReader:
                 conn = _U32.unpack(fields["conn"])[0]
                 info = _fields(data)
                 self.connections[conn] = Connection(conn, str(fields["topic"], "utf-8"), str(info["type"], "utf-8"),
-                                                    str(info["md5sum"], "utf-8"))
+                                                    str(info["md5sum"], "utf-8"),
+                                                    str(info.get("message_definition", b""), "utf-8", "replace"))
             elif op == OP_CHUNK_INFO:
                 position = struct.unpack("<Q", fields["chunk_pos"])[0]
                 start, end = (_TIME.unpack(fields[k]) for k in ("start_time", "end_time"))
@@ -206,6 +217,11 @@ class BagReader:
 
     def connections_on(self, topic):
         return [c for c in self.connections.values() if c.topic == topic]
+
+    def decoder(self):
+        """A rosbags_io.Decoder of this bag's message types, from the definitions its connections carry."""
+        from lidar_sweep.rosbags_io import Decoder
+        return Decoder(False, [(c.type, c.definition, "msg") for c in self.connections.values()])
 
     def chunk_messages(self, connection_ids):
         """For each chunk, in order of its first message's time (so a bag whose topics were written one
@@ -299,73 +315,305 @@ class SweepChunk(NamedTuple):
     chunks_done: int
 
 
-class SweepRecording:
-    """A bag opened as a sweep recording: its scan and angle topics found and checked (type and definition),
-    the angle units settled (``angle_units`` None: rad for ServoAngle, deg for the unstamped types), and
-    ``chunks()`` decoding it chunk by chunk. Raises BagError naming what is wrong."""
-
-    def __init__(self, path, scan_topic="/scan", angle_topic="/servo/angle", angle_units=None):
-        self.reader = BagReader(path)
+def open_reader(path):
+    """BagReader for a rosbag v2 file, rosbags_io.Rosbag2Reader for a rosbag2 folder. Raises BagError."""
+    from lidar_sweep import rosbags_io
+    if rosbags_io.is_rosbag2(path):
         try:
-            self._check_topics(path, scan_topic, angle_topic)
+            return rosbags_io.Rosbag2Reader(path)
+        except rosbags_io.RosbagsError as error:
+            raise BagError(str(error))
+    if os.path.isdir(path):
+        raise BagError("%s: a folder without metadata.yaml, so not a rosbag2 recording" % path)
+    return BagReader(path)
+
+
+class _Decoded(NamedTuple):
+    """Angles of one chunk as decoded: sample times, raw values, receive times, whether each time is a
+    header stamp, messages skipped."""
+    times: np.ndarray
+    values: np.ndarray
+    receive: np.ndarray
+    stamped: np.ndarray
+    skipped: int
+
+
+ANGLE_SAMPLES_SCAN_CHUNKS = 8      # chunks read to compare the topics' clocks under --stamps auto
+ANGLE_SAMPLES_NEEDED = 20
+
+
+class SweepRecording:
+    """A recording opened as a sweep recording: its scan and angle topics found and checked, the angle source
+    and units settled (``angle_units`` None: by source, rad for ServoAngle/JointState/TF/fields, deg for the
+    std_msgs numbers), and ``chunks()`` decoding it chunk by chunk. Raises BagError naming what is wrong.
+
+    ``scan_field``: path of the LaserScan inside the scan topic's messages; ``angle_field``: path of the angle
+    in the angle topic's messages; ``angle_joint``: the servo's joint in a sensor_msgs/JointState;
+    ``angle_from_tf`` (PARENT, CHILD): the angle is CHILD's rotation about ``servo_axis`` in PARENT, from TF;
+    ``stamps``: auto|header|receive (DESIGN.md, Timing).
+    """
+
+    def __init__(self, path, scan_topic="/scan", angle_topic="/servo/angle", angle_units=None, scan_field=None,
+                 angle_field=None, angle_joint=None, angle_from_tf=None, servo_axis=(0.0, 0.0, 1.0),
+                 stamps="header"):
+        if stamps not in clocks.STAMPS_MODES:
+            raise BagError("stamps must be one of %s, not %r" % ("|".join(clocks.STAMPS_MODES), stamps))
+        self.path = path
+        self.reader = open_reader(path)
+        self.scan_topic, self.angle_topic = scan_topic, angle_topic
+        self.angle_from_tf = tuple(angle_from_tf) if angle_from_tf else None
+        self.servo_axis = servo_axis
+        self.stamps = stamps
+        self._decoder = None
+        try:
+            self._check_scans(scan_field)
+            if self.angle_from_tf:
+                self._check_tf()
+            else:
+                self._check_angles(angle_field, angle_joint)
+        except msgpath.PathError as error:
+            self.reader.close()
+            raise BagError("%s: %s" % (path, error))
         except BagError:
             self.reader.close()
             raise
-        self.units = angle_units or ("rad" if ANGLE_TYPES[self.angle_type][1] else "deg")
+        self.units = angle_units or self.default_units
         self._to_radians = np.pi / 180.0 if self.units == "deg" else 1.0
+        self.clock_maps = {}           # role ("scan", "angle") -> clocks.ClockMap, when mapped
+        self.clock_note = None         # one line for the summary: what was done with the stamps and why
+        self.increments_filled = 0     # scans whose time_increment was 0
+        self.increments_from = set()   # "scan_time" / "the measured scan period"
+        self.unjointed = 0             # JointState messages without the servo's joint
+        self._recent_stamps = np.zeros(0)
 
-    def _check_topics(self, path, scan_topic, angle_topic):
-        reader = self.reader
-        listing = ", ".join("%s (%s)" % item for item in sorted(reader.topics().items())) or "none"
-        scans = reader.connections_on(scan_topic)
+    # --- set-up -------------------------------------------------------------------------------------------
+    def decoder(self):
+        if self._decoder is None:
+            from lidar_sweep.rosbags_io import RosbagsError
+            try:
+                self._decoder = self.reader.decoder()
+            except RosbagsError as error:
+                raise BagError("%s: %s" % (self.path, error))
+        return self._decoder
+
+    def listing(self):
+        return ", ".join("%s (%s)" % item for item in sorted(self.reader.topics().items())) or "none"
+
+    def _one_type(self, topic, connections):
+        types = {c.type for c in connections}
+        if len(types) > 1:
+            raise BagError("%s: topic %s carries several types (%s)" % (self.path, topic, ", ".join(sorted(types))))
+        return types.pop()
+
+    def _check_scans(self, scan_field):
+        scans = self.reader.connections_on(self.scan_topic)
         if not scans:
             raise BagError("%s: no topic %s in the bag (its topics: %s); name the scan topic with "
-                           "--scan-topic" % (path, scan_topic, listing))
-        for conn in scans:
-            if (conn.type, conn.md5sum) != LASER_SCAN:
-                raise BagError("%s: topic %s has type %s, not sensor_msgs/LaserScan" % (path, scan_topic,
-                                                                                      conn.type))
-        angles = reader.connections_on(angle_topic)
-        if not angles:
-            raise BagError("%s: no topic %s in the bag (its topics: %s); name the angle topic with "
-                           "--angle-topic" % (path, angle_topic, listing))
-        types = {c.type for c in angles}
-        if len(types) > 1:
-            raise BagError("%s: topic %s carries several types (%s)" % (path, angle_topic,
-                                                                       ", ".join(sorted(types))))
-        angle_type = types.pop()
-        if angle_type not in ANGLE_TYPES:
-            raise BagError("%s: angle topic %s has type %s; expected one of %s" % (
-                path, angle_topic, angle_type, ", ".join(sorted(ANGLE_TYPES))))
-        for conn in angles:
-            if conn.md5sum != ANGLE_TYPES[angle_type][0]:
-                raise BagError("%s: topic %s has a %s of another definition (md5 %s)"
-                               % (path, angle_topic, angle_type, conn.md5sum))
+                           "--scan-topic" % (self.path, self.scan_topic, self.listing()))
+        scan_type = self._one_type(self.scan_topic, scans)
         self.scan_ids = [c.id for c in scans]
+        self.scan_type = scan_type
+        if (self.reader.format == "ros1" and scan_field is None
+                and all((c.type, c.md5sum) == LASER_SCAN for c in scans)):
+            self._decode_scans = decode_scans
+            return
+        decoder = self.decoder()
+        if not decoder.knows(scan_type):
+            raise BagError("%s: the recording carries no definition of %s (topic %s)" % (
+                self.path, scan_type, self.scan_topic))
+        try:
+            steps = msgpath.scan_source(decoder.fields, scan_type, scan_field)
+        except msgpath.PathError as error:
+            raise BagError("%s: topic %s %s" % (self.path, self.scan_topic, error))
+
+        def decode(messages):
+            return decode_scan_messages(messages, lambda raw: decoder.decode(raw, scan_type), steps)
+        self._decode_scans = decode
+
+    def _check_angles(self, angle_field, angle_joint):
+        angles = self.reader.connections_on(self.angle_topic)
+        if not angles:
+            hint = ""
+            if self.reader.connections_on("/tf"):
+                hint = "; or, if the angle is only in TF, --angle-from-tf PARENT CHILD"
+            raise BagError("%s: no topic %s in the bag (its topics: %s); name the angle topic with "
+                           "--angle-topic%s" % (self.path, self.angle_topic, self.listing(), hint))
+        angle_type = self._one_type(self.angle_topic, angles)
         self.angle_ids = [c.id for c in angles]
         self.angle_type = angle_type
+        fast = ANGLE_TYPES.get(angle_type)
+        if (self.reader.format == "ros1" and fast and angle_field is None and angle_joint is None
+                and all(c.md5sum == fast[0] for c in angles)):
+            self.angle_stamped = fast[1]
+            self.default_units = "rad" if fast[1] else "deg"
+            self.angle_label = angle_type
 
+            def decode(messages):
+                return _decode_fast_angles(messages, angle_type)
+            self._decode_angles = decode
+            return
+        decoder = self.decoder()
+        if not decoder.knows(angle_type):
+            raise BagError("%s: the recording carries no definition of %s (topic %s)" % (
+                self.path, angle_type, self.angle_topic))
+        try:
+            source = msgpath.angle_source(decoder.fields, angle_type, angle_joint, angle_field,
+                                          joint_names=lambda: self._joint_names(angle_type))
+        except msgpath.PathError as error:
+            text = str(error)
+            raise BagError("%s: angle topic %s%s%s" % (self.path, self.angle_topic,
+                                                       " " if text.startswith("has type") else ": ", text))
+        self.angle_stamped = source.stamped
+        self.default_units = source.units
+        self.angle_label = source.label
+
+        def decode(messages):
+            return self._decode_generic_angles(messages, lambda raw: decoder.decode(raw, angle_type), source)
+        self._decode_angles = decode
+
+    def _joint_names(self, angle_type):
+        """Joint names in the first messages of the angle topic (for the error that asks for one)."""
+        decoder, names = self.decoder(), set()
+        for messages, done in self.reader.chunk_messages(self.angle_ids):
+            for conn in self.angle_ids:
+                for _, raw in messages[conn][:50]:
+                    try:
+                        names.update(decoder.decode(raw, angle_type).name)
+                    except Exception:       # an undecodable message names no joint
+                        continue
+            if names or done >= 4:
+                break
+        return names
+
+    def _check_tf(self):
+        if not (self.reader.connections_on("/tf") or self.reader.connections_on("/tf_static")):
+            raise BagError("%s: --angle-from-tf needs /tf in the recording (its topics: %s)" % (
+                self.path, self.listing()))
+        self.angle_ids = []
+        self.angle_type = "TF"
+        self.angle_stamped = True
+        self.default_units = "rad"
+        parent, child = self.angle_from_tf
+        self.angle_label = "TF rotation of %s in %s" % (child, parent)
+
+    # --- reading ------------------------------------------------------------------------------------------
     @property
     def size(self):
         return len(self.reader.chunks)
 
+    def _tf_angles(self):
+        """(times, angles) of the servo from TF: CHILD's rotation about the servo axis in PARENT, at the
+        sample times of the moving transforms between them."""
+        from lidar_sweep import tf_angles
+        try:
+            return tf_angles.servo_angles_from_tf(self.reader, self.decoder(), self.angle_from_tf, self.servo_axis)
+        except tf_angles.TfError as error:
+            raise BagError("%s: %s" % (self.path, error))
+
+    def _decoded(self, messages):
+        """(angles _Decoded, ScanChunk) of one chunk's messages, nothing mapped yet."""
+        parts = [self._decode_angles(messages[conn]) for conn in self.angle_ids]
+        if parts:
+            angles = _Decoded(*(np.concatenate([p[i] for p in parts]) for i in range(4)),
+                              sum(p.skipped for p in parts))
+        else:
+            angles = _Decoded(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool), 0)
+        scans = [self._decode_scans(messages[conn]) for conn in self.scan_ids]
+        dropped = {}
+        for chunk in scans:
+            for reason, count in chunk.dropped.items():
+                dropped[reason] = dropped.get(reason, 0) + count
+        merged = ScanChunk(ScanBatch.concatenate([c.batch for c in scans]),
+                           np.concatenate([c.receive_times for c in scans]), dropped)
+        return angles, merged
+
+    def _stamp_samples(self, chunk_limit=None):
+        """{role: (stamps, receive times)} of the stamped messages, from the first ``chunk_limit`` chunks
+        (all when None; under a limit, stops early once each role has enough)."""
+        samples = {"scan": ([], []), "angle": ([], [])}
+        ids = sorted(set(self.scan_ids + self.angle_ids))
+        for messages, done in self.reader.chunk_messages(ids):
+            angles, scans = self._decoded(messages)
+            samples["scan"][0].append(scans.batch.stamp)
+            samples["scan"][1].append(scans.receive_times)
+            samples["angle"][0].append(angles.times[angles.stamped])
+            samples["angle"][1].append(angles.receive[angles.stamped])
+            if chunk_limit is not None:
+                counts = [sum(a.size for a in samples[role][0]) for role in self._stamped_roles()]
+                if done >= chunk_limit or all(c >= ANGLE_SAMPLES_NEEDED for c in counts):
+                    break
+        return {role: (np.concatenate(s), np.concatenate(r)) for role, (s, r) in samples.items()
+                if role in self._stamped_roles()}
+
+    def _stamped_roles(self):
+        return ("scan", "angle") if self.angle_stamped and self.angle_ids else ("scan",)
+
+    def settle_clocks(self):
+        """Decide (and, for the receive clock, build) the stamp mapping; sets ``clock_note``. Reads the
+        recording once more when stamps are to be mapped."""
+        if self.stamps == "header":
+            self.clock_note = "header stamps as recorded (--stamps header)"
+            return
+        topics = {"scan": self.scan_topic, "angle": self.angle_topic}
+        samples = self._stamp_samples(ANGLE_SAMPLES_SCAN_CHUNKS if self.stamps == "auto" else None)
+        offsets = {topics[role]: clocks.clock_offset(*pair) for role, pair in samples.items() if pair[0].size}
+        use_receive, reason = clocks.choose_stamps(self.stamps, offsets)
+        if not use_receive:
+            self.clock_note = reason
+            return
+        if self.stamps == "auto":
+            samples = self._stamp_samples()
+        for role, (stamps, receive) in samples.items():
+            self.clock_maps[role] = clocks.lower_envelope(stamps, receive)
+        drifts = ", ".join("%s drift %+.1f ppm" % (topics[role], 1e6 * m.drift)
+                           for role, m in sorted(self.clock_maps.items()))
+        self.clock_note = "%s; %s" % (reason, drifts)
+
     def chunks(self):
         """SweepChunk of each chunk (see BagReader.chunk_messages for the order)."""
-        for messages, done in self.reader.chunk_messages(self.scan_ids + self.angle_ids):
-            times, angles, skipped = [], [], 0
-            for conn in self.angle_ids:
-                t, values, bad = decode_angles(messages[conn], self.angle_type)
-                times.append(t)
-                angles.append(values * self._to_radians)
-                skipped += bad
-            scans = [decode_scans(messages[conn]) for conn in self.scan_ids]
-            dropped = {}
-            for chunk in scans:
-                for reason, count in chunk.dropped.items():
-                    dropped[reason] = dropped.get(reason, 0) + count
-            merged = ScanChunk(ScanBatch.concatenate([c.batch for c in scans]),
-                               np.concatenate([c.receive_times for c in scans]), dropped)
-            yield SweepChunk(np.concatenate(times), np.concatenate(angles), skipped, merged, done)
+        if self.clock_note is None:
+            self.settle_clocks()
+        ids = sorted(set(self.scan_ids + self.angle_ids))
+        tf_samples = self._tf_angles() if self.angle_from_tf else None
+        for messages, done in self.reader.chunk_messages(ids):
+            angles, scans = self._decoded(messages)
+            times = angles.times
+            if "angle" in self.clock_maps and angles.stamped.any():
+                times = np.where(angles.stamped, self.clock_maps["angle"](times), times)
+            if tf_samples is not None:
+                times, values = tf_samples
+                angles = angles._replace(values=values)
+                tf_samples = None
+            batch = scans.batch
+            if "scan" in self.clock_maps and batch.size:
+                batch = batch._replace(stamp=self.clock_maps["scan"](batch.stamp))
+            batch = self._fill_time_increments(batch)
+            yield SweepChunk(times, angles.values * self._to_radians, angles.skipped,
+                             scans._replace(batch=batch), done)
+
+    def _fill_time_increments(self, batch):
+        """Scans with time_increment 0 (drivers that do not time their beams) get one from scan_time, else from
+        the measured scan period, so each beam keeps its own time (DESIGN.md, Timing)."""
+        if batch.size:
+            self._recent_stamps = np.concatenate([self._recent_stamps, np.sort(batch.stamp)])[-64:]
+        missing = batch.time_increment == 0
+        if not missing.any():
+            return batch
+        period = 0.0
+        if self._recent_stamps.size >= 2:
+            steps = np.diff(np.sort(self._recent_stamps))
+            steps = steps[steps > 0]
+            period = float(np.median(steps)) if steps.size else 0.0
+        duration = np.where(batch.scan_time > 0, batch.scan_time, period)
+        per_beam = duration * np.minimum(np.abs(batch.angle_increment) / (2 * np.pi),
+                                         1.0 / np.maximum(batch.counts - 1, 1))
+        filled = missing & (per_beam > 0)
+        self.increments_filled += int(filled.sum())
+        if (filled & (batch.scan_time > 0)).any():
+            self.increments_from.add("scan_time")
+        if (filled & ~(batch.scan_time > 0)).any():
+            self.increments_from.add("the measured scan period (%.4f s)" % period)
+        return batch._replace(time_increment=np.where(filled, per_beam, batch.time_increment))
 
     def time_ordered(self, slack):
         return self.reader.time_ordered(slack)
@@ -379,6 +627,85 @@ class SweepRecording:
     def __exit__(self, *exc):
         self.close()
         return False
+
+    def _decode_generic_angles(self, messages, decode, source):
+        times, values, receive, stamped = [], [], [], []
+        skipped = 0
+        for received, raw in messages:
+            try:
+                message = decode(raw)
+            except Exception:          # rosbags raises several kinds on malformed data
+                skipped += 1
+                continue
+            value = source.value(message)
+            if value is None:
+                self.unjointed += 1
+                continue
+            stamp = source.stamp(message)
+            times.append(received if stamp is None else stamp)
+            stamped.append(stamp is not None)
+            values.append(value)
+            receive.append(received)
+        return _Decoded(np.array(times, dtype=np.float64), np.array(values, dtype=np.float64),
+                        np.array(receive, dtype=np.float64), np.array(stamped, dtype=bool), skipped)
+
+
+def _decode_fast_angles(messages, type_name):
+    times, values, receive, skipped = _decode_angles(messages, type_name)
+    return _Decoded(times, values, receive, np.full(times.size, ANGLE_TYPES[type_name][1]), skipped)
+
+
+def decode_scan_messages(messages, decode, steps):
+    """Decode (receive time, raw bytes) pairs of any type carrying a LaserScan at ``steps`` into a ScanChunk,
+    with the same drop reasons as decode_scans. A scan stamped zero takes its receive time."""
+    rows = _ScanRows()
+    for received, raw in messages:
+        try:
+            scan = msgpath.resolve(decode(raw), steps)
+            stamp = msgpath.header_stamp(scan)
+            ranges = np.asarray(scan.ranges, dtype=np.float32)
+            intensities = np.asarray(scan.intensities, dtype=np.float32)
+            fields = (float(scan.angle_min), float(scan.angle_increment), float(scan.time_increment),
+                      float(scan.scan_time))
+        except Exception:          # rosbags raises several kinds on malformed data; a missing field
+            rows.drop(MALFORMED)
+            continue
+        rows.add(received, received if stamp is None else stamp, fields, ranges, intensities)
+    return rows.chunk()
+
+
+class _ScanRows:
+    """Scans collected one by one into a ScanChunk, dropping the unusable ones by reason."""
+
+    def __init__(self):
+        self.dropped = {}
+        self.stamps, self.counts, self.rows, self.ranges, self.intensities, self.receive = [], [], [], [], [], []
+
+    def drop(self, reason):
+        self.dropped[reason] = self.dropped.get(reason, 0) + 1
+
+    def add(self, received, stamp, fields, ranges, intensities):
+        """``fields``: angle_min, angle_increment, time_increment, scan_time."""
+        count = ranges.size
+        if count == 0:
+            return self.drop(NO_BEAMS)
+        if intensities.size not in (0, count):
+            return self.drop(LENGTH_MISMATCH)
+        self.stamps.append(stamp)
+        self.counts.append(count)
+        self.rows.append(fields)
+        self.ranges.append(ranges)
+        self.intensities.append(intensities if intensities.size else np.zeros(count, dtype="<f4"))
+        self.receive.append(received)
+
+    def chunk(self):
+        if not self.stamps:
+            return ScanChunk(empty_batch(), np.zeros(0), self.dropped)
+        table = np.array(self.rows, dtype=np.float64)
+        batch = ScanBatch(np.array(self.stamps), np.array(self.counts, dtype=np.int64), table[:, 0], table[:, 1],
+                          table[:, 2], table[:, 3], np.concatenate(self.ranges).astype(np.float32, copy=False),
+                          np.concatenate(self.intensities).astype(np.float32, copy=False))
+        return ScanChunk(batch, np.array(self.receive), self.dropped)
 
 
 def decode_scans(messages):
@@ -424,7 +751,13 @@ def decode_angles(messages, type_name):
     """Decode (receive time, bytes) pairs of an angle type into (times, raw values) float64 arrays: the
     header stamp for ServoAngle, the receive time for the unstamped std_msgs types. Undecodable ones are
     skipped; returns (times, values, skipped)."""
-    times, values = [], []
+    times, values, _, skipped = _decode_angles(messages, type_name)
+    return times, values, skipped
+
+
+def _decode_angles(messages, type_name):
+    """decode_angles, with the receive time of each sample: (times, values, receive times, skipped)."""
+    times, values, receive = [], [], []
     skipped = 0
     stamped = ANGLE_TYPES[type_name][1]
     if stamped and messages and len({len(data) for _, data in messages}) == 1:
@@ -437,9 +770,9 @@ def decode_angles(messages, type_name):
             rows = np.frombuffer(b"".join(data for _, data in messages), dtype=np.dtype(
                 fields + [("angle", "<f4")]))
             return (rows["secs"] + 1e-9 * rows["nsecs"].astype(np.float64), rows["angle"].astype(np.float64),
-                    0)
+                    np.array([t for t, _ in messages], dtype=np.float64), 0)
     if stamped:
-        for _, data in messages:
+        for received, data in messages:
             try:
                 _, secs, nsecs, frame_length = _HEADER_START.unpack_from(data, 0)
                 values.append(struct.unpack_from("<f", data, 16 + frame_length)[0])
@@ -447,6 +780,7 @@ def decode_angles(messages, type_name):
                 skipped += 1
                 continue
             times.append(secs + 1e-9 * nsecs)
+            receive.append(received)
     else:
         value_format = struct.Struct(_UNSTAMPED_FORMAT[type_name])
         for received, data in messages:
@@ -456,4 +790,6 @@ def decode_angles(messages, type_name):
                 skipped += 1
                 continue
             times.append(received)
-    return np.array(times, dtype=np.float64), np.array(values, dtype=np.float64), skipped
+            receive.append(received)
+    return (np.array(times, dtype=np.float64), np.array(values, dtype=np.float64),
+            np.array(receive, dtype=np.float64), skipped)

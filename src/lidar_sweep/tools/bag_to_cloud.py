@@ -11,6 +11,8 @@ import sys
 import time
 from typing import NamedTuple
 
+import numpy as np
+
 from lidar_sweep import bagread
 from lidar_sweep import config as configuration
 from lidar_sweep.assembler import SweepAssembler
@@ -18,7 +20,7 @@ from lidar_sweep.cloud import Cloud
 from lidar_sweep.cloud_io import CLOUD_SUFFIXES, AtomicPath, OutputError, check_output_path, render_preview, write_cloud
 from lidar_sweep.filters import VoxelGrid
 from lidar_sweep.progress import Progress
-from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from
+from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from, open_recording
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 # Offline stream settings: how far (s) scans may come out of order in a recording, and how long (s of newer
@@ -161,9 +163,9 @@ class Outputs:
 def convert(args, config, progress):
     """Read, assemble and write. Returns the summary lines."""
     started = time.perf_counter()
-    recording = bagread.SweepRecording(args.bag, args.scan_topic, args.angle_topic, config["angle_units"])
+    recording = open_recording(args, config)
     try:
-        angle_type, units = recording.angle_type, recording.units
+        units = recording.units
         # A recording made by one recorder is processed as it is read, like the live node does, so memory
         # follows the output. One whose chunks are not in time order (topics written one after the other)
         # is read whole first.
@@ -172,6 +174,7 @@ def convert(args, config, progress):
                                    reorder_window=REORDER_WINDOW)
         outputs = Outputs(args, config["voxel_size"])
         angle_count = skipped_angles = 0
+        angle_times = []
         passes = []
         try:
             outputs.open()
@@ -179,6 +182,7 @@ def convert(args, config, progress):
             for chunk in recording.chunks():
                 assembler.add_angles(chunk.angle_times, chunk.angles)
                 angle_count += chunk.angle_times.size
+                angle_times.append(chunk.angle_times)
                 skipped_angles += chunk.skipped_angles
                 for reason, count in chunk.scans.dropped.items():
                     assembler.count_dropped(reason, count)
@@ -201,8 +205,33 @@ def convert(args, config, progress):
     finally:
         recording.close()
     elapsed = time.perf_counter() - started
-    return summary(args, config, assembler, passes, merged, outputs.files, angle_type, units, angle_count,
-                   skipped_angles, elapsed, streaming)
+    source = recording.angle_label + ("" if recording.angle_from_tf else " on " + args.angle_topic)
+    lines = summary(args, config, assembler, passes, merged, outputs.files, source, units,
+                    angle_count, skipped_angles, elapsed, streaming)
+    lines[5:5] = recording_lines(recording, np.concatenate(angle_times) if angle_times else np.zeros(0),
+                                 config["max_angle_gap"])
+    return lines
+
+
+def recording_lines(recording, angle_times, max_gap):
+    """Summary lines about the recording's clocks, angle samples and beam timing."""
+    lines = ["  stamps: %s" % recording.clock_note]
+    times = np.sort(angle_times)
+    if times.size >= 2:
+        gaps = np.diff(times)
+        span = times[-1] - times[0]
+        widest = np.argsort(gaps)[::-1][:3]
+        over = int(np.count_nonzero(gaps > max_gap))
+        lines.append("  angle rate: %.1f Hz (median spacing %.1f ms); largest gaps %s%s" % (
+            (times.size - 1) / span if span > 0 else 0.0, 1e3 * np.median(gaps),
+            ", ".join("%.3f s at %.1f s" % (gaps[i], times[i] - times[0]) for i in widest),
+            "; %d wider than max_angle_gap %.3g s (beams there are dropped)" % (over, max_gap) if over else ""))
+    if recording.unjointed:
+        lines.append("  %d angle messages without the servo's joint (skipped)" % recording.unjointed)
+    if recording.increments_filled:
+        lines.append("  time_increment 0 in %d scans: beams timed from %s" % (
+            recording.increments_filled, " and ".join(sorted(recording.increments_from))))
+    return lines
 
 
 def no_points_reason(args, assembler, angle_count):
@@ -232,8 +261,8 @@ def summary(args, config, assembler, passes, merged, files, angle_type, units, a
     lines = [
         "bag_to_cloud: %s -> %s" % (args.bag, ", ".join(files) if len(files) < 6 else
                                     "%s ... (%d files)" % (files[0], len(files))),
-        "  mount: %s, servo lag %.4f s, scan stamp %s, angles %s in %s on %s" % (
-            config["mount"], config["servo_lag"], config["scan_stamp"], angle_type, units, args.angle_topic),
+        "  mount: %s, servo lag %.4f s, scan stamp %s, angles %s in %s" % (
+            config["mount"], config["servo_lag"], config["scan_stamp"], angle_type, units),
         "  scans: %d read, %d used, %d dropped (%s)" % (read, used, read - used,
                                                           format_reasons(scans, ("read", "used"))),
         "  beams: %d, %d made points; without a point: %s" % (

@@ -1,0 +1,123 @@
+"""Header stamps from another clock, mapped onto the recording's receive clock (DESIGN.md, Timing: `stamps`).
+
+A device that stamps by its own clock (time since boot, or a PC whose clock is off by seconds) gives stamps
+that do not meet the receive times of other topics. Its messages still arrive after they were stamped: the
+receive time minus the stamp is the clock offset plus a transport delay that is never negative. So the lower
+envelope of (receive − stamp) over a sliding window is the offset, and its slope the drift between the two
+clocks. Adding the envelope to each stamp puts the message on the receive clock while keeping the device's fine
+timing (its stamps are steadier than the receive times, which carry the transport jitter).
+
+ROS-free and vectorised; the offline reader and the live node use the same functions.
+"""
+from typing import NamedTuple
+
+import numpy as np
+
+STAMPS_MODES = ("auto", "header", "receive")
+# Stamps whose median distance to their receive times exceeds this come plainly from another clock: a
+# transport delay of seconds does not happen on a working rig, a clock offset of seconds does.
+DIFFERENT_CLOCK = 1.0     # s
+ENVELOPE_WINDOW = 5.0     # s of stamps per envelope point: long enough to hold a message sent without delay
+
+
+class ClockMap(NamedTuple):
+    """A piecewise-linear map from a topic's stamps to the receive clock: receive ≈ stamp + offset(stamp),
+    with ``offset`` interpolated between the envelope points (``knots``, ``offsets``) and held beyond them."""
+    knots: np.ndarray
+    offsets: np.ndarray
+
+    def __call__(self, stamps):
+        stamps = np.asarray(stamps, dtype=np.float64)
+        if self.knots.size == 0:
+            return stamps.copy()
+        return stamps + np.interp(stamps, self.knots, self.offsets)
+
+    @property
+    def offset(self):
+        """Median clock offset (s): receive clock minus the stamps' clock."""
+        return float(np.median(self.offsets)) if self.offsets.size else 0.0
+
+    @property
+    def drift(self):
+        """Drift of the stamps' clock against the receive clock (s per s) over the whole span."""
+        if self.knots.size < 2 or self.knots[-1] <= self.knots[0]:
+            return 0.0
+        return float((self.offsets[-1] - self.offsets[0]) / (self.knots[-1] - self.knots[0]))
+
+
+def lower_envelope(stamps, receive_times, window=ENVELOPE_WINDOW):
+    """ClockMap of the lower envelope of (receive − stamp) against the stamp.
+
+    The stamps are cut into windows of ``window`` seconds; each window's smallest delay gives one envelope point
+    (at the stamp where it occurred). Between points the offset is linear, so a steady drift is followed
+    exactly; a point that would put a message before its own receive time is lowered (a delay is never
+    negative). Stamps need not be sorted; non-finite pairs are ignored.
+    """
+    stamps = np.asarray(stamps, dtype=np.float64)
+    receive_times = np.asarray(receive_times, dtype=np.float64)
+    keep = np.isfinite(stamps) & np.isfinite(receive_times)
+    stamps, delays = stamps[keep], (receive_times - stamps)[keep]
+    if stamps.size == 0:
+        return ClockMap(np.zeros(0), np.zeros(0))
+    order = np.argsort(stamps, kind="stable")
+    stamps, delays = stamps[order], delays[order]
+    block = np.floor((stamps - stamps[0]) / window).astype(np.int64)
+    starts = np.flatnonzero(np.r_[True, block[1:] != block[:-1]])
+    # Per window: the index of its smallest delay (sort by (window, delay), take each window's first).
+    by_delay = np.lexsort((delays, block))
+    first_of_block = by_delay[np.searchsorted(block[by_delay], block[starts])]
+    knots, offsets = stamps[first_of_block], delays[first_of_block]
+    # Lowering pass: a message below the line through its neighbouring points has a smaller delay than
+    # the envelope claims; take the line down to it (repeat: lowering one point can expose another).
+    for _ in range(4):
+        line = np.interp(stamps, knots, offsets)
+        below = delays < line - 1e-12
+        if not below.any():
+            break
+        worst = np.minimum.reduceat(np.where(below, delays - line, 0.0), starts)
+        fix = worst < 0
+        offsets = offsets + np.where(fix, worst, 0.0)
+    return ClockMap(knots, offsets)
+
+
+def clock_offset(stamps, receive_times):
+    """Median (receive − stamp) in seconds: the clock offset plus a typical transport delay (NaN if none)."""
+    stamps = np.asarray(stamps, dtype=np.float64)
+    receive_times = np.asarray(receive_times, dtype=np.float64)
+    delays = (receive_times - stamps)[np.isfinite(stamps) & np.isfinite(receive_times)]
+    return float(np.median(delays)) if delays.size else float("nan")
+
+
+def choose_stamps(mode, offsets):
+    """(use_receive_clock, reason) for the stamps mode and the stamped topics' clock offsets
+    ({topic: median receive − stamp}).
+
+    ``header``: the header stamps as they are. ``receive``: every stamped topic mapped onto the receive clock.
+    ``auto``: ``receive`` when a topic's stamps are plainly from another clock (more than DIFFERENT_CLOCK s from
+    its receive times), else ``header``.
+    """
+    if mode not in STAMPS_MODES:
+        raise ValueError("stamps must be one of %s, not %r" % ("|".join(STAMPS_MODES), mode))
+    described = ", ".join("%s %s" % (topic, format_offset(value)) for topic, value in sorted(offsets.items()))
+    if mode == "header":
+        return False, "header stamps as recorded (--stamps header)"
+    if mode == "receive":
+        return True, "header stamps mapped onto the receive clock (--stamps receive; %s)" % (described or
+                                                                                           "no stamped topic")
+    far = {topic: value for topic, value in offsets.items() if not abs(value) <= DIFFERENT_CLOCK}
+    if far:
+        return True, ("header stamps mapped onto the receive clock: stamps from another clock (%s; more than "
+                      "%g s from their receive times)" % (described, DIFFERENT_CLOCK))
+    if not offsets:
+        return False, "receive times (no topic is stamped)"
+    return False, "header stamps as recorded (%s from their receive times: one clock)" % described
+
+
+def format_offset(seconds):
+    if not np.isfinite(seconds):
+        return "unknown"
+    if abs(seconds) >= 100:
+        return "%+.6g s" % seconds
+    if abs(seconds) >= 1:
+        return "%+.3f s" % seconds
+    return "%+.1f ms" % (1e3 * seconds)

@@ -1,0 +1,196 @@
+"""Recordings and message types through the `rosbags` library (pip; pure Python, no ROS needed).
+
+- Decoder: deserializes ROS 1 or ROS 2 (CDR) messages of any type from the recording's own message definitions
+  (ROS 1 connection headers carry them; rosbag2 stores them in the mcap schema or the sqlite3 database), with
+  the standard types as a fallback for rosbag2 files that carry none.
+- Rosbag2Reader: a rosbag2 folder (metadata.yaml with .db3 or .mcap files) presented with BagReader's
+  interface (connections, topics, chunk_messages), so SweepRecording reads either kind of recording.
+
+rosbags changed its API in 0.10 (a Typestore object instead of module-level functions); both are handled:
+0.9.23 is the last release for Python 3.8 (the robots' Ubuntu 20.04), later ones need Python 3.10.
+"""
+import os
+from typing import NamedTuple
+
+from lidar_sweep.msgpath import full_type, plain_type
+
+# Messages per pseudo-chunk of a rosbag2 recording: the unit of decoding and of the progress bar.
+BLOCK_MESSAGES = 2000
+_KINDS = {1: "base", 2: "name", 3: "array", 4: "sequence"}
+
+
+class RosbagsError(Exception):
+    """rosbags is missing, or it cannot read the recording; the message says why."""
+
+
+def _import():
+    try:
+        import rosbags  # noqa: F401
+    except ImportError:
+        raise RosbagsError("reading this recording needs the rosbags library: pip install rosbags "
+                           "(Python 3.8: rosbags==0.9.23)")
+
+
+class Decoder:
+    """Message types registered from a recording's definitions; ``decode(raw, type)`` gives a message
+    object (fields as attributes, numeric arrays as NumPy arrays). ``ros2``: CDR data, else ROS 1."""
+
+    def __init__(self, ros2, definitions=()):
+        """``definitions``: (type name, definition text, format "msg"|"idl") of each connection."""
+        _import()
+        from rosbags import typesys
+        self.ros2 = ros2
+        types = {}
+        for type_name, text, form in definitions:
+            if not text:
+                continue
+            try:
+                if form == "idl":
+                    types.update(typesys.get_types_from_idl(text))
+                else:
+                    types.update(typesys.get_types_from_msg(text, full_type(type_name)))
+            except Exception as error:     # rosbags raises several kinds for a definition it cannot parse
+                raise RosbagsError("cannot parse the recording's definition of %s: %s" % (type_name, error))
+        if hasattr(typesys, "get_typestore"):
+            store = typesys.get_typestore(typesys.Stores.EMPTY)
+            default = typesys.get_typestore(typesys.Stores.ROS2_HUMBLE if ros2 else typesys.Stores.ROS1_NOETIC)
+            merged = dict(default.fielddefs)
+            merged.update(types)
+            store.register(merged)
+            self._fielddefs = store.fielddefs
+            self._decode = store.deserialize_cdr if ros2 else store.deserialize_ros1
+        else:   # rosbags < 0.10: one module-level type table
+            from rosbags import serde
+            from rosbags.typesys import types as known
+            for name in list(types):
+                if name in known.FIELDDEFS:
+                    del types[name]
+            if types:
+                typesys.register_types(types)
+            self._fielddefs = known.FIELDDEFS
+            self._decode = serde.deserialize_cdr if ros2 else serde.deserialize_ros1
+
+    def knows(self, type_name):
+        return full_type(type_name) in self._fielddefs
+
+    def fields(self, type_name):
+        """[(name, kind, detail)] of a type (see lidar_sweep.msgpath), None for an unknown type."""
+        entry = self._fielddefs.get(full_type(type_name))
+        if entry is None:
+            return None
+        out = []
+        for name, (nodetype, detail) in entry[1]:
+            out.append((name,) + self._node(nodetype, detail))
+        return out
+
+    def _node(self, nodetype, detail):
+        kind = _KINDS.get(int(nodetype), "base")
+        if kind == "base":
+            return kind, detail[0] if isinstance(detail, tuple) else detail
+        if kind == "name":
+            return kind, detail
+        element, _ = detail
+        return kind, self._node(*element)
+
+    def decode(self, raw, type_name):
+        return self._decode(bytes(raw), full_type(type_name))
+
+
+class Connection(NamedTuple):
+    id: int
+    topic: str
+    type: str
+    md5sum: str
+    definition: str = ""
+    definition_format: str = "msg"
+
+
+def is_rosbag2(path):
+    """True for a rosbag2 recording: its folder, its metadata.yaml or one of its .db3/.mcap files."""
+    return bool(rosbag2_folder(path))
+
+
+def rosbag2_folder(path):
+    if os.path.isdir(path):
+        return path if os.path.isfile(os.path.join(path, "metadata.yaml")) else None
+    if os.path.basename(path) == "metadata.yaml" or path.endswith((".db3", ".mcap")):
+        folder = os.path.dirname(os.path.abspath(path))
+        return folder if os.path.isfile(os.path.join(folder, "metadata.yaml")) else None
+    return None
+
+
+class Rosbag2Reader:
+    """A rosbag2 recording with BagReader's interface. Raises RosbagsError naming the problem."""
+
+    format = "ros2"
+
+    def __init__(self, path):
+        _import()
+        from pathlib import Path
+
+        from rosbags.rosbag2 import Reader
+        folder = rosbag2_folder(path)
+        if folder is None:
+            raise RosbagsError("%s: not a rosbag2 recording (no metadata.yaml beside it)" % path)
+        self.path = path
+        try:
+            self._reader = Reader(Path(folder))
+            self._reader.open()
+        except Exception as error:      # rosbags' reader errors, sqlite3/mcap errors, missing files
+            raise RosbagsError("%s: cannot read the rosbag2 recording: %s" % (path, error))
+        self.connections = {}
+        self._native = {}
+        for conn in self._reader.connections:
+            msgdef = getattr(conn, "msgdef", None)
+            text = getattr(msgdef, "data", "") or ""
+            form = "idl" if "IDL" in str(getattr(msgdef, "format", "")) else "msg"
+            self.connections[conn.id] = Connection(conn.id, conn.topic, plain_type(conn.msgtype),
+                                                   getattr(conn, "digest", "") or "", text, form)
+            self._native[conn.id] = conn
+        count = int(getattr(self._reader, "message_count", 0) or 0)
+        self.size = max(1, -(-count // BLOCK_MESSAGES))
+        self.chunks = [None] * self.size      # for progress: one pseudo-chunk per block
+
+    def close(self):
+        self._reader.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def topics(self):
+        return {c.topic: c.type for c in self.connections.values()}
+
+    def connections_on(self, topic):
+        return [c for c in self.connections.values() if c.topic == topic]
+
+    def time_ordered(self, slack):
+        return True      # rosbags yields rosbag2 messages in receive-time order
+
+    def time_span(self):
+        start, end = self._reader.start_time, self._reader.end_time
+        return (start * 1e-9, end * 1e-9) if self._reader.message_count else (0.0, 0.0)
+
+    def decoder(self):
+        return Decoder(True, [(c.type, c.definition, c.definition_format) for c in self.connections.values()])
+
+    def chunk_messages(self, connection_ids):
+        """({connection id: [(receive time, CDR bytes), …]}, blocks done) per block of messages."""
+        wanted = [self._native[i] for i in set(connection_ids)]
+        messages = {conn.id: [] for conn in wanted}
+        held, done = 0, 0
+        try:
+            for conn, stamp, raw in self._reader.messages(connections=wanted):
+                messages[conn.id].append((stamp * 1e-9, raw))
+                held += 1
+                if held >= BLOCK_MESSAGES:
+                    done += 1
+                    yield messages, done
+                    messages = {c.id: [] for c in wanted}
+                    held = 0
+        except Exception as error:      # a corrupt database or mcap file
+            raise RosbagsError("%s: cannot read a message: %s" % (self.path, error))
+        yield messages, done + 1
