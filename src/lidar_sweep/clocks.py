@@ -39,10 +39,11 @@ class ClockMap(NamedTuple):
 
     @property
     def drift(self):
-        """Drift of the stamps' clock against the receive clock (s per s) over the whole span."""
+        """Rate of the stamps' clock against the receive clock, less one (s per s; positive: the stamps' clock
+        runs fast), over the whole span: the offset falls as a fast clock gains."""
         if self.knots.size < 2 or self.knots[-1] <= self.knots[0]:
             return 0.0
-        return float((self.offsets[-1] - self.offsets[0]) / (self.knots[-1] - self.knots[0]))
+        return float(-(self.offsets[-1] - self.offsets[0]) / (self.knots[-1] - self.knots[0]))
 
 
 def lower_envelope(stamps, receive_times, window=ENVELOPE_WINDOW):

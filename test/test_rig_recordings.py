@@ -1,0 +1,231 @@
+"""Recordings as other rigs and drivers make them (issue 13), written with the rosbags writer from the rig
+simulator: ROS 1 and ROS 2 (sqlite3, mcap), every angle source, device clocks, time_increment 0, driver beam
+layouts. Each converts at the noise floor against the scene (the LD19's 10 mm range noise gives 8.0 mm RMS
+point-to-surface here) or fails with the helpful error."""
+import os
+
+import pytest
+import yaml
+
+from lidar_sweep import config as configuration
+from lidar_sweep.cloud_io import read_cloud
+from lidar_sweep.scene import load_scene, surface_error
+from lidar_sweep.tools import bag_to_cloud
+
+from rigbags import TRUTH_CONFIG, write_rig_recording
+
+pytest.importorskip("rosbags")
+
+# The noise floor on these recordings is 8.0 mm RMS (forward layout, ServoAngle, one clock); the goal is
+# within 8.6 mm. Whole-degree angles (Int32, UInt8) are allowed a little more.
+FLOOR_RMS = 0.0086
+WHOLE_DEGREE_RMS = 0.0095
+REVERSE_TIMING = pytest.mark.skipif("beam_order" not in configuration.DEFAULTS,
+                                    reason="needs the beam_order timing rule (lead's beam-pipeline rewrite)")
+
+
+def recording_path(folder, storage):
+    return str(folder / ("rec.bag" if storage == "ros1" else "rec"))
+
+
+def convert(folder, path, flags, capsys):
+    config = folder / "truth.yaml"
+    config.write_text(yaml.safe_dump(TRUTH_CONFIG))
+    out = folder / "cloud.ply"
+    status = bag_to_cloud.main([path, "-o", str(out), "--config", str(config)] + flags)
+    captured = capsys.readouterr()
+    return status, captured.out, captured.err, out
+
+
+def rms_of(out):
+    error = surface_error(load_scene("room"), read_cloud(str(out)).points)
+    assert error["count"] > 30000, error
+    return error["rms"]
+
+
+@pytest.mark.parametrize("storage", ["ros1", "sqlite3", "mcap"])
+@pytest.mark.parametrize("angle", ["servo", "float64_deg", "joint_state", "dynamixel", "tilt_scan",
+                                   "stepper_field"])
+def test_angle_sources_convert_at_the_noise_floor(tmp_path, capsys, storage, angle):
+    path = recording_path(tmp_path, storage)
+    flags = write_rig_recording(path, storage, angle)
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert rms_of(cloud) < FLOOR_RMS
+    assert "stamps: header stamps as recorded" in out and "one clock" in out
+    assert "angle rate: 50.0 Hz" in out or angle == "tilt_scan"
+
+
+@pytest.mark.parametrize("storage,angle", [("ros1", "int32_deg"), ("sqlite3", "uint8_deg")])
+def test_whole_degree_std_msgs_numbers(tmp_path, capsys, storage, angle):
+    path = recording_path(tmp_path, storage)
+    flags = write_rig_recording(path, storage, angle)
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert "in deg" in out
+    assert rms_of(cloud) < WHOLE_DEGREE_RMS
+
+
+def test_ros1_servo_angle_written_by_rosbags_takes_the_fast_path(tmp_path):
+    from lidar_sweep.bagread import SweepRecording, decode_scans
+    path = recording_path(tmp_path, "ros1")
+    write_rig_recording(path, "ros1", "servo", duration=1.0)
+    with SweepRecording(path) as recording:
+        assert recording._decode_scans is decode_scans       # md5 and layout as rosbag writes them
+        assert recording.angle_label == "lidar_sweep/ServoAngle" and recording.units == "rad"
+
+
+def test_tf_angle(tmp_path, capsys):
+    pytest.importorskip("lidar_sweep.poses")
+    for storage in ("ros1", "mcap"):
+        folder = tmp_path / storage
+        folder.mkdir()
+        path = recording_path(folder, storage)
+        flags = write_rig_recording(path, storage, "tf")
+        status, out, err, cloud = convert(folder, path, flags, capsys)
+        assert status == 0, err
+        assert "TF rotation of laser_tilt in servo_base" in out
+        assert rms_of(cloud) < FLOOR_RMS
+
+
+def test_tf_angle_errors(tmp_path, capsys):
+    pytest.importorskip("lidar_sweep.poses")
+    path = recording_path(tmp_path, "ros1")
+    write_rig_recording(path, "ros1", "tf", duration=2.0)
+    status, _, err, _ = convert(tmp_path, path, ["--angle-from-tf", "servo_base", "camera"], capsys)
+    assert status == 2 and "no frame 'camera'" in err and "laser_tilt" in err
+    status, _, err, _ = convert(tmp_path, path, ["--angle-from-tf", "base_link", "servo_base"], capsys)
+    assert status == 2 and "nothing moves between base_link and servo_base" in err
+
+
+@pytest.mark.parametrize("storage", ["ros1", "sqlite3"])
+def test_device_clock_with_offset_and_drift_is_mapped_onto_the_receive_clock(tmp_path, capsys, storage):
+    """Scans stamped by the device's clock since boot (100 s, running 50 ppm fast); angles unstamped Int32
+    degrees as in the RPLIDAR recording of issue 13: auto maps the scans onto the receive clock."""
+    path = recording_path(tmp_path, storage)
+    flags = write_rig_recording(path, storage, "float64_deg", device_clock=(100.0, 5e-5), duration=12.0)
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert "mapped onto the receive clock: stamps from another clock" in out
+    assert rms_of(cloud) < FLOOR_RMS
+    # Told to keep the header stamps, nothing meets the angles: the error says why.
+    status, out, err, _ = convert(tmp_path, path, flags + ["--stamps", "header"], capsys)
+    assert status == 2 and "no servo angle" in err
+
+
+def test_stamps_receive_on_one_clock_changes_nothing_visible(tmp_path, capsys):
+    path = recording_path(tmp_path, "mcap")
+    flags = write_rig_recording(path, "mcap", "servo")
+    status, out, err, cloud = convert(tmp_path, path, flags + ["--stamps", "receive"], capsys)
+    assert status == 0, err
+    assert "--stamps receive" in out
+    assert rms_of(cloud) < FLOOR_RMS
+
+
+@pytest.mark.parametrize("storage", ["ros1", "mcap"])
+def test_time_increment_zero(tmp_path, capsys, storage):
+    path = recording_path(tmp_path, storage)
+    flags = write_rig_recording(path, storage, "servo", zero_time_increment=True)
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert "time_increment 0 in 79 scans: beams timed from scan_time" in out
+    assert rms_of(cloud) < FLOOR_RMS
+
+
+def test_joint_state_with_zero_stamps_takes_the_receive_time(tmp_path, capsys):
+    path = recording_path(tmp_path, "sqlite3")
+    flags = write_rig_recording(path, "sqlite3", "joint_state", zero_joint_stamps=True)
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert "/joint_states" not in out.split("stamps:")[1].split("\n")[0]     # not a stamped topic
+    assert rms_of(cloud) < FLOOR_RMS
+
+
+def test_joint_state_by_field_path(tmp_path, capsys):
+    path = recording_path(tmp_path, "ros1")
+    write_rig_recording(path, "ros1", "joint_state")
+    status, out, err, cloud = convert(tmp_path, path, ["--angle-topic", "/joint_states", "--angle-field",
+                                                       "position[1]", "--scan-stamp", "end"], capsys)
+    assert status == 0, err
+    assert "sensor_msgs/JointState field position[1]" in out
+    assert rms_of(cloud) < FLOOR_RMS
+
+
+def test_ld19_driver_layout(tmp_path, capsys):
+    path = recording_path(tmp_path, "ros1")
+    flags = write_rig_recording(path, "ros1", "servo", layout="ld19_driver")
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert rms_of(cloud) < FLOOR_RMS
+
+
+@REVERSE_TIMING
+@pytest.mark.parametrize("layout", ["ldlidar_stl_ros", "rplidar_ros"])
+def test_reverse_beam_order_drivers(tmp_path, capsys, layout):
+    path = recording_path(tmp_path, "mcap")
+    flags = write_rig_recording(path, "mcap", "servo", layout=layout, speed=30.0)
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert rms_of(cloud) < FLOOR_RMS
+    forward = [f for f in flags if f not in ("--beam-order", "reverse")]
+    status, out, err, cloud = convert(tmp_path, path, forward, capsys)
+    assert status == 0, err
+    assert rms_of(cloud) > 0.012        # forward assumed: every beam's time mirrored in its revolution
+
+
+# --- helpful errors ---------------------------------------------------------------------------------------
+
+def test_joint_state_without_a_joint_lists_its_joints(tmp_path, capsys):
+    path = recording_path(tmp_path, "mcap")
+    write_rig_recording(path, "mcap", "joint_state", duration=1.0)
+    status, _, err, _ = convert(tmp_path, path, ["--angle-topic", "/joint_states"], capsys)
+    assert status == 2
+    assert "--angle-joint NAME (its joints: tilt_joint, wheel_left, wheel_right)" in err
+    status, _, err, _ = convert(tmp_path, path, ["--angle-topic", "/joint_states", "--angle-joint", "pan"],
+                                capsys)
+    assert status == 2 and "no servo angle message on /joint_states" in err
+
+
+def test_missing_topic_lists_the_topics_with_types(tmp_path, capsys):
+    path = recording_path(tmp_path, "sqlite3")
+    write_rig_recording(path, "sqlite3", "int32_deg", duration=1.0)
+    status, _, err, _ = convert(tmp_path, path, ["--angle-topic", "/tilt"], capsys)
+    assert status == 2
+    assert "no topic /tilt in the bag (its topics: /scan (sensor_msgs/LaserScan), /servo/angle (std_msgs/Int32))" \
+        in err
+
+
+def test_unsupported_angle_type_lists_what_works(tmp_path, capsys):
+    path = recording_path(tmp_path, "ros1")
+    write_rig_recording(path, "ros1", "stepper_field", duration=1.0)
+    status, _, err, _ = convert(tmp_path, path, ["--angle-topic", "/stepper"], capsys)
+    assert status == 2
+    assert "has type stepper_msgs/Step; expected one of: lidar_sweep/ServoAngle" in err
+    assert "--angle-joint NAME" in err and "--angle-from-tf" in err
+    assert "numeric fields of stepper_msgs/Step for --angle-field: count, stepAngle" in err
+    status, _, err, _ = convert(tmp_path, path, ["--angle-topic", "/stepper", "--angle-field", "angle"], capsys)
+    assert status == 2 and "has no field 'angle' (its fields: count, stepAngle)" in err
+    status, _, err, _ = convert(tmp_path, path, ["--angle-topic", "/stepper", "--angle-field", "step[[0"],
+                                capsys)
+    assert status == 2 and "bad field path" in err
+
+
+def test_scan_inside_another_message_names_its_field(tmp_path, capsys):
+    path = recording_path(tmp_path, "mcap")
+    write_rig_recording(path, "mcap", "tilt_scan", duration=1.0)
+    status, _, err, _ = convert(tmp_path, path, ["--scan-topic", "/tilt_scan", "--angle-topic", "/tilt_scan",
+                                                 "--angle-field", "stepAngle"], capsys)
+    assert status == 2
+    assert "has type tilt_msgs/TiltScan, not sensor_msgs/LaserScan; it carries a LaserScan: name it with " \
+           "--scan-field laserScan" in err
+    status, _, err, _ = convert(tmp_path, path, ["--scan-topic", "/tilt_scan", "--scan-field", "stepAngle",
+                                                 "--angle-topic", "/tilt_scan", "--angle-field", "stepAngle"],
+                                capsys)
+    assert status == 2 and "field stepAngle of tilt_msgs/TiltScan is not a sensor_msgs/LaserScan" in err
+
+
+def test_folder_that_is_not_a_rosbag2(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    status, _, err, _ = convert(tmp_path, str(tmp_path / "empty"), [], capsys)
+    assert status == 2 and "not a rosbag2 recording" in err
+    assert sorted(os.listdir(str(tmp_path))) == ["empty", "truth.yaml"]
