@@ -93,7 +93,7 @@ def test_tf_angle_errors(tmp_path, capsys):
     path = recording_path(tmp_path, "ros1")
     write_rig_recording(path, "ros1", "tf", duration=2.0)
     status, _, err, _ = convert(tmp_path, path, ["--angle-from-tf", "servo_base", "camera"], capsys)
-    assert status == 2 and "no frame 'camera'" in err and "laser_tilt" in err
+    assert status == 2 and "camera not in the recording's TF" in err and "laser_tilt" in err
     status, _, err, _ = convert(tmp_path, path, ["--angle-from-tf", "base_link", "servo_base"], capsys)
     assert status == 2 and "nothing moves between base_link and servo_base" in err
 

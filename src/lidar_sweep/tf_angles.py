@@ -42,59 +42,48 @@ def read_tf_messages(reader, decoder):
     return out
 
 
-def store_from(transforms):
-    """A poses.TransformStore of read_tf_messages' transforms, and {(parent, child): sorted stamps} of the
-    dynamic ones."""
+def read_store(reader, decoder_of):
+    """A poses.TransformStore of the recording's /tf (moving) and /tf_static: a rosbag v2 file through
+    bagread.read_transforms, a rosbag2 recording decoded from its own definitions (``decoder_of()``)."""
+    from lidar_sweep import bagread
     from lidar_sweep.poses import TransformStore
+    if reader.format == "ros1":
+        return bagread.read_transforms(reader.path)
     store = TransformStore()
-    stamps = {}
+    transforms = read_tf_messages(reader, decoder_of())
     for kind in ("static", "dynamic"):
-        edges = {}
+        links = {}
         for parent, child, stamp, translation, quaternion in transforms[kind]:
-            edges.setdefault((parent, child), []).append((stamp, translation, quaternion))
-        for (parent, child), samples in edges.items():
-            samples.sort(key=lambda s: s[0])
-            times = np.array([s[0] for s in samples], dtype=np.float64)
-            store.add(parent, child, times, np.array([s[1] for s in samples], dtype=np.float64),
-                      np.array([s[2] for s in samples], dtype=np.float64), static=(kind == "static"))
-            if kind == "dynamic":
-                stamps[(parent, child)] = times
-    return store, stamps
+            links.setdefault((parent, child), []).append((stamp, translation, quaternion))
+        for (parent, child), samples in links.items():
+            store.add(parent, child, [s[0] for s in samples], [s[1] for s in samples], [s[2] for s in samples],
+                      static=(kind == "static"))
+    return store
 
 
-def chain_edges(edges, frame, stop):
-    """The (parent, child) edges from ``frame`` up its parents until ``stop`` (or the root)."""
-    parent_of = {child: parent for parent, child in edges}
-    out, seen = [], {frame}
-    while frame in parent_of and frame != stop:
-        parent = parent_of[frame]
-        out.append((parent, frame))
-        if parent in seen:
-            break
-        seen.add(parent)
-        frame = parent
-    return out
+def link_times(store, link):
+    """Sample times of a moving link of the store (its PoseTrack's)."""
+    return store._build()[link].times
 
 
-def servo_angles_from_tf(reader, decoder, frames, axis):
-    """(times, angles in rad) of CHILD's rotation about ``axis`` in PARENT. Raises TfError."""
+def servo_angles_from_tf(store, frames, axis):
+    """(times, angles in rad) of CHILD's rotation about ``axis`` in PARENT, at the sample times of the moving
+    links between them. Raises TfError."""
+    from lidar_sweep.poses import PoseError
     parent, child = (f.lstrip("/") for f in frames)
-    transforms = read_tf_messages(reader, decoder)
-    edges = {(p, c) for kind in transforms for p, c, _, _, _ in transforms[kind]}
-    frames_seen = sorted({f for edge in edges for f in edge})
-    for frame in (parent, child):
-        if frame not in frames_seen:
-            raise TfError("--angle-from-tf: no frame %r in the recording's TF (its frames: %s)" % (
-                frame, ", ".join(frames_seen) or "none"))
-    store, stamps = store_from(transforms)
-    moving = set(chain_edges(edges, child, parent)) | set(chain_edges(edges, parent, child))
-    times = [stamps[edge] for edge in moving if edge in stamps]
-    if not times:
-        raise TfError("--angle-from-tf: nothing moves between %s and %s (no /tf transform on the chain "
-                      "between them; only static ones)" % (parent, child))
-    times = np.unique(np.concatenate(times))
-    quaternions, _, ok = store.lookup(parent, child, times)
-    if not np.any(ok):
-        raise TfError("--angle-from-tf: %s and %s are not connected in the recording's TF" % (parent, child))
-    angles = np.unwrap(msgpath.quaternion_angles(np.asarray(quaternions)[ok], axis))
-    return times[ok], angles
+    try:
+        up, down = store.chain(parent, child)
+    except PoseError as error:
+        raise TfError("--angle-from-tf: %s" % error)
+    tracks = store._build()
+    moving = [link for link in up + down if link in tracks]
+    if not moving:
+        raise TfError("--angle-from-tf: nothing moves between %s and %s (only static transforms link them: %s)"
+                      % (parent, child, store.describe()))
+    times = np.unique(np.concatenate([link_times(store, link) for link in moving]))
+    poses = store.lookup(parent, child, times)
+    if not np.any(poses.ok):
+        raise TfError("--angle-from-tf: the moving transforms between %s and %s never overlap in time"
+                      % (parent, child))
+    angles = np.unwrap(msgpath.quaternion_angles(poses.rotations[poses.ok], axis))
+    return times[poses.ok], angles

@@ -32,9 +32,10 @@ def add_recording_arguments(parser, config_help):
     parser.add_argument("--scan-stamp", choices=("start", "end"), help="what a scan's header.stamp marks: its "
                         "first beam (start, as ld19_driver stamps) or the end of the revolution (end, as the "
                         "manufacturer's driver stamps); default from --config, else start")
-    parser.add_argument("--beam-order", choices=("forward", "reverse"), help="reverse: the beams are listed "
-                        "against the order they were measured in although time_increment is positive "
-                        "(ldlidar_stl_ros, rplidar_ros); default from --config, else forward")
+    parser.add_argument("--beam-order", choices=("forward", "reverse"), help="forward: time_increment's sign "
+                        "gives the order of measurement; reverse: the beams are listed against it although "
+                        "time_increment is positive (ldlidar_stl_ros, rplidar_ros); default from --config, "
+                        "else forward")
     parser.add_argument("--stamps", choices=clocks.STAMPS_MODES, help="header: the header stamps; receive: "
                         "each topic's stamps mapped onto the recording's receive clock; auto: receive when the "
                         "topics' stamps plainly come from different clocks (default from --config, else auto)")
@@ -52,15 +53,8 @@ def configuration_from(args, flags):
               "max_angle_gap": args.max_angle_gap, "beam_order": args.beam_order, "stamps": args.stamps}
     for key, value in list(shared.items()) + list(flags.items()):
         if value is not None:
-            if key not in configuration.DEFAULTS and key in ("beam_order", "stamps"):
-                continue        # keys of the beam-pipeline rewrite; until it lands, stamps_mode() reads the flag
             overrides[key] = value
     return configuration.validate(overrides), overrides
-
-
-def stamps_mode(args, config):
-    """The --stamps mode: the flag, else the configuration's ``stamps``, else auto."""
-    return args.stamps or config.get("stamps") or "auto"
 
 
 def open_recording(args, config):
@@ -71,4 +65,4 @@ def open_recording(args, config):
     return bagread.SweepRecording(
         args.bag, args.scan_topic, args.angle_topic, config["angle_units"], scan_field=args.scan_field,
         angle_field=args.angle_field, angle_joint=args.angle_joint, angle_from_tf=args.angle_from_tf,
-        servo_axis=mount_from_config(config).axis, stamps=stamps_mode(args, config))
+        servo_axis=mount_from_config(config).axis, stamps=config["stamps"])
