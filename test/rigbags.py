@@ -22,6 +22,7 @@ DYNAMIXEL = ("dynamixel_msgs/msg/JointState", "Header header\nstring name\nint32
              "bool is_moving\n")
 TILT_SCAN = ("tilt_msgs/msg/TiltScan", "Header header\nsensor_msgs/LaserScan laserScan\nfloat64 stepAngle\n")
 STEPPER = ("stepper_msgs/msg/Step", "uint32 count\nfloat32 stepAngle\n")
+TF_MESSAGE = ("tf2_msgs/msg/TFMessage", "geometry_msgs/TransformStamped[] transforms\n")
 
 ANGLE_SOURCES = ("servo", "float64_deg", "int32_deg", "uint8_deg", "joint_state", "dynamixel", "tf", "tilt_scan",
                  "stepper_field")
@@ -43,8 +44,9 @@ SCAN_DELAY, ANGLE_DELAY = 0.0004, 0.0008       # s, fixed transport delays; plus
 def typestore(storage):
     store = get_typestore(Stores.ROS1_NOETIC if storage == "ros1" else Stores.ROS2_HUMBLE)
     types = {}
-    for name, text in (SERVO_ANGLE, DYNAMIXEL, TILT_SCAN, STEPPER):
-        types.update(get_types_from_msg(text, name))
+    for name, text in (SERVO_ANGLE, DYNAMIXEL, TILT_SCAN, STEPPER, TF_MESSAGE):
+        if name not in store.fielddefs:
+            types.update(get_types_from_msg(text, name))
     store.register(types)
     return store
 
