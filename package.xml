@@ -30,6 +30,11 @@
   <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-scipy</exec_depend>
   <!-- offline tools only (bag_to_cloud files and previews, calibration); never imported by live nodes -->
   <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-open3d-pip</exec_depend>
+  <!-- offline tools only, for rosbag2 recordings and custom message types: the pip package rosbags (0.9.23 on
+       Python 3.8), installed by pip install -r requirements-venv.txt. Not an exec_depend: no rosdep key for it
+       is known to exist, and an unknown key would make `rosdep install` fail on every robot. Where a key
+       python3-rosbags-pip is available:
+       <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-rosbags-pip</exec_depend> -->
 
   <test_depend>rostest</test_depend>
   <test_depend condition="$ROS_PYTHON_VERSION == 3">python3-pytest</test_depend>

@@ -21,7 +21,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import yaml
 
 from lidar_sweep import bagread
@@ -184,7 +183,7 @@ def throughput(folder, duration, repeat):
     for label, decode in (("raw iteration (scan + angle messages)", False), ("read + decode into NumPy", True)):
         row = []
         for reader in (raw_rosbag, raw_rosbags, raw_bagread):
-            count, elapsed = best(lambda: reader(path, decode), repeat)
+            count, elapsed = best(lambda reader=reader, decode=decode: reader(path, decode), repeat)
             row.append(count / elapsed)
         print("  %-44s %12.0f %12.0f %12.0f" % ((label,) + tuple(row)))
     scans = raw_bagread(path, False)
@@ -197,7 +196,7 @@ def throughput(folder, duration, repeat):
     for storage in ("sqlite3", "mcap"):
         target = os.path.join(folder, "long_" + storage)
         convert_to_rosbag2(path, target, storage)
-        _, elapsed = best(lambda: run_bag_to_cloud(target, folder, flags), repeat)
+        _, elapsed = best(lambda target=target: run_bag_to_cloud(target, folder, flags), repeat)
         print("  %-44s %12s %12.0f %12s" % ("bag_to_cloud on the rosbag2 copy (%s)" % storage, "-",
                                               scans / elapsed, "-"))
     ratio = job["rosbags"] / job["bagread"]
