@@ -18,7 +18,7 @@ from lidar_sweep import bagread, calibration
 from lidar_sweep import config as configuration
 from lidar_sweep.cloud_io import AtomicPath, OutputError
 from lidar_sweep.timing import ScanBatch
-from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from
+from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from, open_recording
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 
@@ -105,16 +105,17 @@ def parse_estimate(text):
     return tuple(dict.fromkeys(names))
 
 
-def read_recording(path, config, scan_topic="/scan", angle_topic="/servo/angle"):
-    """The Recording of a bag (read once, chunk by chunk) and the angle message type. Raises InputError or
-    bagread.BagError."""
+def read_recording(args, config):
+    """The Recording the flags name (read once, chunk by chunk), whether its angles are stamped, and their
+    units. Raises InputError or bagread.BagError."""
+    path, scan_topic, angle_topic = args.bag, args.scan_topic, args.angle_topic
     batches, times, values = [], [], []
-    with bagread.SweepRecording(path, scan_topic, angle_topic, config["angle_units"]) as sweep:
+    with open_recording(args, config) as sweep:
         for chunk in sweep.chunks():
             times.append(chunk.angle_times)
             values.append(chunk.angles)
             batches.append(chunk.scans.batch)
-        angle_type, units = sweep.angle_type, sweep.units
+        stamped, units = sweep.angle_stamped, sweep.units
     batch = ScanBatch.concatenate(batches)
     if batch.size == 0:
         raise InputError("%s: no usable LaserScan on %s" % (path, scan_topic))
@@ -124,7 +125,7 @@ def read_recording(path, config, scan_topic="/scan", angle_topic="/servo/angle")
     recording = calibration.Recording(batch, angle_times, np.concatenate(values), config)
     if recording.size == 0:
         raise InputError("%s: no valid range in any scan" % path)
-    return recording, angle_type, units
+    return recording, stamped, units
 
 
 # YAML keys written, in this order; the rest of the starting configuration follows unchanged.
@@ -222,8 +223,8 @@ def main(argv=None):
             raise InputError("%s: the output name must end in .yaml or .yml" % args.output)
         if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
             raise InputError("%s: folder %s does not exist or is not writable" % (args.output, folder))
-        recording, angle_type, units = read_recording(args.bag, config, args.scan_topic, args.angle_topic)
-        if not bagread.ANGLE_TYPES[angle_type][1]:
+        recording, stamped, units = read_recording(args, config)
+        if not stamped:
             # Unstamped angles: write the units the angles were read in, so the YAML reads them alike.
             overrides["angle_units"] = units
         log = print if args.verbose else None
