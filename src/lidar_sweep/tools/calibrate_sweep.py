@@ -122,15 +122,56 @@ def read_recording(args, config):
     angle_times = np.concatenate(times) if times else np.zeros(0)
     if angle_times.size < 2:
         raise InputError("%s: fewer than two servo angle messages on %s" % (path, angle_topic))
-    recording = calibration.Recording(batch, angle_times, np.concatenate(values), config)
+    angle_values = np.concatenate(values)
+    recording = calibration.Recording(batch, angle_times, angle_values, config)
     if recording.size == 0:
         raise InputError("%s: no valid range in any scan" % path)
-    return recording, stamped, units
+    return recording, stamped, units, (batch, angle_times, angle_values)
+
+
+# The better beam order's best forward/backward disagreement must beat the other's by this factor to count.
+BEAM_ORDER_MARGIN = 1.1
+
+
+def detect_beam_order(data, config, lag_range, seed=0):
+    """(order or None, one line saying what was found): runs the lag profile under both beam orders (a wrong
+    order makes forward and backward passes disagree whatever the lag, as every beam's time is mirrored inside
+    its revolution) and names the order that fits, or None where the recording cannot tell them apart (no
+    scan with a positive time_increment, too little sweeping) or they fit alike."""
+    batch, angle_times, angle_values = data
+    if not np.any(batch.time_increment > 0):
+        return None, "beam order: not checked (time_increment is negative or 0: the sign gives the order)"
+    fits = {}
+    for order in ("forward", "reverse"):
+        trial = configuration.validate(dict(config, beam_order=order))
+        try:
+            calibrator = calibration.Calibrator(calibration.Recording(batch, angle_times, angle_values, trial),
+                                                trial, work_beams=60000, seed=seed, lag_range=lag_range)
+            rig = calibration.rig_of_config(trial)
+            lag, _, _ = calibrator.coarse_lag(rig, lag_range, 0.02)
+            if lag is None:
+                return None, "beam order: cannot tell (the passes do not overlap)"
+            metrics = calibrator.metrics(calibration.Rig(lag, rig.mount))
+        except calibration.CalibrationError:
+            return None, "beam order: cannot tell (too little to compare)"
+        # At each order's best lag: how well the passes agree (median, robust) and the planes are flat.
+        fits[order] = (metrics.consistency_median, metrics.planarity_rms, lag)
+    figures = ", ".join("%s %.2f mm pass disagreement (median), %.2f mm planarity at lag %.0f ms" % (
+        order, 1e3 * fit[0], 1e3 * fit[1], 1e3 * fit[2]) for order, fit in fits.items())
+    score = {order: fit[0] for order, fit in fits.items()}
+    if not all(math.isfinite(v) for v in score.values()):
+        return None, "beam order: cannot tell (%s)" % figures
+    fits = score
+    better = min(fits, key=fits.get)
+    other = "reverse" if better == "forward" else "forward"
+    if fits[other] < BEAM_ORDER_MARGIN * fits[better]:
+        return None, "beam order: cannot tell (%s)" % figures
+    return better, "beam order: %s fits (%s)" % (better, figures)
 
 
 # YAML keys written, in this order; the rest of the starting configuration follows unchanged.
 CALIBRATED_KEYS = ("mount", "servo_axis", "servo_direction", "servo_lag", "servo_zero", "mount_xyz",
-                   "mount_rpy", "scan_stamp")
+                   "mount_rpy", "scan_stamp", "beam_order")
 
 
 def yaml_text(result, config, overrides, args, recording):
@@ -223,7 +264,16 @@ def main(argv=None):
             raise InputError("%s: the output name must end in .yaml or .yml" % args.output)
         if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
             raise InputError("%s: folder %s does not exist or is not writable" % (args.output, folder))
-        recording, stamped, units = read_recording(args, config)
+        recording, stamped, units, data = read_recording(args, config)
+        order, order_note = detect_beam_order(data, config, tuple(args.lag_range), args.seed)
+        if order is not None and "beam_order" not in overrides and order != config["beam_order"]:
+            # Not set by the user: calibrate (and write) the order that fits.
+            config = configuration.validate(dict(config, beam_order=order))
+            overrides["beam_order"] = order
+            recording = calibration.Recording(*data, config)
+            order_note += "; used"
+        elif order is not None and order != config["beam_order"]:
+            order_note += "; but beam_order %s was given, so kept" % config["beam_order"]
         if not stamped:
             # Unstamped angles: write the units the angles were read in, so the YAML reads them alike.
             overrides["angle_units"] = units
@@ -252,6 +302,7 @@ def main(argv=None):
         print("calibrate_sweep: warning: %s" % warning, file=sys.stderr)
     if not args.quiet:
         print("\n".join(report_lines(result, recording, time.perf_counter() - started)))
+        print("  " + order_note)
         print("  wrote %s" % args.output)
     return EXIT_OK
 
