@@ -13,7 +13,6 @@ from lidar_sweep.cloud_io import read_cloud
 from lidar_sweep.scene import load_scene, surface_error
 from lidar_sweep.tools import bag_to_cloud
 
-
 # The noise floor on these recordings is 8.0 mm RMS (forward layout, ServoAngle, one clock); the goal is
 # within 8.6 mm. Whole-degree angles (Int32, UInt8) are allowed a little more.
 FLOOR_RMS = 0.0086
