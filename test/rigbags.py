@@ -118,7 +118,7 @@ def scan_message(store, revolution, layout, stamp_of, zero_time_increment):
 
 def write_rig_recording(path, storage="ros1", angle="servo", layout="forward_end", duration=8.0,
                         device_clock=None, zero_time_increment=False, zero_joint_stamps=False, seed=3,
-                        speed=30.0):
+                        speed=30.0, rosbag2_version=9):
     """Write the recording; returns the bag_to_cloud flags its layout needs besides the truth config."""
     store = typestore(storage)
     sim = simulator(seed, speed)
@@ -183,7 +183,7 @@ def write_rig_recording(path, storage="ros1", angle="servo", layout="forward_end
                  "stepper_field": "/stepper"}.get(angle, "/servo/angle")
         events.append((received if angle != "tf" else stamp + 0.0002, topic) + msg)
     events.sort(key=lambda e: e[0])
-    _write(path, storage, store, events)
+    _write(path, storage, store, events, rosbag2_version)
     flags = {
         "servo": [], "float64_deg": [], "int32_deg": [], "uint8_deg": ["--servo-zero", "-90"],
         "joint_state": ["--angle-topic", "/joint_states", "--angle-joint", "tilt_joint"],
@@ -198,7 +198,7 @@ def write_rig_recording(path, storage="ros1", angle="servo", layout="forward_end
     return flags
 
 
-def _write(path, storage, store, events):
+def _write(path, storage, store, events, rosbag2_version=9):
     if storage == "ros1":
         from rosbags.rosbag1 import Writer
         writer = Writer(path)
@@ -206,7 +206,7 @@ def _write(path, storage, store, events):
     else:
         from rosbags.rosbag2 import StoragePlugin, Writer
         plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-        writer = Writer(path, version=9, storage_plugin=plugin)
+        writer = Writer(path, version=rosbag2_version, storage_plugin=plugin)
         serialize = store.serialize_cdr
     connections = {}
     with writer:

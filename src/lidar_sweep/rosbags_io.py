@@ -6,10 +6,11 @@
 - Rosbag2Reader: a rosbag2 folder (metadata.yaml with .db3 or .mcap files) presented with BagReader's
   interface (connections, topics, chunk_messages), so SweepRecording reads either kind of recording.
 
-rosbags changed its API in 0.10 (a Typestore object instead of module-level functions); both are handled:
-0.9.23 is the last release for Python 3.8 (the robots' Ubuntu 20.04), later ones need Python 3.10.
+Both rosbags 0.9.23 (the last release for Python 3.8, the robots' Ubuntu 20.04) and 0.10+ (Python 3.10 on) are
+handled: their typestores differ in the type table's name and in how a connection carries its definition.
 """
 import os
+import re
 from typing import NamedTuple
 
 from lidar_sweep.msgpath import full_type, plain_type
@@ -51,24 +52,16 @@ class Decoder:
                     types.update(typesys.get_types_from_msg(text, full_type(type_name)))
             except Exception as error:     # rosbags raises several kinds for a definition it cannot parse
                 raise RosbagsError("cannot parse the recording's definition of %s: %s" % (type_name, error))
-        if hasattr(typesys, "get_typestore"):
-            store = typesys.get_typestore(typesys.Stores.EMPTY)
-            default = typesys.get_typestore(typesys.Stores.ROS2_HUMBLE if ros2 else typesys.Stores.ROS1_NOETIC)
-            merged = dict(default.fielddefs)
-            merged.update(types)
+        store = typesys.get_typestore(typesys.Stores.EMPTY)
+        default = typesys.get_typestore(typesys.Stores.ROS2_HUMBLE if ros2 else typesys.Stores.ROS1_NOETIC)
+        merged = dict(_fielddefs(default))
+        merged.update(types)
+        try:
             store.register(merged)
-            self._fielddefs = store.fielddefs
-            self._decode = store.deserialize_cdr if ros2 else store.deserialize_ros1
-        else:   # rosbags < 0.10: one module-level type table
-            from rosbags import serde
-            from rosbags.typesys import types as known
-            for name in list(types):
-                if name in known.FIELDDEFS:
-                    del types[name]
-            if types:
-                typesys.register_types(types)
-            self._fielddefs = known.FIELDDEFS
-            self._decode = serde.deserialize_cdr if ros2 else serde.deserialize_ros1
+        except Exception as error:      # a definition rosbags' code generator refuses
+            raise RosbagsError("cannot use the recording's message definitions: %s" % error)
+        self._fielddefs = _fielddefs(store)
+        self._decode = store.deserialize_cdr if ros2 else store.deserialize_ros1
 
     def knows(self, type_name):
         return full_type(type_name) in self._fielddefs
@@ -94,6 +87,24 @@ class Decoder:
 
     def decode(self, raw, type_name):
         return self._decode(bytes(raw), full_type(type_name))
+
+
+def _fielddefs(store):
+    """A Typestore's type table: ``fielddefs`` from rosbags 0.10, ``FIELDDEFS`` in 0.9."""
+    table = getattr(store, "fielddefs", None)
+    return store.FIELDDEFS if table is None else table
+
+
+def definition_of(msgdef):
+    """(text, "msg"|"idl") of a rosbags connection's message definition: a MessageDefinition from rosbags 0.10,
+    a plain string (nearly always .msg text) in 0.9."""
+    if isinstance(msgdef, str):
+        text = msgdef
+        idl = text.lstrip().startswith("=" * 10) and "IDL:" in text[:200] or re.search(
+            r"^\s*module\s+\w+\s*\{", text, re.M) is not None
+        return text, "idl" if idl else "msg"
+    text = getattr(msgdef, "data", "") or ""
+    return text, "idl" if "IDL" in str(getattr(msgdef, "format", "")) else "msg"
 
 
 class Connection(NamedTuple):
@@ -137,13 +148,15 @@ class Rosbag2Reader:
             self._reader = Reader(Path(folder))
             self._reader.open()
         except Exception as error:      # rosbags' reader errors, sqlite3/mcap errors, missing files
-            raise RosbagsError("%s: cannot read the rosbag2 recording: %s" % (path, error))
+            hint = ""
+            if "version" in str(error) and "not supported" in str(error):
+                hint = (" (rosbags 0.9, the last release for Python 3.8, reads rosbag2 metadata up to version 8; "
+                        "recordings of ROS 2 Jazzy and later need rosbags >= 0.10 on Python >= 3.10)")
+            raise RosbagsError("%s: cannot read the rosbag2 recording: %s%s" % (path, error, hint))
         self.connections = {}
         self._native = {}
         for conn in self._reader.connections:
-            msgdef = getattr(conn, "msgdef", None)
-            text = getattr(msgdef, "data", "") or ""
-            form = "idl" if "IDL" in str(getattr(msgdef, "format", "")) else "msg"
+            text, form = definition_of(getattr(conn, "msgdef", None))
             self.connections[conn.id] = Connection(conn.id, conn.topic, plain_type(conn.msgtype),
                                                    getattr(conn, "digest", "") or "", text, form)
             self._native[conn.id] = conn
