@@ -37,6 +37,7 @@ LAYOUTS = {
     # beams in time order, stamped at the end: the layout sweep_sim writes
     "forward_end": ("driver", "forward", "end"),
 }
+BAD_SCANS = {5: "empty", 10: "mismatch", 15: "inf", 20: "zero"}
 TRUTH_CONFIG = {"mount": "perpendicular", "servo_lag": 0.05}
 SCAN_DELAY, ANGLE_DELAY = 0.0004, 0.0008       # s, fixed transport delays; plus an exponential tail
 
@@ -118,7 +119,7 @@ def scan_message(store, revolution, layout, stamp_of, zero_time_increment):
 
 def write_rig_recording(path, storage="ros1", angle="servo", layout="forward_end", duration=8.0,
                         device_clock=None, zero_time_increment=False, zero_joint_stamps=False, seed=3,
-                        speed=30.0, rosbag2_version=9):
+                        speed=30.0, rosbag2_version=9, bad_scans=False):
     """Write the recording; returns the bag_to_cloud flags its layout needs besides the truth config."""
     store = typestore(storage)
     sim = simulator(seed, speed)
@@ -131,8 +132,17 @@ def write_rig_recording(path, storage="ros1", angle="servo", layout="forward_end
 
     events = []       # (receive time, topic, type, message)
     scan_topic = "/scan"
-    for revolution in sim.revolutions(duration, t0=t0, layout=LAYOUTS[layout][0]):
+    for index, revolution in enumerate(sim.revolutions(duration, t0=t0, layout=LAYOUTS[layout][0])):
         scan = scan_message(store, revolution, layout, device, zero_time_increment)
+        if bad_scans and index in BAD_SCANS:
+            # What drivers send now and then: an empty scan, intensities of another length, all inf, all 0.
+            kind = BAD_SCANS[index]
+            if kind == "empty":
+                scan.ranges, scan.intensities = np.zeros(0, np.float32), np.zeros(0, np.float32)
+            elif kind == "mismatch":
+                scan.intensities = scan.intensities[:10].copy()
+            else:
+                scan.ranges = np.full(scan.ranges.size, np.inf if kind == "inf" else 0.0, np.float32)
         received = revolution.t_end + SCAN_DELAY + rng.exponential(0.0002)
         if angle == "tilt_scan":
             value = float(sim.servo.command(np.array([revolution.t_end]))[0])

@@ -170,6 +170,30 @@ def test_reverse_beam_order_drivers(tmp_path, capsys, layout):
     assert rms_of(cloud) > 0.012        # forward assumed: every beam's time mirrored in its revolution
 
 
+@pytest.mark.parametrize("storage", ["ros1", "sqlite3"])
+def test_bad_scans_are_dropped_and_counted(tmp_path, capsys, storage):
+    path = recording_path(tmp_path, storage)
+    flags = write_rig_recording(path, storage, "tilt_scan" if storage == "ros1" else "servo", bad_scans=True)
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    scans_line = next(line for line in out.splitlines() if line.startswith("  scans:"))
+    assert "no beams: 1" in scans_line and "ranges and intensities of different lengths: 1" in scans_line
+    assert "no valid range: 2" in scans_line            # all inf, all zero: no point, never one at the origin
+    assert rms_of(cloud) < FLOOR_RMS
+
+
+def test_the_issue_rplidar_recording(tmp_path, capsys):
+    """As issue 13 found it: ROS 2 (sqlite3), an RPLIDAR layout stamped by the device's clock since boot, the
+    angle as std_msgs/Int32 degrees (unstamped)."""
+    path = recording_path(tmp_path, "sqlite3")
+    flags = write_rig_recording(path, "sqlite3", "int32_deg", layout="rplidar_ros", device_clock=(176.0, -3e-5),
+                                duration=12.0)
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert "mapped onto the receive clock" in out
+    assert rms_of(cloud) < WHOLE_DEGREE_RMS
+
+
 # --- helpful errors ---------------------------------------------------------------------------------------
 
 def test_joint_state_without_a_joint_lists_its_joints(tmp_path, capsys):

@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from lidar_sweep import clocks, msgpath
+from lidar_sweep import clocks, msgpath, timing
 from lidar_sweep.timing import ScanBatch, empty_batch
 
 MAGIC = b"#ROSBAG V2.0\n"
@@ -353,12 +353,13 @@ class SweepRecording:
     ``scan_field``: path of the LaserScan inside the scan topic's messages; ``angle_field``: path of the angle
     in the angle topic's messages; ``angle_joint``: the servo's joint in a sensor_msgs/JointState;
     ``angle_from_tf`` (PARENT, CHILD): the angle is CHILD's rotation about ``servo_axis`` in PARENT, from TF;
-    ``stamps``: auto|header|receive (DESIGN.md, Timing).
+    ``stamps``: auto|header|receive (DESIGN.md, Timing); ``scan_stamp``, ``beam_order``: as the configuration
+    keys, for finding each scan's latest beam when its stamps are mapped.
     """
 
     def __init__(self, path, scan_topic="/scan", angle_topic="/servo/angle", angle_units=None, scan_field=None,
                  angle_field=None, angle_joint=None, angle_from_tf=None, servo_axis=(0.0, 0.0, 1.0),
-                 stamps="header"):
+                 stamps="header", scan_stamp="start", beam_order="forward"):
         if stamps not in clocks.STAMPS_MODES:
             raise BagError("stamps must be one of %s, not %r" % ("|".join(clocks.STAMPS_MODES), stamps))
         self.path = path
@@ -367,6 +368,9 @@ class SweepRecording:
         self.angle_from_tf = tuple(angle_from_tf) if angle_from_tf else None
         self.servo_axis = servo_axis
         self.stamps = stamps
+        # What a scan's stamp marks: the clock envelope compares receive times with each scan's latest beam
+        # (a scan is sent once its last beam is measured), not with a stamp that may mark its start.
+        self.scan_stamp, self.beam_order = scan_stamp, beam_order
         self._decoder = None
         try:
             self._check_scans(scan_field)
@@ -538,7 +542,7 @@ class SweepRecording:
         ids = sorted(set(self.scan_ids + self.angle_ids))
         for messages, done in self.reader.chunk_messages(ids):
             angles, scans = self._decoded(messages)
-            samples["scan"][0].append(scans.batch.stamp)
+            samples["scan"][0].append(timing.beam_time_span(scans.batch, self.scan_stamp, self.beam_order)[1])
             samples["scan"][1].append(scans.receive_times)
             samples["angle"][0].append(angles.times[angles.stamped])
             samples["angle"][1].append(angles.receive[angles.stamped])

@@ -65,4 +65,5 @@ def open_recording(args, config):
     return bagread.SweepRecording(
         args.bag, args.scan_topic, args.angle_topic, config["angle_units"], scan_field=args.scan_field,
         angle_field=args.angle_field, angle_joint=args.angle_joint, angle_from_tf=args.angle_from_tf,
-        servo_axis=mount_from_config(config).axis, stamps=config["stamps"])
+        servo_axis=mount_from_config(config).axis, stamps=config["stamps"], scan_stamp=config["scan_stamp"],
+        beam_order=config["beam_order"])
