@@ -51,7 +51,7 @@ def lower_envelope(stamps, receive_times, window=ENVELOPE_WINDOW):
 
     The stamps are cut into windows of ``window`` seconds; each window's smallest delay gives one envelope point
     (at the stamp where it occurred). Between points the offset is linear, so a steady drift is followed
-    exactly; a point that would put a message before its own receive time is lowered (a delay is never
+    exactly; the line is lowered where it would put a message after its own receive time (a delay is never
     negative). Stamps need not be sorted; non-finite pairs are ignored.
     """
     stamps = np.asarray(stamps, dtype=np.float64)
@@ -68,16 +68,15 @@ def lower_envelope(stamps, receive_times, window=ENVELOPE_WINDOW):
     by_delay = np.lexsort((delays, block))
     first_of_block = by_delay[np.searchsorted(block[by_delay], block[starts])]
     knots, offsets = stamps[first_of_block], delays[first_of_block]
-    # Lowering pass: a message below the line through its neighbouring points has a smaller delay than
-    # the envelope claims; take the line down to it (repeat: lowering one point can expose another).
-    for _ in range(4):
-        line = np.interp(stamps, knots, offsets)
-        below = delays < line - 1e-12
-        if not below.any():
-            break
-        worst = np.minimum.reduceat(np.where(below, delays - line, 0.0), starts)
-        fix = worst < 0
-        offsets = offsets + np.where(fix, worst, 0.0)
+    # A message below the line between two envelope points had a smaller delay than the line claims: lower
+    # both ends of its segment by the largest such excess (the line only goes down, so one pass suffices).
+    line = np.interp(stamps, knots, offsets)
+    excess = np.maximum(line - delays, 0.0)
+    if excess.any():
+        segment = np.searchsorted(knots, stamps, side="right")      # 0: before the first knot
+        worst = np.zeros(knots.size + 1)
+        np.maximum.at(worst, segment, excess)
+        offsets = offsets - np.maximum(worst[:-1], worst[1:])
     return ClockMap(knots, offsets)
 
 

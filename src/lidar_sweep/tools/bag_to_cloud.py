@@ -216,8 +216,9 @@ def convert(args, config, progress):
     source = recording.angle_label + ("" if recording.angle_from_tf else " on " + args.angle_topic)
     lines = summary(args, config, assembler, passes, merged, outputs.files, source, units,
                     angle_count, skipped_angles, elapsed, streaming)
-    lines[5:5] = recording_lines(recording, np.concatenate(angle_times) if angle_times else np.zeros(0),
-                                 config["max_angle_gap"])
+    after = next((i + 1 for i, line in enumerate(lines) if line.startswith("  angle samples")), len(lines))
+    lines[after:after] = recording_lines(recording, np.concatenate(angle_times) if angle_times else np.zeros(0),
+                                         config["max_angle_gap"])
     return lines
 
 

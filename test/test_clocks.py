@@ -1,0 +1,57 @@
+"""clocks: header stamps of another clock mapped onto the receive clock by the lower envelope of the delays."""
+import numpy as np
+import pytest
+
+from lidar_sweep import clocks
+
+
+def device_messages(seconds=60.0, rate=10.0, offset=-1.7e9 + 100.0, drift=4e-5, seed=0):
+    """True send times, the device's stamps of them (offset, drifting clock) and receive times after a delay of
+    0.3 ms plus an exponential tail (never negative)."""
+    rng = np.random.default_rng(seed)
+    true = 1.7e9 + np.arange(0.0, seconds, 1.0 / rate)
+    stamps = (true - true[0]) * (1.0 + drift) + true[0] + offset
+    receive = true + 0.0003 + rng.exponential(0.002, true.size)
+    return true, stamps, receive
+
+
+def test_envelope_recovers_offset_and_drift():
+    true, stamps, receive = device_messages()
+    mapping = clocks.lower_envelope(stamps, receive)
+    mapped = mapping(stamps)
+    # Within a fraction of a millisecond of the true times (plus the 0.3 ms minimum delay), all along.
+    error = mapped - (true + 0.0003)
+    assert np.max(np.abs(error)) < 3e-4
+    assert mapping.drift == pytest.approx(4e-5, abs=1e-5)
+    assert mapping.offset == pytest.approx(1.7e9 - 100.0, abs=0.01)
+    # The device's fine timing is kept: mapped spacing follows the stamps, not the jittery receive times.
+    assert np.std(np.diff(mapped)) < 0.2 * np.std(np.diff(receive))
+
+
+def test_envelope_never_puts_a_message_after_its_receive_time():
+    _, stamps, receive = device_messages(seed=3)
+    mapped = clocks.lower_envelope(stamps, receive)(stamps)
+    assert np.all(mapped <= receive + 1e-6)      # float64 resolution at 1.7e9 s is 0.2 µs
+
+
+def test_envelope_of_unsorted_and_non_finite_input():
+    true, stamps, receive = device_messages(seconds=20.0)
+    order = np.random.default_rng(1).permutation(stamps.size)
+    stamps, receive = stamps[order], receive[order]
+    stamps[0] = np.nan
+    mapping = clocks.lower_envelope(stamps, receive)
+    assert np.all(np.isfinite(mapping(stamps[1:])))
+    empty = clocks.lower_envelope([], [])
+    np.testing.assert_array_equal(empty(np.array([1.0, 2.0])), [1.0, 2.0])
+
+
+def test_choose_stamps():
+    assert clocks.choose_stamps("auto", {"/scan": 0.0004, "/servo/angle": 0.001})[0] is False
+    use, reason = clocks.choose_stamps("auto", {"/scan": 1.7e9, "/servo/angle": 0.001})
+    assert use and "stamps from another clock" in reason and "/scan +1.7e+09 s" in reason
+    assert clocks.choose_stamps("auto", {"/scan": -3.2})[0] is True          # a PC clock seconds off
+    assert clocks.choose_stamps("header", {"/scan": 1.7e9})[0] is False
+    assert clocks.choose_stamps("receive", {"/scan": 0.0})[0] is True
+    assert "no topic is stamped" in clocks.choose_stamps("auto", {})[1]
+    with pytest.raises(ValueError, match="stamps must be one of"):
+        clocks.choose_stamps("device", {})
