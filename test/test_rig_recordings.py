@@ -250,3 +250,30 @@ def test_folder_that_is_not_a_rosbag2(tmp_path, capsys):
     status, _, err, _ = convert(tmp_path, str(tmp_path / "empty"), [], capsys)
     assert status == 2 and "not a rosbag2 recording" in err
     assert sorted(os.listdir(str(tmp_path))) == ["empty", "truth.yaml"]
+
+
+@pytest.mark.parametrize("angle", ["servo", "int32_deg"])
+def test_rosbag2_fast_decoders_match_rosbags(tmp_path, angle):
+    """The CDR LaserScan and angle decoders give what rosbags' own deserialization gives."""
+    import numpy as np
+
+    from lidar_sweep import bagread, msgpath
+    path = recording_path(tmp_path, "mcap")
+    write_rig_recording(path, "mcap", angle, duration=2.0, bad_scans=True)
+    with bagread.SweepRecording(path) as recording:
+        decoder = recording.decoder()
+        ids = recording.scan_ids + recording.angle_ids
+        for messages, _ in recording.reader.chunk_messages(ids):
+            fast_angles, fast_scans = recording._decoded(messages)
+            scans = messages[recording.scan_ids[0]]
+            slow_scans = bagread.decode_scan_messages(
+                scans, lambda raw: decoder.decode(raw, "sensor_msgs/LaserScan"), ())
+            source = msgpath.angle_source(decoder.fields, recording.angle_type)
+            slow_angles = recording._decode_generic_angles(
+                messages[recording.angle_ids[0]], lambda raw: decoder.decode(raw, recording.angle_type), source)
+    assert fast_scans.batch.size == slow_scans.batch.size > 15
+    assert fast_scans.dropped == slow_scans.dropped == {"no beams": 1, "ranges and intensities of different lengths": 1}
+    for field in fast_scans.batch._fields:
+        np.testing.assert_array_equal(getattr(fast_scans.batch, field), getattr(slow_scans.batch, field))
+    for field in ("times", "values", "receive", "stamped"):
+        np.testing.assert_array_equal(getattr(fast_angles, field), getattr(slow_angles, field))

@@ -424,6 +424,13 @@ class SweepRecording:
                 and all((c.type, c.md5sum) == LASER_SCAN for c in scans)):
             self._decode_scans = decode_scans
             return
+        if self.reader.format == "ros2" and scan_field is None and scan_type == LASER_SCAN[0]:
+            decoder = self.decoder()
+
+            def decode_cdr(messages):
+                return decode_scans_cdr(messages, lambda raw: decoder.decode(raw, scan_type))
+            self._decode_scans = decode_cdr
+            return
         decoder = self.decoder()
         if not decoder.knows(scan_type):
             raise BagError("%s: the recording carries no definition of %s (topic %s)" % (
@@ -463,6 +470,16 @@ class SweepRecording:
         if not decoder.knows(angle_type):
             raise BagError("%s: the recording carries no definition of %s (topic %s)" % (
                 self.path, angle_type, self.angle_topic))
+        if (self.reader.format == "ros2" and angle_field is None and angle_joint is None
+                and angle_type in CDR_ANGLE_FORMATS):
+            stamped = angle_type == msgpath.SERVO_ANGLE
+            self.angle_stamped, self.default_units = stamped, "rad" if stamped else "deg"
+            self.angle_label = angle_type
+
+            def decode_cdr(messages):
+                return _decode_cdr_angles(messages, angle_type)
+            self._decode_angles = decode_cdr
+            return
         try:
             source = msgpath.angle_source(decoder.fields, angle_type, angle_joint, angle_field,
                                           joint_names=lambda: self._joint_names(angle_type))
@@ -663,6 +680,80 @@ def _decode_fast_angles(messages, type_name):
     return _Decoded(times, values, receive, np.full(times.size, ANGLE_TYPES[type_name][1]), skipped)
 
 
+# CDR (ROS 2) payloads of the angle types decoded straight: the value's format, after the 4-byte
+# encapsulation header; ServoAngle's follows its header (stamp, frame_id), 4-byte aligned.
+CDR_ANGLE_FORMATS = {"std_msgs/Int8": "<b", "std_msgs/UInt8": "<B", "std_msgs/Int16": "<h", "std_msgs/UInt16": "<H",
+                     "std_msgs/Int32": "<i", "std_msgs/UInt32": "<I", "std_msgs/Int64": "<q",
+                     "std_msgs/UInt64": "<Q", "std_msgs/Float32": "<f", "std_msgs/Float64": "<d",
+                     msgpath.SERVO_ANGLE: "<f"}
+_CDR_LITTLE = (b"\x00\x01", b"\x00\x03")        # CDR_LE, PL_CDR_LE
+_CDR_STAMP = struct.Struct("<iII")              # sec, nanosec, len(frame_id) (with its NUL)
+
+
+def _cdr_header(data):
+    """(stamp seconds, offset after the header's frame_id, 4-aligned in the payload) of a little-endian CDR
+    message that starts with a std_msgs/Header; raises ValueError for big-endian data."""
+    if bytes(data[:2]) not in _CDR_LITTLE:
+        raise ValueError("not little-endian CDR")
+    secs, nsecs, length = _CDR_STAMP.unpack_from(data, 4)
+    end = 12 + length                      # payload offset after the string
+    return secs + 1e-9 * nsecs, 4 + ((end + 3) & ~3)
+
+
+def decode_scans_cdr(messages, decode_slow):
+    """decode_scans for ROS 2 (CDR) LaserScans: straight into NumPy; a big-endian message goes through
+    ``decode_slow`` (rosbags)."""
+    rows = _ScanRows()
+    for received, data in messages:
+        try:
+            stamp, offset = _cdr_header(data)
+            fields = _SCAN_FIELDS.unpack_from(data, offset)
+            count = fields[7]
+            offset += _SCAN_FIELDS.size
+            ranges = np.frombuffer(data, "<f4", count, offset)
+            offset += 4 * count
+            (intensity_count,) = _U32.unpack_from(data, offset)
+            intensities = np.frombuffer(data, "<f4", intensity_count, offset + 4)
+        except ValueError as error:
+            if "endian" not in str(error):
+                rows.drop(MALFORMED)
+                continue
+            chunk = decode_scan_messages([(received, data)], decode_slow, ())
+            rows.merge(chunk)
+            continue
+        except struct.error:
+            rows.drop(MALFORMED)
+            continue
+        rows.add(received, stamp if stamp else received, (fields[0], fields[2], fields[3], fields[4]), ranges,
+                 intensities)
+    return rows.chunk()
+
+
+def _decode_cdr_angles(messages, type_name):
+    value_format = struct.Struct(CDR_ANGLE_FORMATS[type_name])
+    stamped = type_name == msgpath.SERVO_ANGLE
+    times, values, receive, from_stamp = [], [], [], []
+    skipped = 0
+    for received, data in messages:
+        try:
+            if stamped:
+                stamp, offset = _cdr_header(data)
+            else:
+                if bytes(data[:2]) not in _CDR_LITTLE:
+                    raise ValueError("not little-endian CDR")
+                stamp, offset = None, 4
+            (value,) = value_format.unpack_from(data, offset)
+        except (struct.error, ValueError):
+            skipped += 1
+            continue
+        times.append(stamp if stamp else received)      # a zero stamp: never set, so the receive time
+        from_stamp.append(bool(stamp))
+        values.append(value)
+        receive.append(received)
+    return _Decoded(np.array(times, dtype=np.float64), np.array(values, dtype=np.float64),
+                    np.array(receive, dtype=np.float64), np.array(from_stamp, dtype=bool), skipped)
+
+
 def decode_scan_messages(messages, decode, steps):
     """Decode (receive time, raw bytes) pairs of any type carrying a LaserScan at ``steps`` into a ScanChunk,
     with the same drop reasons as decode_scans. A scan stamped zero takes its receive time."""
@@ -705,6 +796,17 @@ class _ScanRows:
         self.ranges.append(ranges)
         self.intensities.append(intensities if intensities.size else np.zeros(count, dtype="<f4"))
         self.receive.append(received)
+
+    def merge(self, chunk):
+        """Add the scans of a ScanChunk decoded elsewhere."""
+        for reason, count in chunk.dropped.items():
+            self.dropped[reason] = self.dropped.get(reason, 0) + count
+        batch = chunk.batch
+        ends = np.cumsum(batch.counts)
+        for k in range(batch.size):
+            beams = slice(ends[k] - batch.counts[k], ends[k])
+            self.add(chunk.receive_times[k], batch.stamp[k], (batch.angle_min[k], batch.angle_increment[k],
+                     batch.time_increment[k], batch.scan_time[k]), batch.ranges[beams], batch.intensities[beams])
 
     def chunk(self):
         if not self.stamps:
