@@ -194,6 +194,18 @@ def test_the_issue_rplidar_recording(tmp_path, capsys):
     assert rms_of(cloud) < WHOLE_DEGREE_RMS
 
 
+def test_sparse_angles_and_max_angle_gap(tmp_path, capsys):
+    """One angle per scan (10 Hz, riding in the scan messages): the summary gives the rate and the gaps; a
+    --max-angle-gap below the spacing drops every beam between samples rather than guessing."""
+    path = recording_path(tmp_path, "ros1")
+    flags = write_rig_recording(path, "ros1", "tilt_scan")
+    status, out, err, _ = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert "angle rate: 10.0 Hz (median spacing 100.0 ms); largest gaps 0.10" in out
+    status, out, err, _ = convert(tmp_path, path, flags + ["--max-angle-gap", "0.05"], capsys)
+    assert status == 2 and "no point could be made" in err and "no servo angle around it" in err
+
+
 # --- helpful errors ---------------------------------------------------------------------------------------
 
 def test_joint_state_without_a_joint_lists_its_joints(tmp_path, capsys):
@@ -204,7 +216,7 @@ def test_joint_state_without_a_joint_lists_its_joints(tmp_path, capsys):
     assert "--angle-joint NAME (its joints: tilt_joint, wheel_left, wheel_right)" in err
     status, _, err, _ = convert(tmp_path, path, ["--angle-topic", "/joint_states", "--angle-joint", "pan"],
                                 capsys)
-    assert status == 2 and "no servo angle message on /joint_states" in err
+    assert status == 2 and "no servo angle on /joint_states: none of its 51 messages has a usable joint pan" in err
 
 
 def test_missing_topic_lists_the_topics_with_types(tmp_path, capsys):

@@ -598,6 +598,7 @@ class SweepRecording:
         """SweepChunk of each chunk (see BagReader.chunk_messages for the order)."""
         if self.clock_note is None:
             self.settle_clocks()
+        self.unjointed = 0          # counted by this reading, not by the clock pass before it
         ids = sorted(set(self.scan_ids + self.angle_ids))
         tf_samples = self._tf_angles() if self.angle_from_tf else None
         for messages, done in self.reader.chunk_messages(ids):

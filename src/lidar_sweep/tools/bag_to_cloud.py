@@ -204,7 +204,7 @@ def convert(args, config, progress):
                 passes.append(pass_record(sweep_pass))
             progress.done()
             if not passes:
-                raise InputError(no_points_reason(args, assembler, angle_count))
+                raise InputError(no_points_reason(args, assembler, angle_count, recording))
             merged = outputs.finish()
         except BaseException:
             progress.done()
@@ -259,11 +259,15 @@ def fixed_frame_poses(path, config):
     return poses
 
 
-def no_points_reason(args, assembler, angle_count):
+def no_points_reason(args, assembler, angle_count, recording=None):
     scans = assembler.scans
     if not scans.get("read"):
         return "%s: no LaserScan on %s" % (args.bag, args.scan_topic)
     if not angle_count:
+        if recording is not None and recording.unjointed:
+            return "%s: no servo angle on %s: none of its %d messages has a usable %s" % (
+                args.bag, args.angle_topic, recording.unjointed, "joint %s" % args.angle_joint if args.angle_joint
+                else "value")
         return "%s: no servo angle message on %s, so no scan can be placed" % (args.bag, args.angle_topic)
     return "%s: no point could be made: all %d scans were dropped (%s)" % (
         args.bag, scans["read"], format_reasons(scans, exclude=("read", "used")))
