@@ -341,8 +341,10 @@ class _Decoded(NamedTuple):
     skipped: int
 
 
-ANGLE_SAMPLES_SCAN_CHUNKS = 8      # chunks read to compare the topics' clocks under --stamps auto
-ANGLE_SAMPLES_NEEDED = 20
+# --stamps auto compares the topics' clocks on the first chunks: up to this many, or until every stamped
+# topic has this many messages.
+CLOCK_CHECK_CHUNKS = 8
+CLOCK_CHECK_MESSAGES = 20
 
 
 class SweepRecording:
@@ -565,7 +567,7 @@ class SweepRecording:
             samples["angle"][1].append(angles.receive[angles.stamped])
             if chunk_limit is not None:
                 counts = [sum(a.size for a in samples[role][0]) for role in self._stamped_roles()]
-                if done >= chunk_limit or all(c >= ANGLE_SAMPLES_NEEDED for c in counts):
+                if done >= chunk_limit or all(c >= CLOCK_CHECK_MESSAGES for c in counts):
                     break
         return {role: (np.concatenate(s), np.concatenate(r)) for role, (s, r) in samples.items()
                 if role in self._stamped_roles()}
@@ -580,7 +582,7 @@ class SweepRecording:
             self.clock_note = "header stamps as recorded (--stamps header)"
             return
         topics = {"scan": self.scan_topic, "angle": self.angle_topic}
-        samples = self._stamp_samples(ANGLE_SAMPLES_SCAN_CHUNKS if self.stamps == "auto" else None)
+        samples = self._stamp_samples(CLOCK_CHECK_CHUNKS if self.stamps == "auto" else None)
         offsets = {topics[role]: clocks.clock_offset(*pair) for role, pair in samples.items() if pair[0].size}
         use_receive, reason = clocks.choose_stamps(self.stamps, offsets)
         if not use_receive:
