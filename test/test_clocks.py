@@ -55,3 +55,8 @@ def test_choose_stamps():
     assert "no topic is stamped" in clocks.choose_stamps("auto", {})[1]
     with pytest.raises(ValueError, match="stamps must be one of"):
         clocks.choose_stamps("device", {})
+
+
+def test_the_flag_choices_name_the_modes():
+    from lidar_sweep.tools.recording_args import STAMPS_MODES
+    assert tuple(STAMPS_MODES) == tuple(clocks.STAMPS_MODES)

@@ -25,9 +25,9 @@ def recording_path(folder, storage):
     return str(folder / ("rec.bag" if storage == "ros1" else "rec"))
 
 
-def convert(folder, path, flags, capsys):
+def convert(folder, path, flags, capsys, **keys):
     config = folder / "truth.yaml"
-    config.write_text(yaml.safe_dump(TRUTH_CONFIG))
+    config.write_text(yaml.safe_dump(dict(TRUTH_CONFIG, **keys)))
     out = folder / "cloud.ply"
     status = bag_to_cloud.main([path, "-o", str(out), "--config", str(config)] + flags)
     captured = capsys.readouterr()
@@ -83,6 +83,19 @@ def test_tf_angle(tmp_path, capsys):
         assert status == 0, err
         assert "TF rotation of laser_tilt in servo_base" in out
         assert rms_of(cloud) < FLOOR_RMS
+
+
+def test_fixed_frame_from_a_rosbag2_recordings_tf(tmp_path, capsys):
+    path = recording_path(tmp_path, "mcap")
+    flags = write_rig_recording(path, "mcap", "tf")
+    # The rig's frame is servo_base, base_link -> servo_base the identity: the same cloud in base_link.
+    status, out, err, cloud = convert(tmp_path, path, flags + ["--fixed-frame", "base_link"], capsys,
+                                      frame_id="servo_base")
+    assert status == 0, err
+    assert rms_of(cloud) < FLOOR_RMS
+    status, out, err, cloud = convert(tmp_path, path, flags + ["--fixed-frame", "odom"], capsys,
+                                      frame_id="servo_base")
+    assert status == 2 and "odom" in err and "base_link" in err
 
 
 def test_tf_angle_errors(tmp_path, capsys):

@@ -223,15 +223,18 @@ class SweepAssembler:
         beams, left_out = beam_pipeline.candidate_beams(batch, config)
         angles, has_angle = beam_pipeline.servo_angles(self._angle_times, self._angle_values, beams.times,
                                                        self.lag, config["max_angle_gap"])
+        passes = pass_index(self.reversals, beams.times - self.lag)
+        late = has_angle & (passes < self._next_pass)
+        placed = has_angle & ~late
+        poses = None
         if self.poses is not None:
-            poses = self.poses.poses(config["frame_id"], beams.times)
-            has_pose = poses.ok
-        else:
-            poses, has_pose = None, np.ones(beams.size, dtype=bool)
-        placed = has_angle & has_pose
-        passes = pass_index(self.reversals, beams.times[placed] - self.lag)
-        late = passes < self._next_pass
-        use = np.flatnonzero(placed)[~late]     # indices into the candidate beams
+            # Poses only for the beams that can still make a point: the lookup is the costliest step per beam.
+            wanted = np.flatnonzero(placed)
+            poses = self.poses.poses(config["frame_id"], beams.times[wanted])
+            if not poses.ok.all():
+                placed[wanted[~poses.ok]] = False
+                poses = poses.select(poses.ok)
+        use = np.flatnonzero(placed)     # indices into the candidate beams
 
         total = int(batch.ranges.size)
         self.beams.add("total", total)
@@ -239,7 +242,7 @@ class SweepAssembler:
             self.beams.add(reason, count)
         self.beams.add(beam_pipeline.NO_ANGLE, beams.size - int(has_angle.sum()))
         if self.poses is not None:
-            self.beams.add(beam_pipeline.NO_TRANSFORM, int(np.count_nonzero(has_angle & ~has_pose)))
+            self.beams.add(beam_pipeline.NO_TRANSFORM, int(np.count_nonzero(has_angle & ~late & ~placed)))
         self.beams.add("late", int(late.sum()))
         self.beams.add("used", use.size)
 
@@ -247,7 +250,7 @@ class SweepAssembler:
         per_scan = np.bincount(beams.scan[use], minlength=scans)
         with_candidates = np.bincount(beams.scan, minlength=scans)
         with_angle = np.bincount(beams.scan[has_angle], minlength=scans)
-        with_both = np.bincount(beams.scan[placed], minlength=scans)
+        with_both = np.bincount(beams.scan[has_angle & (placed | late)], minlength=scans)
         self.scans.add("used", int(np.count_nonzero(per_scan)))
         self.scans.add(NO_VALID_RANGE, int(np.count_nonzero(with_candidates == 0)))
         self.scans.add(NO_ANGLE, int(np.count_nonzero((with_candidates > 0) & (with_angle == 0))))
@@ -257,9 +260,8 @@ class SweepAssembler:
             return
 
         used = beams.select(use)
-        points = beam_pipeline.project(self.mount, used, angles[use],
-                                       None if poses is None else poses.select(use))
-        passes = passes[~late]
+        points = beam_pipeline.project(self.mount, used, angles[use], poses)
+        passes = passes[use]
         intensity = batch.intensities[used.index]
         frame = self.fixed_frame or config["frame_id"]
         order = np.argsort(passes, kind="stable")

@@ -527,13 +527,17 @@ class SweepRecording:
     def size(self):
         return len(self.reader.chunks)
 
+    def transforms(self):
+        """A poses.TransformStore of the recording's /tf and /tf_static (either recording format)."""
+        from lidar_sweep import tf_angles
+        return tf_angles.read_store(self.reader, self.decoder)
+
     def _tf_angles(self):
         """(times, angles) of the servo from TF: CHILD's rotation about the servo axis in PARENT, at the
         sample times of the moving transforms between them."""
         from lidar_sweep import tf_angles
         try:
-            store = tf_angles.read_store(self.reader, self.decoder)
-            return tf_angles.servo_angles_from_tf(store, self.angle_from_tf, self.servo_axis)
+            return tf_angles.servo_angles_from_tf(self.transforms(), self.angle_from_tf, self.servo_axis)
         except tf_angles.TfError as error:
             raise BagError("%s: %s" % (self.path, error))
 

@@ -61,29 +61,19 @@ def read_store(reader, decoder_of):
     return store
 
 
-def link_times(store, link):
-    """Sample times of a moving link of the store (its PoseTrack's)."""
-    return store._build()[link].times
-
-
 def servo_angles_from_tf(store, frames, axis):
     """(times, angles in rad) of CHILD's rotation about ``axis`` in PARENT, at the sample times of the moving
-    links between them. Raises TfError."""
+    links between them (the knots of the store's composed track). Raises TfError."""
     from lidar_sweep.poses import PoseError
     parent, child = (f.lstrip("/") for f in frames)
     try:
-        up, down = store.chain(parent, child)
+        track = store.track(parent, child)
     except PoseError as error:
         raise TfError("--angle-from-tf: %s" % error)
-    tracks = store._build()
-    moving = [link for link in up + down if link in tracks]
-    if not moving:
+    if track.static:
         raise TfError("--angle-from-tf: nothing moves between %s and %s (only static transforms link them: %s)"
                       % (parent, child, store.describe()))
-    times = np.unique(np.concatenate([link_times(store, link) for link in moving]))
-    poses = store.lookup(parent, child, times)
-    if not np.any(poses.ok):
+    if track.size == 0:
         raise TfError("--angle-from-tf: the moving transforms between %s and %s never overlap in time"
                       % (parent, child))
-    angles = np.unwrap(msgpath.quaternion_angles(poses.rotations[poses.ok], axis))
-    return times[poses.ok], angles
+    return track.times.copy(), np.unwrap(msgpath.quaternion_angles(track.rotations, axis))

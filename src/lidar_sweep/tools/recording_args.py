@@ -1,8 +1,9 @@
 """The command-line options every tool that reads a sweep recording shares (bag_to_cloud, calibrate_sweep):
 one definition, so their names, defaults and help agree."""
-from lidar_sweep import bagread, clocks
-from lidar_sweep import config as configuration
-from lidar_sweep.geometry import PRESETS, mount_from_config
+# geometry.PRESETS and clocks.STAMPS_MODES, named here so that building a parser (and --help) does not import
+# NumPy (test_outputs checks that they agree); the package modules are imported where they are used.
+MOUNTS = ("perpendicular", "parallel")
+STAMPS_MODES = ("auto", "header", "receive")
 
 
 def add_recording_arguments(parser, config_help):
@@ -10,7 +11,7 @@ def add_recording_arguments(parser, config_help):
     --stamps, --max-angle-gap."""
     parser.add_argument("bag", metavar="IN", help="the recording: a rosbag v2 file (.bag) or a ROS 2 rosbag2 "
                         "folder (metadata.yaml with .db3 or .mcap files)")
-    parser.add_argument("--mount", choices=PRESETS, help="mount preset (default: from --config, else "
+    parser.add_argument("--mount", choices=MOUNTS, help="mount preset (default: from --config, else "
                         "perpendicular)")
     parser.add_argument("--config", metavar="FILE.yaml", help=config_help)
     parser.add_argument("--scan-topic", default="/scan", help="LaserScan topic (default %(default)s)")
@@ -36,7 +37,7 @@ def add_recording_arguments(parser, config_help):
                         "gives the order of measurement; reverse: the beams are listed against it although "
                         "time_increment is positive (ldlidar_stl_ros, rplidar_ros); default from --config, "
                         "else forward")
-    parser.add_argument("--stamps", choices=clocks.STAMPS_MODES, help="header: the header stamps; receive: "
+    parser.add_argument("--stamps", choices=STAMPS_MODES, help="header: the header stamps; receive: "
                         "each topic's stamps mapped onto the recording's receive clock; auto: receive when the "
                         "topics' stamps plainly come from different clocks (default from --config, else auto)")
     parser.add_argument("--max-angle-gap", type=float, metavar="SECONDS", help="widest gap between angle "
@@ -46,6 +47,7 @@ def add_recording_arguments(parser, config_help):
 def configuration_from(args, flags):
     """(validated configuration, the overrides it came from): the --config file, then the flags named in
     ``flags`` ({config key: value or None}) and the shared ones, where given."""
+    from lidar_sweep import config as configuration
     overrides = {}
     if args.config:
         overrides.update(configuration.load_yaml(args.config))
@@ -59,6 +61,8 @@ def configuration_from(args, flags):
 
 def open_recording(args, config):
     """The bagread.SweepRecording the flags describe. Raises bagread.BagError."""
+    from lidar_sweep import bagread
+    from lidar_sweep.geometry import mount_from_config
     if args.angle_from_tf and (args.angle_field or args.angle_joint):
         raise bagread.BagError("--angle-from-tf takes the angle from TF: it cannot be combined with "
                                "--angle-field or --angle-joint")
