@@ -60,3 +60,18 @@ def test_choose_stamps():
 def test_the_flag_choices_name_the_modes():
     from lidar_sweep.tools.recording_args import STAMPS_MODES
     assert tuple(STAMPS_MODES) == tuple(clocks.STAMPS_MODES)
+
+
+def test_receive_clock_for_a_stream_follows_offset_and_drift():
+    true, stamps, receive = device_messages(seconds=60.0)
+    stream = clocks.ReceiveClock(history=30.0)
+    mapped = []
+    for start in range(0, stamps.size, 7):          # messages as they come, a few at a time
+        part = slice(start, start + 7)
+        stream.add(stamps[part], receive[part])
+        mapped.append(stream.map(stamps[part]))
+    error = np.concatenate(mapped) - (true + 0.0003)
+    # The first window's point starts from its first message's delay and can only come down: early messages
+    # map late by at most their own delay; once a few windows are known, within a millisecond.
+    assert np.all(error > -1e-3) and np.max(np.abs(error[stamps.size // 4:])) < 1e-3
+    assert stream.clock_map().knots.size <= 30.0 / clocks.ENVELOPE_WINDOW + 2

@@ -80,6 +80,62 @@ def lower_envelope(stamps, receive_times, window=ENVELOPE_WINDOW):
     return ClockMap(knots, offsets)
 
 
+class ReceiveClock:
+    """lower_envelope for a stream (the live node): messages are added as they arrive and ``map`` uses the
+    envelope of the last ``history`` seconds. The newest window's point is provisional (its smallest delay so far)
+    and becomes final when a later window starts; beyond the last point the offset is held, so a clock that
+    drifts is followed window by window."""
+
+    def __init__(self, window=ENVELOPE_WINDOW, history=120.0):
+        self.window = float(window)
+        self.history = float(history)
+        self._origin = None
+        self._knots = []        # [(window index, stamp, delay)] in window order
+
+    def add(self, stamps, receive_times):
+        stamps = np.asarray(stamps, dtype=np.float64).reshape(-1)
+        delays = np.asarray(receive_times, dtype=np.float64).reshape(-1) - stamps
+        keep = np.isfinite(stamps) & np.isfinite(delays)
+        for stamp, delay in zip(stamps[keep].tolist(), delays[keep].tolist()):
+            if self._origin is None:
+                self._origin = stamp
+            index = int((stamp - self._origin) // self.window)
+            if self._knots and self._knots[-1][0] == index:
+                if delay < self._knots[-1][2]:
+                    self._knots[-1] = (index, stamp, delay)
+            elif not self._knots or index > self._knots[-1][0]:
+                self._knots.append((index, stamp, delay))
+            else:       # an older window (out-of-order message): lower its point if this delay is smaller
+                for k, (i, _, d) in enumerate(self._knots):
+                    if i == index:
+                        if delay < d:
+                            self._knots[k] = (index, stamp, delay)
+                        break
+        if self._knots:
+            newest = self._knots[-1][1]
+            while len(self._knots) > 2 and self._knots[0][1] < newest - self.history:
+                self._knots.pop(0)
+
+    @property
+    def ready(self):
+        return bool(self._knots)
+
+    def clock_map(self):
+        """The ClockMap of the envelope known so far. The newest window's point has seen only part of its
+        messages: it is used only where it lies below the line through the two windows before it."""
+        if not self._knots:
+            return ClockMap(np.zeros(0), np.zeros(0))
+        knots = np.array([k[1] for k in self._knots])
+        offsets = np.array([k[2] for k in self._knots])
+        if knots.size >= 3 and knots[-2] > knots[-3]:
+            slope = (offsets[-2] - offsets[-3]) / (knots[-2] - knots[-3])
+            offsets[-1] = min(offsets[-1], offsets[-2] + slope * (knots[-1] - knots[-2]))
+        return ClockMap(knots, offsets)
+
+    def map(self, stamps):
+        return self.clock_map()(stamps)
+
+
 def clock_offset(stamps, receive_times):
     """Median (receive − stamp) in seconds: the clock offset plus a typical transport delay (NaN if none)."""
     stamps = np.asarray(stamps, dtype=np.float64)
