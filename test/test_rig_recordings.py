@@ -302,3 +302,21 @@ def test_rosbag2_fast_decoders_match_rosbags(tmp_path, angle):
         np.testing.assert_array_equal(getattr(fast_scans.batch, field), getattr(slow_scans.batch, field))
     for field in ("times", "values", "receive", "stamped"):
         np.testing.assert_array_equal(getattr(fast_angles, field), getattr(slow_angles, field))
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_damaged_rosbag2_is_reported(tmp_path, capsys, storage):
+    path = recording_path(tmp_path, storage)
+    write_rig_recording(path, storage, "servo", duration=2.0)
+    data = [name for name in os.listdir(path) if name.endswith((".db3", ".mcap"))][0]
+    full = os.path.join(path, data)
+    with open(full, "r+b") as stream:
+        size = os.path.getsize(full)
+        stream.seek(size // 3)
+        stream.write(b"\x5a" * (size // 3))
+    status, _, err, _ = convert(tmp_path, path, [], capsys)
+    assert status == 2 and "Traceback" not in err
+    assert path in err and ("damaged" in err or "cannot read" in err), err
+    os.remove(os.path.join(path, "metadata.yaml"))
+    status, _, err, _ = convert(tmp_path, path, [], capsys)
+    assert status == 2 and "not a rosbag2 recording" in err

@@ -13,6 +13,7 @@ import os
 import re
 from typing import NamedTuple
 
+from lidar_sweep.bagread import BagError
 from lidar_sweep.msgpath import full_type, plain_type
 
 # Messages per pseudo-chunk of a rosbag2 recording: the unit of decoding and of the progress bar.
@@ -20,8 +21,9 @@ BLOCK_MESSAGES = 2000
 _KINDS = {1: "base", 2: "name", 3: "array", 4: "sequence"}
 
 
-class RosbagsError(Exception):
-    """rosbags is missing, or it cannot read the recording; the message says why."""
+class RosbagsError(BagError):
+    """rosbags is missing, or it cannot read the recording; the message says why (a BagError, so the tools
+    report it like any unreadable recording)."""
 
 
 def _import():
@@ -194,10 +196,12 @@ class Rosbag2Reader:
         """({connection id: [(receive time, CDR bytes), …]}, blocks done) per block of messages."""
         wanted = [self._native[i] for i in set(connection_ids)]
         messages = {conn.id: [] for conn in wanted}
+        counts = {conn.id: 0 for conn in wanted}
         held, done = 0, 0
         try:
             for conn, stamp, raw in self._reader.messages(connections=wanted):
                 messages[conn.id].append((stamp * 1e-9, raw))
+                counts[conn.id] += 1
                 held += 1
                 if held >= BLOCK_MESSAGES:
                     done += 1
@@ -206,4 +210,10 @@ class Rosbag2Reader:
                     held = 0
         except Exception as error:      # a corrupt database or mcap file
             raise RosbagsError("%s: cannot read a message: %s" % (self.path, error))
+        # A damaged mcap file can end the reading early without an error: the metadata's counts tell.
+        short = ["%s: %d of %d" % (conn.topic, counts[conn.id], conn.msgcount) for conn in wanted
+                 if getattr(conn, "msgcount", 0) and counts[conn.id] < conn.msgcount]
+        if short:
+            raise RosbagsError("%s: the recording is damaged: fewer messages could be read than its metadata "
+                               "lists (%s)" % (self.path, ", ".join(short)))
         yield messages, done + 1
