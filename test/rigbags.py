@@ -225,3 +225,15 @@ def _write(path, storage, store, events, rosbag2_version=9):
             if key not in connections:
                 connections[key] = writer.add_connection(topic, type_name, typestore=store)
             writer.write(connections[key], int(round(received * 1e9)), serialize(msg, type_name))
+
+
+def strip_definitions(folder):
+    """Make a sqlite3 rosbag2 recording look like one from before ROS 2 Iron: no message definitions stored."""
+    import os
+    import sqlite3
+    database = [os.path.join(folder, n) for n in os.listdir(folder) if n.endswith(".db3")][0]
+    connection = sqlite3.connect(database)
+    with connection:
+        connection.execute("DROP TABLE message_definitions")
+        connection.execute("UPDATE schema SET schema_version = 3")
+    connection.close()

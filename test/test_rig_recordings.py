@@ -6,7 +6,7 @@ import os
 
 import pytest
 import yaml
-from rigbags import TRUTH_CONFIG, write_rig_recording
+from rigbags import TRUTH_CONFIG, strip_definitions, write_rig_recording
 
 from lidar_sweep import config as configuration
 from lidar_sweep.cloud_io import read_cloud
@@ -320,3 +320,22 @@ def test_damaged_rosbag2_is_reported(tmp_path, capsys, storage):
     os.remove(os.path.join(path, "metadata.yaml"))
     status, _, err, _ = convert(tmp_path, path, [], capsys)
     assert status == 2 and "not a rosbag2 recording" in err
+
+
+def test_rosbag2_without_stored_definitions(tmp_path, capsys):
+    """A sqlite3 recording of ROS 2 Humble or older stores no message definitions: the standard types are known
+    anyway; a custom one gets an error that says why."""
+    path = recording_path(tmp_path, "sqlite3")
+    flags = write_rig_recording(path, "sqlite3", "int32_deg", rosbag2_version=8)
+    strip_definitions(path)
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert rms_of(cloud) < WHOLE_DEGREE_RMS
+    custom = tmp_path / "custom"
+    custom.mkdir()
+    path = recording_path(custom, "sqlite3")
+    flags = write_rig_recording(path, "sqlite3", "stepper_field", duration=1.0, rosbag2_version=8)
+    strip_definitions(path)
+    status, _, err, _ = convert(custom, path, flags, capsys)
+    assert status == 2
+    assert "no definition of stepper_msgs/Step (topic /stepper); rosbag2 recordings made before ROS 2 Iron" in err

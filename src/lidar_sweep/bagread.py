@@ -405,6 +405,12 @@ class SweepRecording:
                 raise BagError("%s: %s" % (self.path, error))
         return self._decoder
 
+    def _no_definitions_hint(self):
+        if self.reader.format == "ros2":
+            return ("; rosbag2 recordings made before ROS 2 Iron store no message definitions, so only the "
+                    "standard message types can be read from them")
+        return ""
+
     def listing(self):
         return ", ".join("%s (%s)" % item for item in sorted(self.reader.topics().items())) or "none"
 
@@ -435,8 +441,8 @@ class SweepRecording:
             return
         decoder = self.decoder()
         if not decoder.knows(scan_type):
-            raise BagError("%s: the recording carries no definition of %s (topic %s)" % (
-                self.path, scan_type, self.scan_topic))
+            raise BagError("%s: the recording carries no definition of %s (topic %s)%s" % (
+                self.path, scan_type, self.scan_topic, self._no_definitions_hint()))
         try:
             steps = msgpath.scan_source(decoder.fields, scan_type, scan_field)
         except msgpath.PathError as error:
@@ -470,8 +476,8 @@ class SweepRecording:
             return
         decoder = self.decoder()
         if not decoder.knows(angle_type):
-            raise BagError("%s: the recording carries no definition of %s (topic %s)" % (
-                self.path, angle_type, self.angle_topic))
+            raise BagError("%s: the recording carries no definition of %s (topic %s)%s" % (
+                self.path, angle_type, self.angle_topic, self._no_definitions_hint()))
         if (self.reader.format == "ros2" and angle_field is None and angle_joint is None
                 and angle_type in CDR_ANGLE_FORMATS):
             stamped = angle_type == msgpath.SERVO_ANGLE
