@@ -339,3 +339,20 @@ def test_rosbag2_without_stored_definitions(tmp_path, capsys):
     status, _, err, _ = convert(custom, path, flags, capsys)
     assert status == 2
     assert "no definition of stepper_msgs/Step (topic /stepper); rosbag2 recordings made before ROS 2 Iron" in err
+
+
+def test_implausible_scans_in_rosbag2_are_dropped_by_reason(tmp_path, capsys):
+    from lidar_sweep import bagread, plausibility
+    path = recording_path(tmp_path, "mcap")
+    write_rig_recording(path, "mcap", "servo", duration=1.0)
+    with bagread.SweepRecording(path) as recording:
+        messages = next(recording.reader.chunk_messages(recording.scan_ids))[0][recording.scan_ids[0]]
+        decoder = recording.decoder()
+        store_scan = decoder.decode(messages[0][1], "sensor_msgs/LaserScan")
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    store_scan.angle_increment = float("nan")
+    bad = store.serialize_cdr(store_scan, "sensor_msgs/msg/LaserScan")
+    chunk = bagread.decode_scans_cdr([(1.0, bad)] + messages[1:], None)
+    assert chunk.batch.size == len(messages) - 1
+    assert chunk.dropped == {plausibility.BAD_ANGLE_INCREMENT: 1}

@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from lidar_sweep import clocks, msgpath, timing
+from lidar_sweep import clocks, msgpath, plausibility, timing
 from lidar_sweep.timing import ScanBatch, empty_batch
 
 MAGIC = b"#ROSBAG V2.0\n"
@@ -828,7 +828,11 @@ class _ScanRows:
         batch = ScanBatch(np.array(self.stamps), np.array(self.counts, dtype=np.int64), table[:, 0], table[:, 1],
                           table[:, 2], table[:, 3], np.concatenate(self.ranges).astype(np.float32, copy=False),
                           np.concatenate(self.intensities).astype(np.float32, copy=False))
-        return ScanChunk(batch, np.array(self.receive), self.dropped)
+        # The same plausibility checks as decode_scans (lidar_sweep.plausibility).
+        ok, implausible = plausibility.check_scans(batch)
+        for reason, count in implausible.items():
+            self.dropped[reason] = self.dropped.get(reason, 0) + count
+        return ScanChunk(batch if ok.all() else batch.select(ok), np.array(self.receive)[ok], self.dropped)
 
 
 def decode_scans(messages):
@@ -867,7 +871,11 @@ def decode_scans(messages):
     table = np.array(rows, dtype=np.float64)
     batch = ScanBatch(np.array(stamps), np.array(counts, dtype=np.int64), table[:, 0], table[:, 1],
                       table[:, 2], table[:, 3], np.concatenate(ranges), np.concatenate(intensities))
-    return ScanChunk(batch, np.array(receive), dropped)
+    # Implausible header fields (lidar_sweep.plausibility, the live node's checks too): dropped by reason.
+    ok, implausible = plausibility.check_scans(batch)
+    for reason, count in implausible.items():
+        dropped[reason] = dropped.get(reason, 0) + count
+    return ScanChunk(batch if ok.all() else batch.select(ok), np.array(receive)[ok], dropped)
 
 
 _TRANSFORM = struct.Struct("<7d")      # translation x, y, z; rotation x, y, z, w
