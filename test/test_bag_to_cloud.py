@@ -10,7 +10,7 @@ import rosbag
 from lidar_sweep.cloud_io import read_cloud
 from lidar_sweep.rosmsg import msg_to_cloud
 
-from bagtools import WALL_X, write_wall_bag
+from bagtools import BOX, write_wall_bag
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -25,13 +25,27 @@ def run(*args, timeout=120):
 
 @pytest.fixture(scope="module")
 def wall_bag(tmp_path_factory):
-    path = tmp_path_factory.mktemp("b2c") / "wall.bag"
-    write_wall_bag.scans = write_wall_bag(str(path), duration=16.0, lag=0.03)
+    """16 s of the off-centre box room (walls at different distances on every side), perpendicular mount."""
+    path = tmp_path_factory.mktemp("b2c") / "box.bag"
+    write_wall_bag.scans = write_wall_bag(str(path), duration=16.0, lag=0.03, scene="box")
     return path
 
 
 def wall_rms(points):
-    return float(np.sqrt(np.mean((points[:, 0] - WALL_X) ** 2)))
+    """RMS distance of the points from the box's walls (all three coordinates count)."""
+    return float(np.sqrt(np.mean(BOX.distance(points) ** 2)))
+
+
+def assert_fills_the_box(points, tolerance=0.01):
+    """The cloud reaches each of the six walls where it is, not where a mirror image would put it."""
+    np.testing.assert_allclose(points.min(axis=0), BOX.low, atol=tolerance)
+    np.testing.assert_allclose(points.max(axis=0), BOX.high, atol=tolerance)
+    assert min(BOX.faces(points, tolerance)) > 0.003 * len(points)     # the far side -y is seen least
+
+
+def beams_in(path):
+    with rosbag.Bag(str(path)) as bag:
+        return sum(int(np.sum(np.isfinite(m.ranges))) for _, m, _ in bag.read_messages(topics=["/scan"]))
 
 
 def test_merged_ply_with_summary(wall_bag, tmp_path):
@@ -39,8 +53,10 @@ def test_merged_ply_with_summary(wall_bag, tmp_path):
     status, stdout, stderr = run(wall_bag, "-o", out, "--scan-stamp", "end", "--servo-lag", "0.03")
     assert status == 0, stderr
     cloud = read_cloud(str(out))
-    assert cloud.size > 20000
-    assert wall_rms(cloud.points) < 2e-3
+    # The box is closed and every scan has angles around it: every beam makes its point.
+    assert cloud.size == beams_in(wall_bag)
+    assert wall_rms(cloud.points) < 1e-3             # float32 angles and ranges: well under a millimetre
+    assert_fills_the_box(cloud.points)
     assert "scans: %d read, %d used, 0 dropped" % (write_wall_bag.scans, write_wall_bag.scans) in stdout
     assert "passes" in stdout and "time span" in stdout and "points: %d" % cloud.size in stdout
 
@@ -50,6 +66,21 @@ def test_stamp_convention_matters(wall_bag, tmp_path):
     status, _, stderr = run(wall_bag, "-o", out, "--scan-stamp", "start", "--servo-lag", "0.03")
     assert status == 0, stderr
     assert wall_rms(read_cloud(str(out)).points) > 5e-3      # a whole revolution off: visibly wrong
+
+
+@pytest.mark.parametrize("wrong", [
+    "servo_direction: -1",          # the sweep mirrored: y changes sign
+    "mount_rpy: [180, 0, 0]",       # the bearing sign flipped: z changes sign
+    "servo_zero: 2",                # 2 degrees about the axis
+])
+def test_the_recording_shows_a_sign_or_zero_error(wall_bag, tmp_path, wrong):
+    # The box is not centred on the sweep, so mirror images do not land on walls: the check is sign-sensitive.
+    config = tmp_path / "wrong.yaml"
+    config.write_text("mount: perpendicular\nservo_lag: 0.03\nscan_stamp: end\n%s\n" % wrong)
+    out = tmp_path / "wrong.ply"
+    status, _, stderr = run(wall_bag, "-o", out, "--config", config)
+    assert status == 0, stderr
+    assert wall_rms(read_cloud(str(out)).points) > 0.01      # ten times the right cloud's bound
 
 
 def test_per_sweep_bag_out_and_preview(wall_bag, tmp_path):
@@ -70,7 +101,7 @@ def test_per_sweep_bag_out_and_preview(wall_bag, tmp_path):
         from_file = read_cloud(str(tmp_path / files[i]), stamp=record.message.header.stamp.to_sec())
         assert from_bag.frame_id == "sweep_base"
         np.testing.assert_allclose(from_bag.points, from_file.points, atol=1e-5)
-        assert wall_rms(from_bag.points) < 2e-3
+        assert wall_rms(from_bag.points) < 1e-3
     assert preview.stat().st_size > 10000
     assert not [f for f in os.listdir(str(tmp_path)) if ".part" in f]
 
@@ -82,23 +113,232 @@ def test_config_file_and_flags(wall_bag, tmp_path):
     status, _, stderr = run(wall_bag, "-o", out, "--config", config)
     assert status == 0, stderr
     cloud = read_cloud(str(out))
-    assert np.linalg.norm(cloud.points, axis=1).max() <= 2.3 + 1e-5
-    assert wall_rms(cloud.points) < 2e-3
+    distances = np.linalg.norm(cloud.points, axis=1)
+    assert distances.max() <= 2.3 + 1e-5 and distances.max() > 2.25     # the cut is at range_max, not below
+    assert wall_rms(cloud.points) < 1e-3
 
 
 @pytest.mark.parametrize("angle_type", ["uint16", "float32"])
 def test_student_project_format(tmp_path, angle_type):
     bag = tmp_path / "student.bag"
-    write_wall_bag(str(bag), duration=12.0, angle_type=angle_type)
+    write_wall_bag(str(bag), duration=12.0, angle_type=angle_type, scene="box")
     out = tmp_path / "student.ply"
     extra = ["--servo-zero", "-90"] if angle_type == "uint16" else []
     status, stdout, stderr = run(bag, "-o", out, "--angle-units", "deg", "--scan-stamp", "end", *extra)
     assert status == 0, stderr
     assert "std_msgs/" in stdout and "in deg" in stdout
     cloud = read_cloud(str(out))
-    # Whole-degree angles stamped at receive time: within a few centimetres, not metres.
-    assert wall_rms(cloud.points) < (0.05 if angle_type == "uint16" else 0.01)
-    assert abs(np.median(cloud.points[:, 0]) - WALL_X) < 0.02
+    # Whole-degree angles (rounding: sigma 1/sqrt(12) deg, 2.4 mm RMS in this box) and float32 degrees
+    # stamped at receive time (0.6 mm): bounds at about 1.5 times what a correct reader gets.
+    assert wall_rms(cloud.points) < (0.004 if angle_type == "uint16" else 0.001)
+    assert_fills_the_box(cloud.points, tolerance=0.02)
+
+
+RIGS = {
+    "parallel": {"mount": "parallel"},
+    "nodding": {"mount": "parallel", "servo_axis": [0, 1, 0], "mount_xyz": [0.06, 0.0, 0.03],
+                "mount_rpy": [1.5, -2.0, 3.0]},
+    "perpendicular_offset": {"mount": "perpendicular", "servo_direction": -1, "servo_zero": 12.0,
+                             "mount_xyz": [0.04, -0.02, 0.01], "mount_rpy": [2.0, 3.0, -4.0]},
+}
+
+
+@pytest.mark.parametrize("name", sorted(RIGS))
+def test_other_rigs_against_the_box(tmp_path, name):
+    # The recording is cast by the independent formula (truth_rays) for this rig; bag_to_cloud, told the
+    # rig by --config, must put every beam back on the box's walls, in all three coordinates.
+    import yaml
+    bag = tmp_path / "rig.bag"
+    write_wall_bag(str(bag), duration=8.0, lag=0.02, scene="box", rig=RIGS[name])
+    config = tmp_path / "rig.yaml"
+    config.write_text(yaml.safe_dump(dict(RIGS[name], servo_lag=0.02, scan_stamp="end")))
+    out = tmp_path / "rig.ply"
+    status, stdout, stderr = run(bag, "-o", out, "--config", config)
+    assert status == 0, stderr
+    cloud = read_cloud(str(out))
+    assert cloud.size == beams_in(bag)
+    assert wall_rms(cloud.points) < 1e-3
+    np.testing.assert_allclose(cloud.points.min(axis=0), BOX.low, atol=0.01)
+    np.testing.assert_allclose(cloud.points.max(axis=0), BOX.high, atol=0.01)
+    assert "mount: %s" % RIGS[name]["mount"] in stdout
+
+
+def test_nodding_rig_in_the_simulated_room(tmp_path):
+    # The common nodding rig (parallel preset tilted about +y) through the whole offline path: sweep_sim (whose
+    # rays test_truth_rays checks beam for beam against the independent formula) and bag_to_cloud with the
+    # truth's settings; the cloud against the room's exact surfaces at the published parallel-mount figure
+    # (7.8 / 16.0 mm) times 1.5.
+    import yaml
+
+    from lidar_sweep.scene import load_scene, surface_error
+    rig = tmp_path / "nod.yaml"
+    rig.write_text("mount: parallel\nservo_axis: [0, 1, 0]\nmount_xyz: [0.03, 0.0, 0.02]\n")
+    bag = tmp_path / "nod.bag"
+    result = subprocess.run(["rosrun", "lidar_sweep", "sweep_sim", "--scene", "room", "--config", str(rig),
+                             "--duration", "10", "--limits", "-45", "45", "--lag", "0.05", "-o", str(bag)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    truth = yaml.safe_load(bag.with_suffix(".truth.yaml").read_text())
+    assert truth["config"]["servo_axis"] == [0, 1, 0]
+    config = tmp_path / "truth.yaml"
+    config.write_text(yaml.safe_dump(truth["config"]))
+    out = tmp_path / "nod.ply"
+    status, _, stderr = run(bag, "-o", out, "--config", config)
+    assert status == 0, stderr
+    points = read_cloud(str(out)).points
+    error = surface_error(load_scene("room"), points)
+    assert error["rms"] < 1.5 * 0.0078 and error["p95"] < 1.5 * 0.016, error
+    # Nodding +-45 deg about y: the floor ahead and the ceiling are both seen, the side walls level only.
+    assert points[:, 2].min() < -0.3 and points[:, 2].max() > 1.0
+
+
+@pytest.mark.parametrize("angle_type, units", [("float64", "deg"), ("float64", "rad"), ("float32", "rad")])
+def test_float_angles_in_degrees_and_radians(tmp_path, angle_type, units):
+    bag = tmp_path / "float.bag"
+    write_wall_bag(str(bag), duration=8.0, angle_type=angle_type, angle_units=units, scene="box")
+    out = tmp_path / "float.ply"
+    status, stdout, stderr = run(bag, "-o", out, "--angle-units", units, "--scan-stamp", "end")
+    assert status == 0, stderr
+    assert "std_msgs/%s" % angle_type.capitalize() in stdout and "in %s" % units in stdout
+    cloud = read_cloud(str(out))
+    # Unstamped angles take the receive time (2 ms late here): 0.6 mm RMS; the bound is 1.5 times that.
+    assert wall_rms(cloud.points) < 1e-3
+    assert_fills_the_box(cloud.points, tolerance=0.02)
+    if angle_type != "float64" or units != "rad":
+        return
+    # The other unit is visibly wrong, so the units were really applied.
+    other = "deg"
+    status, _, stderr = run(bag, "-o", tmp_path / "other.ply", "--angle-units", other, "--scan-stamp", "end")
+    assert status == 0, stderr
+    assert wall_rms(read_cloud(str(tmp_path / "other.ply")).points) > 0.05
+
+
+def test_voxels_merge_across_passes(wall_bag, tmp_path):
+    size = 0.047        # no wall of the noise-free box on a voxel boundary (where float32 rounding decides)
+    full_path, voxel_path = tmp_path / "full.ply", tmp_path / "voxels.ply"
+    status, _, stderr = run(wall_bag, "-o", full_path, "--scan-stamp", "end", "--servo-lag", "0.03")
+    assert status == 0, stderr
+    status, stdout, stderr = run(wall_bag, "-o", voxel_path, "--scan-stamp", "end", "--servo-lag", "0.03",
+                                 "--voxel", str(size))
+    assert status == 0, stderr
+    full, voxels = read_cloud(str(full_path)), read_cloud(str(voxel_path))
+    assert "points: %d after %.3f m voxels" % (voxels.size, size) in stdout
+    # One point per occupied voxel of the whole recording: the passes (which see the same walls) are merged,
+    # not concatenated, so no two points share a voxel and the count is that of the full cloud's voxels.
+    occupied = np.unique(np.floor(full.points / size).astype(np.int64), axis=0)
+    cells = np.unique(np.floor(voxels.points / size).astype(np.int64), axis=0)
+    assert len(cells) == voxels.size
+    assert abs(voxels.size - len(occupied)) <= 0.005 * len(occupied)
+    assert voxels.size < 0.2 * full.size
+    # Centroids of points on a wall lie on that wall (voxels straddling an edge of the box excepted).
+    assert np.median(BOX.distance(voxels.points)) < 1e-3
+    assert np.percentile(BOX.distance(voxels.points), 90) < 0.5 * size
+    # Each voxel's point lies near the centroid of the full cloud's points in it. (Not exactly at it: each
+    # pass is reduced to its voxels' centroids first and the merged voxel is the unweighted mean of the passes'
+    # centroids, which differs by up to a few mm here; reported in issue 14's notes.)
+    keys_full = [tuple(k) for k in np.floor(full.points / size).astype(np.int64)]
+    sample = {tuple(k): i for i, k in enumerate(np.floor(voxels.points / size).astype(np.int64)[::97])}
+    sums = {k: [np.zeros(3), 0] for k in sample}
+    for point, key in zip(full.points, keys_full):
+        if key in sums:
+            sums[key][0] += point
+            sums[key][1] += 1
+    errors = np.array([np.linalg.norm(voxels.points[i * 97] - sums[key][0] / sums[key][1])
+                       for key, i in sample.items()])
+    assert np.median(errors) < 1e-4 and errors.max() < 0.25 * size, np.sort(errors)[-10:]
+
+
+def passes_written(bag, tmp_path, hysteresis):
+    config = tmp_path / ("h%g.yaml" % hysteresis)
+    config.write_text("mount: perpendicular\nscan_stamp: end\nreversal_hysteresis: %g\n" % hysteresis)
+    out = tmp_path / ("h%g" % hysteresis) / "pass.ply"
+    out.parent.mkdir()
+    status, stdout, stderr = run(bag, "-o", out, "--config", config, "--per-sweep")
+    assert status == 0, stderr
+    return len(os.listdir(str(out.parent))), stdout
+
+
+def test_reversal_hysteresis(tmp_path):
+    # The sweep jerks back by up to 3.6 deg three times a second on its way (a wiggle of 4 deg at 3 Hz).
+    bag = tmp_path / "wiggle.bag"
+    write_wall_bag(str(bag), duration=16.0, scene="box", wiggle=(4.0, 3.0))
+    # With the default 2 deg every jerk counts as a reversal; with 6 deg only the real ones at +-60 deg do.
+    jerky, _ = passes_written(bag, tmp_path, 2.0)
+    real, stdout = passes_written(bag, tmp_path, 6.0)
+    assert real == 5, stdout
+    assert jerky > 30
+
+
+def test_summary_counts_beams_without_a_point_by_reason(wall_bag, tmp_path):
+    config = tmp_path / "cut.yaml"
+    config.write_text("mount: perpendicular\nscan_stamp: end\nservo_lag: 0.03\nrange_max: 2.3\n"
+                      "keep_bearings: [[-80, 80]]\n")
+    status, stdout, stderr = run(wall_bag, "-o", tmp_path / "cut.ply", "--config", config)
+    assert status == 0, stderr
+    total = too_far = outside = 0
+    with rosbag.Bag(str(wall_bag)) as bag:
+        for _, scan, _ in bag.read_messages(topics=["/scan"]):
+            ranges = np.asarray(scan.ranges, dtype=np.float64)
+            bearings = np.degrees(scan.angle_min + np.arange(ranges.size) * scan.angle_increment)
+            valid = ranges <= 2.3
+            inside = (bearings <= 80) | (bearings >= 280)
+            total += ranges.size
+            too_far += int(np.sum(~valid))
+            outside += int(np.sum(valid & ~inside))
+    used = total - too_far - outside
+    assert "beams: %d, %d made points; without a point: invalid range: %d, outside bearing windows: %d" % (
+        total, used, too_far, outside) in stdout, stdout
+    assert read_cloud(str(tmp_path / "cut.ply")).size == used
+
+
+def test_preview_is_drawn_from_above_without_the_ceiling(wall_bag, tmp_path):
+    import open3d as o3d
+    preview = tmp_path / "box.png"
+    status, _, stderr = run(wall_bag, "-o", tmp_path / "box.ply", "--scan-stamp", "end", "--servo-lag", "0.03",
+                            "--preview", preview)
+    assert status == 0, stderr
+    image = np.asarray(o3d.io.read_image(str(preview))).astype(np.float64)[:, :, :3] / 255.0
+    assert image.shape == (960, 1280, 3)
+    drawn = np.any(image < 0.97, axis=2)
+    # The height ramp runs from blue (lowest) to red (highest points left). With the ceiling (z = 1.7) in the
+    # picture, seen from above it would cover the room in red (14 % of the drawn pixels when the cut is off);
+    # without it the floor shows blue (18 %) and red only at the tops of the walls (2 %).
+    blue = np.linalg.norm(image - [0.15, 0.25, 0.85], axis=2) < 0.12
+    red = np.linalg.norm(image - [0.9, 0.15, 0.1], axis=2) < 0.12
+    assert drawn.mean() > 0.05
+    assert blue.sum() > 0.14 * drawn.sum()
+    assert red.sum() < 0.05 * drawn.sum()
+    # Looking down at the room: the floor fills the lower part of the picture, the walls' tops the upper.
+    rows = np.broadcast_to(np.arange(image.shape[0])[:, None], drawn.shape)
+    assert rows[blue].mean() > rows[red].mean() + 100
+
+
+def peak_rss_mib(*args):
+    """Peak resident memory (MiB) of bag_to_cloud with ``args``, measured in a fresh parent process."""
+    code = ("import resource, subprocess, sys\n"
+            "status = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL).returncode\n"
+            "print(status, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n")
+    result = subprocess.run([sys.executable, "-c", code, "rosrun", "lidar_sweep", "bag_to_cloud"]
+                            + [str(a) for a in args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            universal_newlines=True, timeout=300)
+    status, kib = result.stdout.split()
+    assert status == "0", result.stderr
+    return int(kib) / 1024.0
+
+
+def test_memory_follows_the_output_not_the_recording(tmp_path):
+    # 20 s and 200 s of the box (82 k and 910 k points). Kept whole, the long one's points cost about 70 MiB
+    # more; with voxels both outputs have the same size, and so must the peak memory (Open3D's 200 MiB aside).
+    short, long = tmp_path / "short.bag", tmp_path / "long.bag"
+    write_wall_bag(str(short), duration=20.0, scene="box")
+    write_wall_bag(str(long), duration=200.0, scene="box")
+    out = tmp_path / "out.ply"
+    voxel_short = peak_rss_mib(short, "-o", out, "--scan-stamp", "end", "--voxel", "0.1")
+    voxel_long = peak_rss_mib(long, "-o", out, "--scan-stamp", "end", "--voxel", "0.1")
+    all_short = peak_rss_mib(short, "-o", out, "--scan-stamp", "end")
+    all_long = peak_rss_mib(long, "-o", out, "--scan-stamp", "end")
+    assert all_long > all_short + 40, (all_short, all_long)          # the measurement sees kept points
+    assert voxel_long < voxel_short + 15, (voxel_short, voxel_long)  # and voxels do not keep them
 
 
 def test_angles_that_stop_mid_recording_are_counted(tmp_path):
@@ -251,12 +491,20 @@ def test_help():
 
 
 def test_python_module_entry_point_matches(wall_bag, tmp_path):
+    # The script run by the interpreter directly writes the same cloud as rosrun does, and prints nothing.
     out = tmp_path / "m.ply"
     result = subprocess.run([sys.executable, os.path.join(REPO, "scripts", "bag_to_cloud"), str(wall_bag), "-o",
-                             str(out), "--quiet", "--scan-stamp", "end"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
-    assert result.returncode == 0 and result.stdout == ""
-    assert out.exists()
+                             str(out), "--quiet", "--scan-stamp", "end", "--servo-lag", "0.03"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
+    assert result.returncode == 0 and result.stdout == "", result.stderr
+    reference = tmp_path / "r.ply"
+    status, _, stderr = run(wall_bag, "-o", reference, "--scan-stamp", "end", "--servo-lag", "0.03")
+    assert status == 0, stderr
+    mine, theirs = read_cloud(str(out)), read_cloud(str(reference))
+    assert mine.size == theirs.size == beams_in(wall_bag)
+    np.testing.assert_array_equal(mine.points, theirs.points)
+    np.testing.assert_array_equal(mine.intensity, theirs.intensity)
+    assert wall_rms(mine.points) < 1e-3
 
 
 def test_progress_bar_on_request(wall_bag, tmp_path):
