@@ -13,7 +13,7 @@ import sys
 import time
 from typing import NamedTuple
 
-from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from
+from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from, open_recording
 
 # What needs NumPy or rospy (the reader, the assembler, the writers) is imported in the functions that use it,
 # after the arguments are parsed: --help and argument errors answer at Python's start-up speed. Open3D is
@@ -262,22 +262,22 @@ def listing(paths):
 
 def convert(args, config, progress):
     """Read, assemble and write. Returns the summary lines."""
-    from lidar_sweep import bagread
     from lidar_sweep.assembler import SweepAssembler
     started = time.perf_counter()
-    recording = bagread.SweepRecording(args.bag, args.scan_topic, args.angle_topic, config["angle_units"])
+    recording = open_recording(args, config)
     try:
-        angle_type, units = recording.angle_type, recording.units
+        units = recording.units
         # A recording made by one recorder is processed as it is read, like the live node does, so memory
         # follows the output. One whose chunks are not in time order (topics written one after the other)
         # is read whole first.
         streaming = recording.time_ordered(REORDER_WINDOW)
-        poses = fixed_frame_poses(args.bag, config)
+        poses = fixed_frame_poses(args.bag, config, recording)
         # Voxels are made by Outputs (per pass for the per-sweep files, over all raw points for the merged one).
         assembler = SweepAssembler(dict(config, voxel_size=0.0), streaming=streaming, hold_time=HOLD_TIME,
                                    reorder_window=REORDER_WINDOW, poses=poses)
         outputs = Outputs(args, config["voxel_size"])
         angle_count = skipped_angles = 0
+        angle_times = []
         passes = []
         try:
             outputs.open()
@@ -285,6 +285,7 @@ def convert(args, config, progress):
             for chunk in recording.chunks():
                 assembler.add_angles(chunk.angle_times, chunk.angles)
                 angle_count += chunk.angle_times.size
+                angle_times.append(chunk.angle_times)
                 skipped_angles += chunk.skipped_angles
                 for reason, count in chunk.scans.dropped.items():
                     assembler.count_dropped(reason, count)
@@ -296,7 +297,7 @@ def convert(args, config, progress):
                 passes.append(pass_record(sweep_pass, outputs.add(sweep_pass)))
             progress.done()
             if not passes:
-                raise InputError(no_points_reason(args, assembler, angle_count))
+                raise InputError(no_points_reason(args, assembler, angle_count, recording))
             merged_points = outputs.finish()
         except BaseException:
             progress.done()
@@ -305,18 +306,44 @@ def convert(args, config, progress):
     finally:
         recording.close()
     elapsed = time.perf_counter() - started
-    return summary(args, config, assembler, passes, merged_points, outputs.files, angle_type, units, angle_count,
-                   skipped_angles, elapsed, streaming) + outputs.notes()
+    source = recording.angle_label + ("" if recording.angle_from_tf else " on " + args.angle_topic)
+    lines = summary(args, config, assembler, passes, merged_points, outputs.files, source, units,
+                    angle_count, skipped_angles, elapsed, streaming)
+    after = next((i + 1 for i, line in enumerate(lines) if line.startswith("  angle samples")), len(lines))
+    lines[after:after] = recording_lines(recording, angle_times, config["max_angle_gap"])
+    return lines + outputs.notes()
 
 
-def fixed_frame_poses(path, config):
+def recording_lines(recording, angle_times, max_gap):
+    """Summary lines about the recording's clocks, angle samples (``angle_times``: the chunks' arrays) and beam
+    timing."""
+    import numpy as np
+    lines = ["  stamps: %s" % recording.clock_note]
+    times = np.sort(np.concatenate(angle_times)) if angle_times else np.zeros(0)
+    if times.size >= 2:
+        gaps = np.diff(times)
+        span = times[-1] - times[0]
+        widest = np.argsort(gaps)[::-1][:3]
+        over = int(np.count_nonzero(gaps > max_gap))
+        lines.append("  angle rate: %.1f Hz (median spacing %.1f ms); largest gaps %s%s" % (
+            (times.size - 1) / span if span > 0 else 0.0, 1e3 * np.median(gaps),
+            ", ".join("%.3f s at %.1f s" % (gaps[i], times[i] - times[0]) for i in widest),
+            "; %d wider than max_angle_gap %.3g s (beams there are dropped)" % (over, max_gap) if over else ""))
+    if recording.unjointed:
+        lines.append("  %d angle messages without the servo's joint (skipped)" % recording.unjointed)
+    if recording.increments_filled:
+        lines.append("  time_increment 0 in %d scans: beams timed from %s" % (
+            recording.increments_filled, " and ".join(sorted(recording.increments_from))))
+    return lines
+
+
+def fixed_frame_poses(path, config, recording):
     """The pose hook for --fixed-frame from the recording's TF (None without a fixed frame); InputError when
     the TF cannot give the frames asked for."""
     if not config["fixed_frame"]:
         return None
-    from lidar_sweep import bagread
     from lidar_sweep.poses import FixedFramePoses, PoseError
-    store = bagread.read_transforms(path)
+    store = recording.transforms()
     poses = FixedFramePoses(store, config["fixed_frame"])
     try:
         poses.check(config["frame_id"])
@@ -327,11 +354,15 @@ def fixed_frame_poses(path, config):
     return poses
 
 
-def no_points_reason(args, assembler, angle_count):
+def no_points_reason(args, assembler, angle_count, recording=None):
     scans = assembler.scans
     if not scans.get("read"):
         return "%s: no LaserScan on %s" % (args.bag, args.scan_topic)
     if not angle_count:
+        if recording is not None and recording.unjointed:
+            return "%s: no servo angle on %s: none of its %d messages has a usable %s" % (
+                args.bag, args.angle_topic, recording.unjointed, "joint %s" % args.angle_joint if args.angle_joint
+                else "value")
         return "%s: no servo angle message on %s, so no scan can be placed" % (args.bag, args.angle_topic)
     return "%s: no point could be made: all %d scans were dropped (%s)" % (
         args.bag, scans["read"], format_reasons(scans, exclude=("read", "used")))
@@ -354,9 +385,8 @@ def summary(args, config, assembler, passes, merged_points, files, angle_type, u
     lines = [
         "bag_to_cloud: %s -> %s" % (args.bag, ", ".join(files) if len(files) < 6 else
                                     "%s ... (%d files)" % (files[0], len(files))),
-        "  mount: %s, servo lag %.4f s, scan stamp %s, beams listed %s, angles %s in %s on %s" % (
-            config["mount"], config["servo_lag"], config["scan_stamp"], config["beam_order"], angle_type, units,
-            args.angle_topic),
+        "  mount: %s, servo lag %.4f s, scan stamp %s, beams listed %s, angles %s in %s" % (
+            config["mount"], config["servo_lag"], config["scan_stamp"], config["beam_order"], angle_type, units),
         "  scans: %d read, %d used, %d dropped (%s)" % (read, used, read - used,
                                                           format_reasons(scans, ("read", "used"))),
         "  beams: %d, %d made points; without a point: %s" % (

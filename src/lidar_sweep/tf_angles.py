@@ -1,0 +1,79 @@
+"""The servo angle from TF (`--angle-from-tf PARENT CHILD`, DESIGN.md Recordings): rigs that publish their
+servo only as a moving transform (a JointState through robot_state_publisher, or their own broadcaster).
+
+The angle is CHILD's rotation about the servo axis in PARENT, sampled at the moving transforms' own stamps on
+the chain between the two frames (so no sample is invented between them). Poses come from
+lidar_sweep.poses.TransformStore, the one TF implementation of the package.
+"""
+import numpy as np
+
+from lidar_sweep import msgpath
+
+TF_TOPICS = ("/tf", "/tf_static")
+
+
+class TfError(Exception):
+    """No usable transform between the frames; the message says why."""
+
+
+def read_tf_messages(reader, decoder):
+    """{"dynamic"/"static": [(parent, child, stamp, translation (3,), quaternion (4,) x y z w)]} of /tf and
+    /tf_static, decoded from the recording's own definitions (either recording format)."""
+    out = {"dynamic": [], "static": []}
+    connections = {c.id: (c, "static" if c.topic == "/tf_static" else "dynamic")
+                   for topic in TF_TOPICS for c in reader.connections_on(topic)}
+    if not connections:
+        return out
+    for messages, _ in reader.chunk_messages(list(connections)):
+        for conn_id, items in messages.items():
+            conn, kind = connections[conn_id]
+            for received, raw in items:
+                try:
+                    message = decoder.decode(raw, conn.type)
+                    transforms = message.transforms
+                except Exception:       # a message that does not decode adds no transform
+                    continue
+                for tf in transforms:
+                    stamp = msgpath.header_stamp(tf)
+                    t, q = tf.transform.translation, tf.transform.rotation
+                    out[kind].append((tf.header.frame_id.lstrip("/"), tf.child_frame_id.lstrip("/"),
+                                      received if stamp is None else stamp, (t.x, t.y, t.z),
+                                      (q.x, q.y, q.z, q.w)))
+    return out
+
+
+def read_store(reader, decoder_of):
+    """A poses.TransformStore of the recording's /tf (moving) and /tf_static: a rosbag v2 file through
+    bagread.read_transforms, a rosbag2 recording decoded from its own definitions (``decoder_of()``)."""
+    from lidar_sweep import bagread
+    from lidar_sweep.poses import TransformStore
+    if reader.format == "ros1":
+        return bagread.read_transforms(reader.path)
+    store = TransformStore()
+    transforms = read_tf_messages(reader, decoder_of())
+    for kind in ("static", "dynamic"):
+        links = {}
+        for parent, child, stamp, translation, quaternion in transforms[kind]:
+            links.setdefault((parent, child), []).append((stamp, translation, quaternion))
+        for (parent, child), samples in links.items():
+            store.add(parent, child, [s[0] for s in samples], [s[1] for s in samples], [s[2] for s in samples],
+                      static=(kind == "static"))
+    return store
+
+
+def servo_angles_from_tf(store, frames, axis):
+    """(times, angles in rad) of CHILD's rotation about ``axis`` in PARENT, at the sample times of the moving
+    links between them (the knots of the store's composed track). Raises TfError."""
+    from lidar_sweep.poses import PoseError
+    parent, child = (f.lstrip("/") for f in frames)
+    try:
+        track = store.track(parent, child)
+    except PoseError as error:
+        raise TfError("--angle-from-tf: %s" % error)
+    if track.static:
+        raise TfError("--angle-from-tf: nothing moves between %s and %s (only static transforms link them: %s)"
+                      % (parent, child, store.describe()))
+    if track.size == 0:
+        raise TfError("--angle-from-tf: the moving transforms between %s and %s never overlap in time"
+                      % (parent, child))
+    return track.times.copy(), np.unwrap(msgpath.quaternion_angles(track.rotations, axis))
