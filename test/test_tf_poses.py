@@ -99,7 +99,8 @@ def moving_base_link(poses, times):
     """Positions of base_footprint in odom from poses of sweep_base (the static links taken off again)."""
     (p1, r1), (p2, r2) = STATIC[("base_footprint", "base_link")], STATIC[("base_link", "sweep_base")]
     one = np.ones(1, dtype=bool)
-    footprint_from_sweep = Poses(np.array([r1]), np.array([p1]), one).compose(Poses(np.array([r2]), np.array([p2]), one))
+    footprint_from_sweep = Poses(np.array([r1]), np.array([p1]), one).compose(
+        Poses(np.array([r2]), np.array([p2]), one))
     sweep_from_footprint = footprint_from_sweep.inverse()
     return rotate(poses.rotations, np.tile(sweep_from_footprint.translations, (times.size, 1))) + poses.translations
 

@@ -18,7 +18,7 @@ import numpy as np
 import rospy
 import tf2_py
 
-from lidar_sweep.poses import MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, IDENTITY, Poses, PoseTrack
+from lidar_sweep.poses import IDENTITY, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, Poses, PoseTrack
 
 DEFAULT_STEP = 0.05        # s between looked-up poses: within 0.5 mm of per-beam lookups at 0.5 m/s, 0.5 rad/s
 REFINE_STEP = 0.005        # s between poses looked up again in a segment fast enough to hide a jump
