@@ -30,9 +30,10 @@ class LiveAssembler(SweepAssembler):
     """
 
     def __init__(self, config, on_piece=None, reorder_window=DEFAULT_REORDER_WINDOW,
-                 hold_time=DEFAULT_HOLD_TIME, angle_history=30.0):
+                 hold_time=DEFAULT_HOLD_TIME, angle_history=30.0, **kwargs):
+        # kwargs: the core's other options (poses, pose_wait for a fixed frame).
         super().__init__(config, hold_time=hold_time, angle_history=angle_history, reorder_window=reorder_window,
-                         on_piece=on_piece)
+                         on_piece=on_piece, **kwargs)
 
     def reset(self):
         super().reset()
@@ -69,6 +70,17 @@ class LiveAssembler(SweepAssembler):
     @property
     def pending_scans(self):
         return super().pending_scans + sum(b.size for b in self._incoming)
+
+    def held_scan_ends(self):
+        """Latest beam times of the scans the core holds (waiting for angles or poses), as one array."""
+        if not self._pending:
+            return np.zeros(0)
+        return np.concatenate([last for _, _, last in self._pending])
+
+    def in_target_frame(self, cloud):
+        """A cloud in the fixed frame expressed in the clouds' frame (target_frame) as it was at the cloud's
+        stamp, as the core does for the passes; None without a pose then."""
+        return self._in_target_frame(cloud)
 
 
 class RollingWindow:

@@ -35,6 +35,24 @@ def cloud_to_msg(cloud, seq=0):
     return msg
 
 
+def obstacle_scan_to_msg(ranges, geometry, stamp, frame_id, scan_time=0.0):
+    """The LaserScan of sweep/obstacle_scan: ``ranges`` per bin of an obstacle.ObstacleScanGeometry, about
+    ``frame_id`` as it is at ``stamp`` (s)."""
+    from sensor_msgs.msg import LaserScan
+    msg = LaserScan()
+    msg.header.stamp = to_ros_time(stamp)
+    msg.header.frame_id = frame_id
+    msg.angle_min = geometry.angle_min
+    msg.angle_max = geometry.angle_max
+    msg.angle_increment = geometry.angle_increment
+    msg.time_increment = 0.0
+    msg.scan_time = scan_time
+    msg.range_min = geometry.range_min
+    msg.range_max = geometry.range_max
+    msg.ranges = np.asarray(ranges, dtype=np.float32).tolist()
+    return msg
+
+
 def msg_to_cloud(msg):
     """A Cloud from a PointCloud2 with float32 fields x, y, z, intensity, t (as cloud_to_msg writes)."""
     names = [f.name for f in msg.fields]

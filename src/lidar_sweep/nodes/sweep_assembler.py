@@ -25,6 +25,15 @@ into the node's namespace) and, for the node only:
   ~jump_threshold (s, 1)         how far a stamp must go back to count as time jumping backwards
   ~max_pass_time (s, 120)        a pass still open after this long (servo stopped) is published and restarted
   ~diagnostic_period (s, 1)
+  ~tf_timeout (s, 0.5)           with ~fixed_frame: how long (in scans newer) a scan waits for TF to cover its
+                                 last beam before its beams without a pose are dropped ("no transform")
+
+With ~fixed_frame (a configuration key, e.g. odom) every point is moved by the pose of frame_id in the fixed
+frame at its own beam time, from TF (lidar_sweep.nodes.tf_poses: a tf2 buffer, a few lookups per scan
+interpolated per beam, never extrapolated); sweep/cloud and sweep/cloud_live are then in ~target_frame (default
+the fixed frame), the rolling window is kept in the fixed frame and sweep/obstacle_scan is built from it in
+frame_id as it is at the newest time TF covers. A scan waits for its TF as for its angles; a pass is published as
+soon as TF covers its last beam (TF is watched at 50 Hz, not only when scans come).
 """
 import math
 import sys
@@ -46,6 +55,8 @@ from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
 
 # Per-message timings kept for diagnostics (and the bench).
 TIMING_WINDOW = 200
+TF_POLL_PERIOD = 0.02       # s (wall) between checks whether TF now covers held scans
+NO_TF_WARN_SECONDS = 5.0    # s (wall) the diagnostics stay WARN after beams were last dropped for want of TF
 
 
 def quaternion_from_matrix(matrix):
@@ -100,6 +111,7 @@ class NodeParams:
         self.max_pass_time = number("max_pass_time", 120.0, 1.0)
         self.diagnostic_period = number("diagnostic_period", 1.0, 0.05)
         self.process_period = number("process_period", DEFAULT_PROCESS_PERIOD, 0.0)
+        self.tf_timeout = number("tf_timeout", 0.5, 0.0)
 
 
 class SweepAssemblerNode:
@@ -119,9 +131,11 @@ class SweepAssemblerNode:
         self.frame_id = config["frame_id"]
         self.laser_frame = params.laser_frame
         self.to_radians = math.pi / 180.0 if config["angle_units"] == "deg" else 1.0
-        self.rolling = RollingWindow(params.rolling_window, self.frame_id) if params.rolling_window > 0 else None
+        motion = self._setup_motion()
+        self.rolling = (RollingWindow(params.rolling_window, self.fixed_frame or self.frame_id)
+                        if params.rolling_window > 0 else None)
         self.assembler = LiveAssembler(config, on_piece=self.rolling.add if self.rolling else None,
-                                       reorder_window=params.reorder_window, hold_time=params.hold_time)
+                                       reorder_window=params.reorder_window, hold_time=params.hold_time, **motion)
         self.mount = self.assembler.mount
         self.obstacle_geometry = ObstacleScanGeometry.full_circle(params.obstacle_bins, config["range_min"],
                                                                   config["range_max"])
@@ -153,6 +167,8 @@ class SweepAssemblerNode:
                                           tcp_nodelay=True)
         self.scan_sub = rospy.Subscriber("scan", numpy_msg(LaserScan), self.on_scan, queue_size=50,
                                          buff_size=1 << 20, tcp_nodelay=True)
+        if self.poses is not None:
+            threading.Thread(target=self._watch_tf, name="tf_watch", daemon=True).start()
 
     # --- input -------------------------------------------------------------------------------------------
     def on_angle(self, msg):
@@ -201,6 +217,7 @@ class SweepAssemblerNode:
     def _process(self):
         """Project what is ready and publish what completed; returns the seconds spent publishing."""
         spent = 0.0
+        self._note_pose_coverage()
         passes = self.assembler.process()
         if not passes and self._pass_too_long():
             self.rospy.logwarn("sweep pass open for more than %.0f s (servo stopped?): publishing it and "
@@ -220,6 +237,8 @@ class SweepAssemblerNode:
                 self.last_live_publish = now
                 self._publish_live()
                 spent += time.perf_counter() - started
+        if self.poses is not None:
+            self._check_transform_drops()
         return spent
 
     def _pass_too_long(self):
@@ -238,43 +257,38 @@ class SweepAssemblerNode:
         if last_beam is not None:
             _keep(self.latencies, self.rospy.get_time() - last_beam)
         self.last_pass = (sweep_pass.index, sweep_pass.start, sweep_pass.end, cloud.size)
-        self.last_pass_cloud = cloud
+        self.last_pass_cloud = self._in_fixed_frame(cloud) if self.poses is not None else cloud
         self._publish_obstacles()
 
     def _publish_live(self):
         from lidar_sweep.rosmsg import cloud_to_msg
         cloud = self.rolling.cloud()
-        if cloud.size:
+        if cloud.size and self.poses is not None:
+            cloud = self.assembler.in_target_frame(cloud)    # kept in the fixed frame, published in the target
+        if cloud is not None and cloud.size:
             self.live_pub.publish(cloud_to_msg(cloud))
         self._publish_obstacles()
 
     def _publish_obstacles(self):
         """The obstacle scan from the newest pass and the rolling window together: the pass covers every
         bearing, the window brings what moved since."""
-        from sensor_msgs.msg import LaserScan
-
-        from lidar_sweep.rosmsg import to_ros_time
+        from lidar_sweep.rosmsg import obstacle_scan_to_msg
         clouds = [c for c in (self.last_pass_cloud, self.rolling.cloud() if self.rolling else None)
                   if c is not None and c.size]
         if not clouds:
             return
         points = np.concatenate([c.points for c in clouds])
-        newest = max(float(c.times.max()) for c in clouds)
+        stamp = max(float(c.times.max()) for c in clouds)
+        if self.poses is not None:
+            placed = self._in_frame_now(points, stamp)
+            if placed is None:
+                return
+            points, stamp = placed
         geometry = self.obstacle_geometry
         ranges = nearest_per_bearing(points, geometry, self.config["min_height"], self.config["max_height"],
                                      empty=float(self.params.obstacle_empty))
-        msg = LaserScan()
-        msg.header.stamp = to_ros_time(newest)
-        msg.header.frame_id = self.frame_id
-        msg.angle_min = geometry.angle_min
-        msg.angle_max = geometry.angle_max
-        msg.angle_increment = geometry.angle_increment
-        msg.time_increment = 0.0
-        msg.scan_time = 1.0 / self.params.live_rate if self.rolling else 0.0
-        msg.range_min = geometry.range_min
-        msg.range_max = geometry.range_max
-        msg.ranges = ranges.tolist()
-        self.obstacle_pub.publish(msg)
+        self.obstacle_pub.publish(obstacle_scan_to_msg(ranges, geometry, stamp, self.frame_id,
+                                                       1.0 / self.params.live_rate if self.rolling else 0.0))
 
     def _broadcast_tf(self, stamp, angle):
         """sweep base -> laser at the instant the shaft is at ``angle`` (the sample's time + lag); tf's
@@ -317,6 +331,110 @@ class SweepAssemblerNode:
         self.last_tf_stamp = -math.inf
         self.scan_rate.clear()
         self.angle_rate.clear()
+        if self.poses is not None:
+            self._clear_motion()
+
+    # --- motion: a fixed frame ---------------------------------------------------------------------------
+    def _setup_motion(self):
+        """The pose hook (a tf2 buffer and listener) when ~fixed_frame is set; the assembler's keyword
+        arguments for it."""
+        self.fixed_frame = self.config["fixed_frame"]
+        self.cloud_frame = self.config["target_frame"] or self.fixed_frame or self.frame_id
+        self.poses = None
+        self.transform_drops = 0             # beams dropped for want of TF, as last seen
+        self.last_transform_drop = -math.inf  # monotonic time they last grew
+        self.posed_at_process = -math.inf    # TF coverage at the last process()
+        self.obstacle_scans_without_tf = 0
+        if not self.fixed_frame:
+            return {}
+        from lidar_sweep.nodes.tf_poses import make_tf_poses
+        # The cache outlasts a pass: a pass held open up to max_pass_time may still need its first poses.
+        self.poses = make_tf_poses(self.fixed_frame, max(60.0, 2.0 * self.params.max_pass_time))
+        return {"poses": self.poses, "pose_wait": self.params.tf_timeout}
+
+    def _note_pose_coverage(self):
+        if self.poses is not None:
+            self.posed_at_process = self.poses.covered_until(self.frame_id)
+
+    def _watch_tf(self):
+        """Re-process when TF has come to cover held scans (odometry arrives after the scans), so that a pass
+        is out within a poll period after TF covers its last beam, not only when the next scan comes."""
+        while not self.rospy.is_shutdown():
+            time.sleep(TF_POLL_PERIOD)
+            try:
+                with self.lock:
+                    if not self.assembler.pass_end_known:
+                        continue
+                    ends = self.assembler.held_scan_ends()
+                    if not ends.size:
+                        continue
+                    covered = self.poses.covered_until(self.frame_id)
+                    if np.any((ends > self.posed_at_process) & (ends <= covered)):
+                        self._process()
+            except Exception as error:      # never let the watcher die: the scans still drive processing
+                if self.rospy.is_shutdown():
+                    break
+                self.rospy.logwarn_throttle(10, "sweep_assembler: TF watch: %s" % error)
+
+    def _check_transform_drops(self):
+        from lidar_sweep.beams import NO_TRANSFORM
+        dropped = self.assembler.beams.get(NO_TRANSFORM, 0)
+        if dropped > self.transform_drops:
+            self.rospy.logwarn_throttle(
+                10, "sweep_assembler: no transform from %s to %s at the scans' times within ~tf_timeout "
+                "(%.2f s): %d beams dropped so far (%s)" % (self.fixed_frame, self.frame_id, self.params.tf_timeout,
+                                                           dropped, self.poses.last_error or "no TF"))
+            self.last_transform_drop = time.monotonic()
+        self.transform_drops = dropped
+
+    def _in_fixed_frame(self, cloud):
+        """A pass's cloud back in the fixed frame (the obstacle scan is built there) from the target frame."""
+        from lidar_sweep.cloud import Cloud
+        if cloud.frame_id == self.fixed_frame or not cloud.size:
+            return Cloud(cloud.points, cloud.intensity, cloud.times, self.fixed_frame)
+        pose = self.poses.poses(cloud.frame_id, np.array([cloud.stamp]))
+        if not pose.ok[0]:
+            return None
+        return Cloud(pose.apply(cloud.points), cloud.intensity, cloud.times, self.fixed_frame)
+
+    def _in_frame_now(self, points, newest):
+        """Points of the fixed frame in frame_id as it is at the newest time TF covers (a costmap sees each
+        obstacle where it is now): (points, that time), or None without a pose."""
+        covered = self.poses.covered_until(self.frame_id)
+        stamp = newest if covered == math.inf else covered
+        pose = self.poses.poses(self.frame_id, np.array([stamp])) if math.isfinite(stamp) else None
+        if pose is None or not pose.ok[0]:
+            self.obstacle_scans_without_tf += 1
+            return None
+        return pose.inverse().apply(points), stamp
+
+    def _clear_motion(self):
+        """Time jumped back: TF of the old timeline must not place scans of the new one."""
+        self.poses.buffer.clear()
+        if self.poses.stamp_log is not None:
+            self.poses.stamp_log.clear()
+        self.posed_at_process = -math.inf
+
+    def _motion_status(self, level, message, now):
+        from diagnostic_msgs.msg import DiagnosticStatus
+        if level == DiagnosticStatus.OK and now - self.last_transform_drop < NO_TF_WARN_SECONDS:
+            return DiagnosticStatus.WARN, "no transform from %s to %s: %d beams dropped" % (
+                self.fixed_frame, self.frame_id, self.transform_drops)
+        return level, message
+
+    def _motion_values(self, stat, beams):
+        from lidar_sweep.beams import NO_TRANSFORM
+        stat.add("fixed frame", self.fixed_frame)
+        stat.add("cloud frame", self.cloud_frame)
+        stat.add("beams without transform", str(beams.get(NO_TRANSFORM, 0)))
+        covered = self.poses.covered_until(self.frame_id)
+        newest = self.assembler.newest_scan_end
+        stat.add("TF behind newest scan (s)", "%.3f" % (newest - covered) if math.isfinite(newest) and
+                 math.isfinite(covered) else ("none" if covered == -math.inf else "static"))
+        stat.add("TF lookups", str(self.poses.lookups))
+        stat.add("obstacle scans skipped without TF", str(self.obstacle_scans_without_tf))
+        if self.poses.last_error:
+            stat.add("last TF error", self.poses.last_error)
 
     # --- diagnostics -------------------------------------------------------------------------------------
     def _setup_diagnostics(self):
@@ -342,6 +460,8 @@ class SweepAssemblerNode:
                 level, message = DiagnosticStatus.WARN, "no servo angles"
             elif not self.passes_published:
                 message = "waiting for the first sweep pass"
+            if self.poses is not None:
+                level, message = self._motion_status(level, message, now)
             stat.summary(level, message)
             stat.add("scan rate (Hz)", "%.2f" % scan_hz)
             stat.add("angle rate (Hz)", "%.2f" % angle_hz)
@@ -359,6 +479,8 @@ class SweepAssemblerNode:
             stat.add("passes published", str(self.passes_published))
             stat.add("time jumps", str(self.time_jumps))
             stat.add("messages dropped after a time jump", str(self.stale_after_jump))
+            if self.poses is not None:
+                self._motion_values(stat, beams)
             for name, values in (("scan processing (ms)", self.scan_seconds),
                                  ("pass publishing (ms)", self.pass_seconds),
                                  ("pass latency (ms)", self.latencies)):
@@ -407,9 +529,11 @@ def main(argv=None):
         return 2
     node = SweepAssemblerNode(config, params)
     rospy.loginfo("sweep_assembler: %s mount, frame %s, lag %.3f s, scans stamped at their %s; publishing "
-                  "sweep/cloud%s", config["mount"], config["frame_id"], config["servo_lag"],
+                  "sweep/cloud%s%s", config["mount"], config["frame_id"], config["servo_lag"],
                   config["scan_stamp"], " and sweep/cloud_live (%.1f s)" % params.rolling_window
-                  if params.rolling_window else "")
+                  if params.rolling_window else "",
+                  " in %s, points moved into %s by TF at each beam's time (tf_timeout %.2f s)" % (
+                      node.cloud_frame, config["fixed_frame"], params.tf_timeout) if config["fixed_frame"] else "")
     node.spin()
     return 0
 
