@@ -253,4 +253,6 @@ def test_tf_none_misspelt_late_stopping_and_reset_live(roscore, sim_time, procs,
     assert any(level == 1 and "odm" in message for level, message, _ in misspelt), [s[:2] for s in misspelt]
     last = diagnostics_values(recording, "/misspelt/assembler")
     assert "odm" in last["last TF error"]
-    assert int(last["scans used"]) == 0 and int(last[NO_POSE_SCANS]) >= scans - 10, last
+    # Every scan is dropped for want of a transform but those still held when the recording ended.
+    held = int(last["scans waiting for angles"])
+    assert int(last["scans used"]) == 0 and held < 30 and int(last[NO_POSE_SCANS]) + held == scans, last
