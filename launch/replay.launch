@@ -1,5 +1,6 @@
 <!-- A recording through the live assembler on the bag's clock, viewed in RViz.
-     roslaunch lidar_sweep replay.launch bag:=/path/rec.bag [mount:=parallel] [scan_stamp:=end] [servo_lag:=0.05] -->
+     roslaunch lidar_sweep replay.launch bag:=/path/rec.bag [mount:=parallel] [scan_stamp:=end] [servo_lag:=0.05]
+     [fixed_frame:=odom] (the recording's /tf and /tf_static move every point by the robot's pose) -->
 <launch>
   <arg name="bag" doc="rosbag with /scan and /servo/angle"/>
   <arg name="mount" default="perpendicular" doc="perpendicular | parallel: which config/MOUNT.yaml to load"/>
@@ -10,6 +11,9 @@
   <arg name="delay" default="2" doc="s between advertising the topics and playing (lets the assembler connect)"/>
   <arg name="loop" default="false"/>
   <arg name="rolling_window" default="0" doc="s of newest points on sweep/cloud_live (0: off)"/>
+  <arg name="fixed_frame" default="" 
+       doc="e.g. odom: every point moved by the robot's pose (TF) at its beam time, clouds in that frame (empty: off)"/>
+  <arg name="rviz_fixed_frame" value="$(eval arg('fixed_frame') or 'sweep_base')" doc="RViz follows the clouds' frame"/>
   <arg name="rviz" default="true"/>
 
   <param name="/use_sim_time" value="true"/>
@@ -24,7 +28,8 @@
     <param if="$(eval arg('scan_stamp') != '')" name="scan_stamp" value="$(arg scan_stamp)"/>
     <param if="$(eval arg('servo_lag') != '')" name="servo_lag" type="double" value="$(arg servo_lag)"/>
     <param name="rolling_window" value="$(arg rolling_window)"/>
+    <param if="$(eval arg('fixed_frame') != '')" name="fixed_frame" value="$(arg fixed_frame)"/>
   </node>
 
-  <node if="$(arg rviz)" pkg="rviz" type="rviz" name="rviz" args="-d $(find lidar_sweep)/config/lidar_sweep.rviz"/>
+  <node if="$(arg rviz)" pkg="rviz" type="rviz" name="rviz" args="-d $(find lidar_sweep)/config/lidar_sweep.rviz -f $(arg rviz_fixed_frame)"/>
 </launch>

@@ -1,5 +1,5 @@
 <!-- The whole system without hardware: the live rig simulator, the assembler, RViz.
-     roslaunch lidar_sweep sim.launch [mount:=parallel] [scene:=corridor] [speed:=45] [rviz:=false] -->
+     roslaunch lidar_sweep sim.launch [mount:=parallel] [scene:=corridor] [speed:=45] [rviz:=false] [fixed_frame:=odom] -->
 <launch>
   <arg name="mount" default="perpendicular" doc="perpendicular | parallel"/>
   <arg name="scene" default="room" doc="bundled scene name (config/scenes) or a scene YAML file"/>
@@ -7,6 +7,9 @@
   <arg name="lag" default="0.05" doc="s by which the simulated shaft trails its reported angle"/>
   <arg name="seed" default="1"/>
   <arg name="rolling_window" default="2.0" doc="s of newest points on sweep/cloud_live (0: off)"/>
+  <arg name="fixed_frame" default="" 
+       doc="e.g. odom: every point moved by the robot's pose (TF) at its beam time, clouds in that frame (empty: off)"/>
+  <arg name="rviz_fixed_frame" value="$(eval arg('fixed_frame') or 'sweep_base')" doc="RViz follows the clouds' frame"/>
   <arg name="rviz" default="true"/>
 
   <node pkg="lidar_sweep" type="sweep_sim" name="sweep_sim" output="screen">
@@ -22,7 +25,8 @@
     <rosparam command="load" file="$(find lidar_sweep)/config/$(arg mount).yaml"/>
     <param name="servo_lag" type="double" value="$(arg lag)"/>
     <param name="rolling_window" type="double" value="$(arg rolling_window)"/>
+    <param if="$(eval arg('fixed_frame') != '')" name="fixed_frame" value="$(arg fixed_frame)"/>
   </node>
 
-  <node if="$(arg rviz)" pkg="rviz" type="rviz" name="rviz" args="-d $(find lidar_sweep)/config/lidar_sweep.rviz"/>
+  <node if="$(arg rviz)" pkg="rviz" type="rviz" name="rviz" args="-d $(find lidar_sweep)/config/lidar_sweep.rviz -f $(arg rviz_fixed_frame)"/>
 </launch>

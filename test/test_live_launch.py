@@ -12,10 +12,10 @@ from test_live_support import REPO, Processes, wait_for
 
 LAUNCH_ARGS = {
     "robot.launch": [[], ["mount:=parallel", "lidar_port:=/dev/ttyUSB1", "arduino_port:=/dev/ttyACM3", "rviz:=true"],
-                     ["arduino:=false"]],
+                     ["arduino:=false"], ["rviz:=true", "fixed_frame:=odom"]],
     "replay.launch": [["bag:=/tmp/x.bag"], ["bag:=/tmp/x.bag", "scan_stamp:=end", "servo_lag:=0.05", "loop:=true",
-                                            "rviz:=false"]],
-    "sim.launch": [[], ["mount:=parallel", "rviz:=false", "speed:=45"]],
+                                            "rviz:=false"], ["bag:=/tmp/x.bag", "fixed_frame:=odom"]],
+    "sim.launch": [[], ["mount:=parallel", "rviz:=false", "speed:=45"], ["fixed_frame:=map"]],
 }
 
 
@@ -36,6 +36,13 @@ def test_launch_files_parse(roscore, launch, args):
     values = yaml.safe_load(params.stdout)
     mount = "parallel" if "mount:=parallel" in args else "perpendicular"
     assert values["/sweep_assembler/mount"] == mount
+    # fixed_frame: passed to the node when given (else the config's, off), and RViz's fixed frame follows it.
+    fixed = next((a.split(":=", 1)[1] for a in args if a.startswith("fixed_frame:=")), "")
+    assert values.get("/sweep_assembler/fixed_frame", "") == fixed
+    if "/rviz" in names:
+        rviz = roslaunch("--args", "/rviz", "lidar_sweep", launch, *args)
+        assert rviz.returncode == 0, rviz.stderr
+        assert (" -f %s" % (fixed or "sweep_base")) in rviz.stdout and "lidar_sweep.rviz" in rviz.stdout
     if launch == "robot.launch":
         assert ("/servo_arduino" in names) == ("arduino:=false" not in args)
         assert {"/ld19_driver", "/sweep_base_on_robot"} <= names
