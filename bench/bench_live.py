@@ -7,6 +7,10 @@
 2. Live: the simulator node at 10 Hz into the real sweep_assembler node on a private roscore: the node's CPU
    share (from /proc) and the latency from each pass's last beam to its cloud being published (the node's own
    measure) and received by a subscriber (rosbag record's receive time).
+3. With ~fixed_frame odom (a robot driving a circle; TF odom -> base_link at 50 Hz, 20 ms late, from a
+   TransformBroadcaster): the per-scan time in process beside the one without (the node's tf2 hook on a
+   filled tf2 buffer), the node's CPU share at 10 Hz, and the latency from TF covering a pass's last beam (the
+   first /tf message stamped at or after it, as received) to the pass's cloud received.
 
 Run: make bench (or, in the ROS environment, python3 bench/bench_live.py). Exits 0; prints a table.
 """
@@ -41,7 +45,26 @@ def simulated_messages(seconds=24.0):
     return scans, list(zip(stamps.tolist(), angles.tolist()))
 
 
-def bench_in_process(scans, angles):
+def filled_tf_buffer(scans):
+    """A tf2 buffer holding odom -> base_link (test/test_motion_support: a 0.5 m circle at 0.25 m/s) at 50 Hz
+    over the scans' time and base_link -> sweep_base, as the node's listener would fill it."""
+    import rospy
+    import tf2_ros
+
+    import test_motion_support as motion
+    first = scans[0].header.stamp.to_sec() - 1.0
+    last = scans[-1].header.stamp.to_sec() + 1.0
+    buffer = tf2_ros.Buffer(rospy.Duration(3600), debug=False)
+    stamps = first + np.arange(int((last - first) * motion.TF_RATE) + 1) / motion.TF_RATE
+    xyz, q = motion.base_in_odom(stamps)
+    for t, p, r in zip(stamps, xyz, q):
+        buffer.set_transform(motion.transform_msg("odom", "base_link", t, p, r), "bench")
+    buffer.set_transform_static(motion.transform_msg("base_link", "sweep_base", first,
+                                                          *motion.SWEEP_ON_BASE), "bench")
+    return buffer
+
+
+def bench_in_process(scans, angles, fixed_frame=""):
     """Both front ends from the same serialised LaserScan bytes: the node's path (numpy_msg deserialisation,
     ScanBatch, held until covered, projected in batches when due) and projectLaser's (rospy deserialisation,
     projection). Angle messages are fed between the scans as they would arrive."""
@@ -59,11 +82,18 @@ def bench_in_process(scans, angles):
         buffer = io.BytesIO()
         msg.serialize(buffer)
         wire.append(buffer.getvalue())
-    config = configuration.validate({"servo_lag": LAG, "scan_stamp": "start"})
-    assembler = LiveAssembler(config)
+    config = configuration.validate({"servo_lag": LAG, "scan_stamp": "start", "fixed_frame": fixed_frame})
+    hook = None
+    if fixed_frame:
+        from lidar_sweep.nodes.tf_poses import TfPoses
+        hook = TfPoses(filled_tf_buffer(scans), fixed_frame)
+        assembler = LiveAssembler(config, poses=hook, pose_wait=0.5)
+    else:
+        assembler = LiveAssembler(config)
     geometry = ObstacleScanGeometry.full_circle(360, config["range_min"], config["range_max"])
     numpy_scan = numpy_msg(LaserScan)
     per_scan, per_angle, per_pass, pass_sizes = [], [], [], []
+    scan_cpu = 0.0        # CPU seconds of the per-scan work: steadier than wall time on a shared machine
     k = 0
     for msg, data in zip(scans, wire):
         arrival = msg.header.stamp.to_sec() + msg.scan_time
@@ -73,12 +103,13 @@ def bench_in_process(scans, angles):
             passes = assembler.process() if assembler.pending_scans and assembler.pass_end_known else []
             per_angle.append(time.perf_counter() - started)
             k += 1
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.process_time()
         scan = numpy_scan()
         scan.deserialize(data)
         assembler.add_scans(batch_from_scan(scan))
         passes += assembler.process() if assembler.should_process(DEFAULT_PROCESS_PERIOD) else []
         per_scan.append(time.perf_counter() - started)
+        scan_cpu += time.process_time() - cpu_started
         for sweep_pass in passes:
             started = time.perf_counter()
             cloud_msg = cloud_to_msg(sweep_pass.cloud)
@@ -96,7 +127,8 @@ def bench_in_process(scans, angles):
         projector.projectLaser(scan)
         per_projection.append(time.perf_counter() - started)
     return {"scan": per_scan, "angle": per_angle, "pass": per_pass, "pass_points": pass_sizes,
-            "projectLaser": per_projection, "beams": float(np.mean([len(m.ranges) for m in scans]))}
+            "projectLaser": per_projection, "beams": float(np.mean([len(m.ranges) for m in scans])),
+            "lookups": hook.lookups if hook is not None else 0, "scan_cpu": scan_cpu}
 
 
 def _free_port():
@@ -111,8 +143,9 @@ def _cpu_seconds(pid):
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_live(tmp, seconds=LIVE_SECONDS, **node_params):
-    """The simulator node and the assembler node on a private roscore for ``seconds``."""
+def bench_live(tmp, seconds=LIVE_SECONDS, odometry_late=None, **node_params):
+    """The simulator node and the assembler node on a private roscore for ``seconds``; with ``odometry_late``
+    also a TF publisher (odom -> base_link, stamped that late) and the latency from TF to the clouds."""
     from lidar_sweep.rosmsg import msg_to_cloud
 
     from test_live_support import Processes, assembler_argv, read_recording, record_argv, sim_argv, subscribed, wait_for
@@ -127,7 +160,12 @@ def bench_live(tmp, seconds=LIVE_SECONDS, **node_params):
         node = procs.start("assembler", assembler_argv("sweep_assembler", "/", servo_lag=LAG, scan_stamp="start",
                                                               **node_params))
         recording = tmp / "bench.bag"
-        recorder = procs.start("record", record_argv(recording, ["/sweep/cloud", "/diagnostics"], "bench_recorder"))
+        topics = ["/sweep/cloud", "/diagnostics"] + (["/tf"] if odometry_late is not None else [])
+        recorder = procs.start("record", record_argv(recording, topics, "bench_recorder"))
+        if odometry_late is not None:
+            procs.start("odometry", [sys.executable, REPO / "test" / "test_motion_support.py", "--late",
+                                     str(odometry_late)],
+                        env={"PYTHONPATH": "%s:%s" % (REPO / "test", os.environ.get("PYTHONPATH", ""))})
         wait_for(subscribed("/scan", "/sweep_assembler"), 30, "the assembler", procs=procs)
         wait_for(subscribed("/sweep/cloud", "/bench_recorder"), 30, "the recorder", procs=procs)
         sim = procs.start("sim", sim_argv("sweep_sim", "/", "--speed", str(SPEED), "--lag", str(LAG),
@@ -140,10 +178,18 @@ def bench_live(tmp, seconds=LIVE_SECONDS, **node_params):
         sim.wait(60)
         time.sleep(2.0)
         procs.stop(recorder)
-        received = []
+        received, after_tf = [], []
+        tf_stamps, tf_received = np.zeros(0), np.zeros(0)
+        if odometry_late is not None:
+            tf = [(msg.transforms[0].header.stamp.to_sec(), t) for t, msg in read_recording(recording, "/tf")
+                  if msg.transforms and msg.transforms[0].child_frame_id == "base_link"]
+            tf_stamps, tf_received = np.array([s for s, _ in tf]), np.array([r for _, r in tf])
         for t, msg in read_recording(recording, "/sweep/cloud"):
             cloud = msg_to_cloud(msg)
             received.append(t - float(cloud.times.max()))
+            covering = np.flatnonzero(tf_stamps >= float(cloud.times.max()))
+            if covering.size:
+                after_tf.append(t - tf_received[covering].min())
         diagnostics = {}
         for t, msg in read_recording(recording, "/diagnostics"):
             for status in msg.status:
@@ -151,7 +197,7 @@ def bench_live(tmp, seconds=LIVE_SECONDS, **node_params):
                     diagnostics = {v.key: v.value for v in status.values}   # the last one while running
         del core
         return {"cpu": (cpu1 - cpu0) / (wall1 - wall0), "sim_cpu": (sim1 - sim0) / (wall1 - wall0),
-                "received_latency": received, "diagnostics": diagnostics}
+                "received_latency": received, "after_tf_latency": after_tf, "diagnostics": diagnostics}
     finally:
         procs.close()
 
@@ -162,22 +208,28 @@ def ms(values):
 
 
 def best_of(scans, angles, rounds=5):
-    """Each front end's round with the least total time (the machine is shared: the least disturbed one)."""
-    runs = [bench_in_process(scans, angles) for _ in range(rounds)]
-    best = dict(min(runs, key=lambda r: sum(r["scan"]) + sum(r["angle"])))
-    best["projectLaser"] = min((r["projectLaser"] for r in runs), key=sum)
-    return best
+    """Each front end's round with the least total time (the machine is shared: the least disturbed one), for
+    the node without and with a fixed frame, their rounds interleaved so that both see the same load."""
+    runs = [(bench_in_process(scans, angles), bench_in_process(scans, angles, "odom")) for _ in range(rounds)]
+    results = []
+    for which in (0, 1):
+        best = dict(min((r[which] for r in runs), key=lambda r: sum(r["scan"]) + sum(r["angle"])))
+        best["projectLaser"] = min((r[which]["projectLaser"] for r in runs), key=sum)
+        results.append(best)
+    results[1]["cpu_ratio"] = float(np.median([fixed["scan_cpu"] / plain["scan_cpu"] for plain, fixed in runs]))
+    return results
 
 
 def main():
     scans, angles = simulated_messages()
-    results = best_of(scans, angles)
+    results, moving = best_of(scans, angles)
     with tempfile.TemporaryDirectory(prefix="bench_live_") as folder:
         tmp = Path(folder)
-        for name in ("plain", "rolling"):
+        for name in ("plain", "rolling", "fixed"):
             (tmp / name / "log").mkdir(parents=True)
         live = bench_live(tmp / "plain")
         rolling = bench_live(tmp / "rolling", seconds=20.0, rolling_window=2.0, live_rate=5.0)
+        fixed = bench_live(tmp / "fixed", odometry_late=0.02, fixed_frame="odom")
     speedup = np.mean(results["projectLaser"]) / np.mean(results["scan"])
     scan_period = 0.1
     print("bench_live: room scene, perpendicular mount, %.0f deg/s, %d scans of %.0f beams on average, "
@@ -203,6 +255,23 @@ def main():
                 "passes published", "scans dropped", "scan rate (Hz)", "angle rate (Hz)", "sweep period (s)"):
         if key in d:
             print("%-62s %8s" % ("node diagnostics: " + key, d[key]))
+    print("with ~fixed_frame odom: a robot driving a 0.5 m circle at 0.25 m/s, TF at 50 Hz, 20 ms late")
+    print("%-62s %s" % ("sweep_assembler per scan, fixed frame (ms)", ms(moving["scan"])))
+    print("%-62s %8.2f x   (goal <= 1.5 x)" % ("per-scan time with a fixed frame / without (wall, best rounds)",
+                                               np.mean(moving["scan"]) / np.mean(results["scan"])))
+    print("%-62s %8.2f x" % ("the same in CPU time, median of the interleaved rounds", moving["cpu_ratio"]))
+    print("%-62s %8.1f" % ("tf2 lookups per scan", moving["lookups"] / len(scans)))
+    print("%-62s %7.2f %%   (goal <= 5 %% of one core)" % ("sweep_assembler CPU share at 10 Hz, fixed frame",
+                                                          100 * fixed["cpu"]))
+    if fixed["after_tf_latency"]:
+        print("%-62s %s   (goal <= 100 ms)" % ("TF covers a pass's last beam -> cloud received (ms) mean p95 max",
+                                              ms(fixed["after_tf_latency"])))
+        print("%-62s %s" % ("last beam -> cloud received, fixed frame (ms) mean p95 max",
+                            ms(fixed["received_latency"])))
+    fd = fixed["diagnostics"]
+    for key in ("passes published", "scans dropped", "beams without transform", "TF lookups"):
+        if key in fd:
+            print("%-62s %8s" % ("node diagnostics (fixed frame): " + key, fd[key]))
     return 0
 
 

@@ -15,7 +15,7 @@ from lidar_sweep.poses import Poses
 from lidar_sweep.rosmsg import msg_to_cloud
 
 import bagtools
-import motiontools
+import test_motion_support as motion
 from test_live_support import (
     PY,
     REPO,
@@ -130,7 +130,7 @@ def test_moving_robot_live_gives_the_offline_points_and_a_standing_robot_the_sam
     bag = tmp_path / "moving.bag"
     duration = 18.0
     scans = bagtools.write_wall_bag(str(bag), duration=duration, lag=LAG, scan_stamp="end",
-                                    extra=motiontools.motion_writer(duration, late=0.2))
+                                    extra=motion.motion_writer(duration, late=0.2))
     expected_fixed = offline(bag, tmp_path, "fixed", "--fixed-frame", "odom")
     expected_base = offline(bag, tmp_path, "base", "--fixed-frame", "odom", "--target-frame", "base_link")
     expected_standing = offline(bag, tmp_path, "standing")
@@ -153,7 +153,7 @@ def test_moving_robot_live_gives_the_offline_points_and_a_standing_robot_the_sam
     assert {c.frame_id for c in standing} == {"sweep_base"}
 
     # Every point at the robot's pose at its own beam time: moved back by the true pose, it is on the wall.
-    points = np.concatenate([motiontools.to_sweep_base(c) for c in fixed])
+    points = np.concatenate([motion.to_sweep_base(c) for c in fixed])
     assert np.abs(points[:, 0] - bagtools.WALL_X).max() < 0.01
     # ... which the robot's motion would smear by far more if nothing moved them.
     assert np.abs(np.concatenate([c.points[:, 0] for c in fixed]) - bagtools.WALL_X).max() > 0.5
@@ -176,7 +176,7 @@ def test_moving_robot_live_gives_the_offline_points_and_a_standing_robot_the_sam
     for cloud, scan in zip(fixed, sorted(obstacle, key=lambda m: m.header.stamp.to_sec())):
         stamp = scan.header.stamp.to_sec()
         assert cloud.times.max() - 1e-6 <= stamp <= cloud.times.max() + 0.5   # the newest TF at publishing
-        here = motiontools.sweep_in_odom([stamp]).inverse()
+        here = motion.sweep_in_odom([stamp]).inverse()
         in_base = Poses(np.tile(here.rotations, (cloud.size, 1)), np.tile(here.translations, (cloud.size, 1)),
                         np.ones(cloud.size, bool)).apply(cloud.points)
         want = nearest_per_bearing(in_base, geometry, config["min_height"], config["max_height"])
@@ -213,7 +213,7 @@ def test_tf_none_misspelt_late_stopping_and_reset_live(roscore, sim_time, procs,
     start, hole, reset = 3.0, (9.0, 12.0), 16.0
     nodes = {"fixed": {"fixed_frame": "odom"}, "misspelt": {"fixed_frame": "odm"}}
     recorder, recording = start_nodes(procs, tmp_path, nodes)
-    procs.start("odometry", [PY, REPO / "test" / "motiontools.py", "--late", "0.1", "--start", str(start),
+    procs.start("odometry", [PY, REPO / "test" / "test_motion_support.py", "--late", "0.1", "--start", str(start),
                              "--hole", str(hole[0]), str(hole[1]), "--reset", str(reset)],
                 env={"PYTHONPATH": "%s:%s" % (REPO / "test", __import__("os").environ.get("PYTHONPATH", ""))})
     wait_for(subscribed("/clock", "/odometry"), 30, "the odometry publisher", procs=procs)
@@ -225,7 +225,7 @@ def test_tf_none_misspelt_late_stopping_and_reset_live(roscore, sim_time, procs,
     times = np.concatenate([c.times for c in clouds]) - bagtools.T0
     # Moved back by the true pose, every point is on the wall: nothing extrapolated, nothing interpolated
     # across the hole or the reset.
-    points = np.concatenate([motiontools.to_sweep_base(c, reset) for c in clouds])
+    points = np.concatenate([motion.to_sweep_base(c, reset) for c in clouds])
     assert np.abs(points[:, 0] - bagtools.WALL_X).max() < 0.01
     assert times.min() >= start - 0.001
     assert not np.any((times > hole[0] + 0.001) & (times < hole[1] - 0.001))

@@ -26,6 +26,7 @@ REFINE_STEP = 0.005        # s between poses looked up again in a segment fast e
 # between two TF samples shows, between looked-up poses that straddle it, as a fraction of its size.
 SUSPICIOUS = 0.2
 DEFAULT_MAX_GAP = 1.0      # s: TF samples of a moving link farther apart than this are a hole (TF stopped)
+MERGE_EVERY = 1024         # stamps of one link collected before they are merged into its sorted array
 
 
 def _no_poses(count):
@@ -45,7 +46,11 @@ class TfStampLog:
     def on_tf(self, msg):
         with self._lock:
             for transform in msg.transforms:
-                self._new.setdefault(transform.child_frame_id.lstrip("/"), []).append(transform.header.stamp.to_sec())
+                child = transform.child_frame_id.lstrip("/")
+                new = self._new.setdefault(child, [])
+                new.append(transform.header.stamp.to_sec())
+                if len(new) >= MERGE_EVERY:     # links nobody asks about stay bounded too
+                    self._merge(child)
 
     def clear(self):
         with self._lock:
@@ -55,18 +60,22 @@ class TfStampLog:
     def stamps(self, child):
         """Sorted stamps of ``child``'s samples (None for a frame never seen on /tf)."""
         with self._lock:
-            new = self._new.pop(child, None)
-            old = self._stamps.get(child)
-            if new:
-                merged = np.asarray(new, dtype=np.float64)
-                if old is not None:
-                    merged = np.concatenate([old, merged])
-                if merged.size > 1 and np.any(np.diff(merged) < 0):
-                    merged = np.sort(merged, kind="stable")
-                # Trimmed by the newest stamp, as tf2's cache is: a long run of samples stays bounded.
-                merged = merged[merged >= merged[-1] - self.keep] if merged[0] < merged[-1] - self.keep else merged
-                self._stamps[child] = old = merged
-            return old
+            return self._merge(child)
+
+    def _merge(self, child):
+        new = self._new.pop(child, None)
+        old = self._stamps.get(child)
+        if new:
+            merged = np.asarray(new, dtype=np.float64)
+            if old is not None:
+                merged = np.concatenate([old, merged])
+            if merged.size > 1 and np.any(np.diff(merged) < 0):
+                merged = np.sort(merged, kind="stable")
+            # Trimmed by the newest stamp, as tf2's cache is: a long run of samples stays bounded.
+            if merged[0] < merged[-1] - self.keep:
+                merged = merged[merged >= merged[-1] - self.keep]
+            self._stamps[child] = old = merged
+        return old
 
     def in_hole(self, child, times, max_gap):
         """True for each time that lies between two samples of ``child`` more than ``max_gap`` apart."""
@@ -119,14 +128,8 @@ class TfPoses:
         if not found.any():
             return _no_poses(times.size)
         track = self._refined(frame, track)
-        poses = track.at(times)
+        poses = interpolate(track, times)
         ok = poses.ok
-        if track.jumps.any():
-            # A looked-up pose with a jump on either side lies on tf2's interpolation across the jump: none.
-            inside = np.concatenate([[False], track.jumps[:-1] & track.jumps[1:], [False]])
-            at_knot = np.searchsorted(track.times, times, side="left")
-            exact = (at_knot < track.size) & (track.times[np.minimum(at_knot, track.size - 1)] == times)
-            ok = ok & ~(exact & inside[np.minimum(at_knot, track.size - 1)])
         # A beam between two looked-up poses of which one failed gets none: nothing is assumed where tf2
         # could not answer.
         if not found.all() and knots.size > 1:
@@ -148,10 +151,11 @@ class TfPoses:
         first, last = float(times.min()), float(times.max())
         if last - first <= self.step:
             return np.unique(np.array([first, last]))
-        cells = np.unique(np.floor((times - first) / self.step).astype(np.int64))
-        knots = first + np.unique(np.concatenate([cells, cells + 1])) * self.step
-        knots = np.minimum(knots, last)
-        return np.unique(knots)
+        cells = np.flatnonzero(np.bincount(((times - first) * (1.0 / self.step)).astype(np.int64)))
+        used = np.zeros(cells[-1] + 2, dtype=bool)
+        used[cells] = used[cells + 1] = True
+        knots = np.minimum(first + np.flatnonzero(used) * self.step, last)
+        return knots if knots[-1] > knots[-2] else knots[:-1]
 
     def _lookup(self, frame, knots):
         """(found, translations, rotations) of ``frame`` in the fixed frame at each knot."""
@@ -204,6 +208,36 @@ class TfPoses:
         except tf2_py.TransformException:
             return []
         return [child for child in chain if self.stamp_log.stamps(child) is not None]
+
+
+def interpolate(track, times):
+    """Poses of a PoseTrack at ``times`` as PoseTrack.at gives them (ok within its samples, not inside a jump),
+    and none at a sample with a jump on either side (it lies on tf2's interpolation across the jump). The
+    rotation is blended linearly and renormalised instead of by slerp: between looked-up poses at most 50 ms
+    apart (0.025 rad at 0.5 rad/s) the two differ by under a micro-radian, and it costs far less per beam."""
+    if track.size < 2:
+        return track.at(times)
+    knots = track.times
+    segment = np.searchsorted(knots, times, side="right") - 1
+    np.clip(segment, 0, track.size - 2, out=segment)
+    t0 = np.take(knots, segment)
+    s = (times - t0) / (np.take(knots, segment + 1) - t0)
+    ok = (times >= knots[0]) & (times <= knots[-1])
+    if track.jumps.any():
+        inside = np.concatenate([[False], track.jumps[:-1] & track.jumps[1:], [False]])
+        at_start, at_end = s == 0.0, s == 1.0
+        ok &= ~(np.take(track.jumps, segment) & ~at_start & ~at_end)
+        ok &= ~(at_start & np.take(inside, segment)) & ~(at_end & np.take(inside, segment + 1))
+    # Rotation and translation together, per segment first (few), then gathered per beam (np.take: several
+    # times faster than fancy indexing).
+    samples = np.concatenate([track.rotations, track.translations], axis=1)
+    blended = np.take(samples, segment, axis=0)
+    blended += s[:, None] * np.take(np.diff(samples, axis=0), segment, axis=0)
+    rotations, translations = blended[:, :4], blended[:, 4:]
+    rotations /= np.sqrt(np.einsum("ij,ij->i", rotations, rotations))[:, None]
+    if not ok.all():
+        rotations[~ok], translations[~ok] = IDENTITY, 0.0
+    return Poses(rotations, translations, ok)
 
 
 def make_tf_poses(fixed_frame, cache_time, max_gap=DEFAULT_MAX_GAP):

@@ -1,5 +1,5 @@
-"""A robot driving while the rig sweeps, for the tests: TF odom -> base_link (moving, 50 Hz) and base_link ->
-sweep_base (static), with an analytic truth.
+"""Helpers of the moving-robot tests (no tests here): a robot driving while the rig sweeps: TF odom -> base_link
+(moving, 50 Hz) and base_link -> sweep_base (static), with an analytic truth.
 
 The scans stay those of the standing wall recording (bagtools: the wall x = WALL_X in sweep_base), so a point
 moved into odom by the pose at its beam time and moved back by the true pose at that time lies on the wall
@@ -7,7 +7,7 @@ again: any pose from the wrong time, an extrapolated one or one interpolated acr
 shows as points off the wall. (Accuracy against a scene for a moving rig is the simulator's job.)
 
 Run as a script it is a TF publisher on the ROS clock (a TransformBroadcaster and a StaticTransformBroadcaster):
-``python3 test/motiontools.py --late 0.1 --start 3 --hole 9 12 --reset 16`` (seconds after bagtools.T0).
+``python3 test/test_motion_support.py --late 0.1 --start 3 --hole 9 12 --reset 16`` (s after bagtools.T0).
 """
 import argparse
 import math
@@ -102,7 +102,7 @@ def publish(argv=None):
     parser.add_argument("--reset", type=float)
     import rospy
     import tf2_ros
-    args = parser.parse_args(rospy.myargv(sys.argv if argv is None else ["motiontools"] + list(argv))[1:])
+    args = parser.parse_args(rospy.myargv(sys.argv if argv is None else ["test_motion_support"] + list(argv))[1:])
     rospy.init_node("odometry")
     static = tf2_ros.StaticTransformBroadcaster()
     static.sendTransform(transform_msg("base_link", "sweep_base", bagtools.T0, *SWEEP_ON_BASE))
