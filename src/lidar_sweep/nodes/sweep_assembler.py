@@ -55,7 +55,6 @@ from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
 
 # Per-message timings kept for diagnostics (and the bench).
 TIMING_WINDOW = 200
-TF_POLL_PERIOD = 0.02       # s (wall) between checks whether TF now covers held scans
 NO_TF_WARN_SECONDS = 5.0    # s (wall) the diagnostics stay WARN after beams were last dropped for want of TF
 
 
@@ -131,6 +130,7 @@ class SweepAssemblerNode:
         self.frame_id = config["frame_id"]
         self.laser_frame = params.laser_frame
         self.to_radians = math.pi / 180.0 if config["angle_units"] == "deg" else 1.0
+        self.assembler = None
         motion = self._setup_motion()
         self.rolling = (RollingWindow(params.rolling_window, self.fixed_frame or self.frame_id)
                         if params.rolling_window > 0 else None)
@@ -167,8 +167,6 @@ class SweepAssemblerNode:
                                           tcp_nodelay=True)
         self.scan_sub = rospy.Subscriber("scan", numpy_msg(LaserScan), self.on_scan, queue_size=50,
                                          buff_size=1 << 20, tcp_nodelay=True)
-        if self.poses is not None:
-            threading.Thread(target=self._watch_tf, name="tf_watch", daemon=True).start()
 
     # --- input -------------------------------------------------------------------------------------------
     def on_angle(self, msg):
@@ -349,32 +347,27 @@ class SweepAssemblerNode:
             return {}
         from lidar_sweep.nodes.tf_poses import make_tf_poses
         # The cache outlasts a pass: a pass held open up to max_pass_time may still need its first poses.
-        self.poses = make_tf_poses(self.fixed_frame, max(60.0, 2.0 * self.params.max_pass_time))
+        self.poses = make_tf_poses(self.fixed_frame, max(60.0, 2.0 * self.params.max_pass_time),
+                                   on_tf=self._on_tf)
         return {"poses": self.poses, "pose_wait": self.params.tf_timeout}
 
     def _note_pose_coverage(self):
         if self.poses is not None:
             self.posed_at_process = self.poses.covered_until(self.frame_id)
 
-    def _watch_tf(self):
-        """Re-process when TF has come to cover held scans (odometry arrives after the scans), so that a pass
-        is out within a poll period after TF covers its last beam, not only when the next scan comes."""
-        while not self.rospy.is_shutdown():
-            time.sleep(TF_POLL_PERIOD)
-            try:
-                with self.lock:
-                    if not self.assembler.pass_end_known:
-                        continue
-                    ends = self.assembler.held_scan_ends()
-                    if not ends.size:
-                        continue
-                    covered = self.poses.covered_until(self.frame_id)
-                    if np.any((ends > self.posed_at_process) & (ends <= covered)):
-                        self._process()
-            except Exception as error:      # never let the watcher die: the scans still drive processing
-                if self.rospy.is_shutdown():
-                    break
-                self.rospy.logwarn_throttle(10, "sweep_assembler: TF watch: %s" % error)
+    def _on_tf(self):
+        """After each /tf message: re-process when TF has come to cover held scans of a pass that can complete
+        (odometry arrives after the scans), so that its cloud goes out as soon as TF covers its last beam, not
+        only when the next scan comes."""
+        if self.assembler is None or not self.assembler.pass_end_known:   # a cheap look first, unlocked
+            return
+        with self.lock:
+            ends = self.assembler.held_scan_ends()
+            if not ends.size or not self.assembler.pass_end_known:
+                return
+            covered = self.poses.covered_until(self.frame_id)
+            if np.any((ends > self.posed_at_process) & (ends <= covered)):
+                self._process()
 
     def _check_transform_drops(self):
         from lidar_sweep.beams import NO_TRANSFORM

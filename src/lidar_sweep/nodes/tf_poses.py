@@ -240,15 +240,21 @@ def interpolate(track, times):
     return Poses(rotations, translations, ok)
 
 
-def make_tf_poses(fixed_frame, cache_time, max_gap=DEFAULT_MAX_GAP):
-    """A TfPoses on a tf2_ros.Buffer of ``cache_time`` s filled by a TransformListener, with its stamp log fed
-    by its own /tf subscriber (in a running node)."""
+def make_tf_poses(fixed_frame, cache_time, on_tf=None, max_gap=DEFAULT_MAX_GAP):
+    """A TfPoses on a tf2_ros.Buffer of ``cache_time`` s filled by a tf2_ros.TransformListener (in a running
+    node) whose /tf callback also feeds the stamp log and then calls ``on_tf()``: one callback per message
+    (rospy costs about 0.1 ms per callback), and the node learns at once that TF has come to cover held scans."""
     import tf2_ros
-    from tf2_msgs.msg import TFMessage
-    buffer = tf2_ros.Buffer(rospy.Duration(cache_time))
-    listener = tf2_ros.TransformListener(buffer)
     stamp_log = TfStampLog(keep=cache_time)
-    subscriber = rospy.Subscriber("/tf", TFMessage, stamp_log.on_tf, queue_size=None)
+
+    class Listener(tf2_ros.TransformListener):
+        def callback(self, data):
+            super().callback(data)
+            stamp_log.on_tf(data)
+            if on_tf is not None:
+                on_tf()
+
+    buffer = tf2_ros.Buffer(rospy.Duration(cache_time))
     hook = TfPoses(buffer, fixed_frame, stamp_log=stamp_log, max_gap=max_gap)
-    hook.listener, hook.subscriber = listener, subscriber     # kept alive with the hook
+    hook.listener = Listener(buffer)        # kept alive with the hook
     return hook
