@@ -33,7 +33,7 @@ frame at its own beam time, from TF (lidar_sweep.nodes.tf_poses: a tf2 buffer, a
 interpolated per beam, never extrapolated); sweep/cloud and sweep/cloud_live are then in ~target_frame (default
 the fixed frame), the rolling window is kept in the fixed frame and sweep/obstacle_scan is built from it in
 frame_id as it is at the newest time TF covers. A scan waits for its TF as for its angles; a pass is published as
-soon as TF covers its last beam (TF is watched at 50 Hz, not only when scans come).
+soon as TF covers its last beam (checked on each TF message, not only when scans come).
 """
 import math
 import sys
