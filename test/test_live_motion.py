@@ -135,9 +135,10 @@ def test_moving_robot_live_gives_the_offline_points_and_a_standing_robot_the_sam
     expected_base = offline(bag, tmp_path, "base", "--fixed-frame", "odom", "--target-frame", "base_link")
     expected_standing = offline(bag, tmp_path, "standing")
 
-    nodes = {"fixed": {"fixed_frame": "odom"}, "base": {"fixed_frame": "odom", "target_frame": "base_link"},
+    nodes = {"fixed": {"fixed_frame": "odom"},
+             "base": {"fixed_frame": "odom", "target_frame": "base_link", "rolling_window": 2.0, "live_rate": 2.0},
              "standing": {}}
-    recorder, recording = start_nodes(procs, tmp_path, nodes)
+    recorder, recording = start_nodes(procs, tmp_path, nodes, extra_topics=["/base/sweep/cloud_live"])
     play(procs, bag)
     finish(procs, recorder, nodes, scans)
 
@@ -147,6 +148,15 @@ def test_moving_robot_live_gives_the_offline_points_and_a_standing_robot_the_sam
     assert_same_passes(fixed, expected_fixed, 5e-4)
     assert {c.frame_id for c in fixed} == {"odom"}
     assert_same_passes(clouds_of(recording, "base"), expected_base, 5e-4)
+    # The rolling cloud too is in the target frame as it was at its stamp, made of points each placed at the
+    # robot's pose at its own beam time.
+    rolling = [msg_to_cloud(msg) for _, msg in read_recording(recording, "/base/sweep/cloud_live")]
+    assert len(rolling) >= 5 and {c.frame_id for c in rolling} == {"base_link"}
+    for cloud in rolling:
+        xyz, q = motion.base_in_odom([cloud.stamp])
+        base = Poses(np.tile(q, (cloud.size, 1)), np.tile(xyz, (cloud.size, 1)), np.ones(cloud.size, bool))
+        in_odom = cloud._replace(points=base.apply(cloud.points))
+        assert np.abs(motion.to_sweep_base(in_odom)[:, 0] - bagtools.WALL_X).max() < 0.01
     # A standing robot: exactly today's cloud, in sweep_base, although TF is there.
     standing = clouds_of(recording, "standing")
     assert_same_passes(standing, expected_standing, 1e-5)
