@@ -47,21 +47,28 @@ def simulated_messages(seconds=24.0):
 
 def filled_tf_buffer(scans):
     """A tf2 buffer holding odom -> base_link (test/test_motion_support: a 0.5 m circle at 0.25 m/s) at 50 Hz
-    over the scans' time and base_link -> sweep_base, as the node's listener would fill it."""
+    over the scans' time and base_link -> sweep_base, as the node's listener fills it, and the stamp log the
+    node keeps beside it."""
     import rospy
     import tf2_ros
+    from tf2_msgs.msg import TFMessage
+
+    from lidar_sweep.nodes.tf_poses import TfStampLog
 
     import test_motion_support as motion
     first = scans[0].header.stamp.to_sec() - 1.0
     last = scans[-1].header.stamp.to_sec() + 1.0
     buffer = tf2_ros.Buffer(rospy.Duration(3600), debug=False)
+    log = TfStampLog()
     stamps = first + np.arange(int((last - first) * motion.TF_RATE) + 1) / motion.TF_RATE
     xyz, q = motion.base_in_odom(stamps)
     for t, p, r in zip(stamps, xyz, q):
-        buffer.set_transform(motion.transform_msg("odom", "base_link", t, p, r), "bench")
-    buffer.set_transform_static(motion.transform_msg("base_link", "sweep_base", first,
-                                                          *motion.SWEEP_ON_BASE), "bench")
-    return buffer
+        transform = motion.transform_msg("odom", "base_link", t, p, r)
+        buffer.set_transform(transform, "bench")
+        log.on_tf(TFMessage([transform]))
+    buffer.set_transform_static(motion.transform_msg("base_link", "sweep_base", first, *motion.SWEEP_ON_BASE),
+                                "bench")
+    return buffer, log
 
 
 def bench_in_process(scans, angles, fixed_frame=""):
@@ -86,7 +93,8 @@ def bench_in_process(scans, angles, fixed_frame=""):
     hook = None
     if fixed_frame:
         from lidar_sweep.nodes.tf_poses import TfPoses
-        hook = TfPoses(filled_tf_buffer(scans), fixed_frame)
+        buffer, log = filled_tf_buffer(scans)
+        hook = TfPoses(buffer, fixed_frame, stamp_log=log)      # as the node has it
         assembler = LiveAssembler(config, poses=hook, pose_wait=0.5)
     else:
         assembler = LiveAssembler(config)

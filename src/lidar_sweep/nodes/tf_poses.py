@@ -78,13 +78,20 @@ class TfStampLog:
         return old
 
     def in_hole(self, child, times, max_gap):
-        """True for each time that lies between two samples of ``child`` more than ``max_gap`` apart."""
+        """True for each time that lies between two samples of ``child`` more than ``max_gap`` apart. Only the
+        samples around the times are looked at, and only the holes among them touch the times one by one."""
         stamps = self.stamps(child)
-        if stamps is None or stamps.size < 2:
-            return np.zeros(times.size, dtype=bool)
-        upper = np.clip(np.searchsorted(stamps, times, side="left"), 1, stamps.size - 1)
-        inside = (times > stamps[0]) & (times < stamps[-1])
-        return inside & (stamps[upper] - stamps[upper - 1] > max_gap)
+        result = np.zeros(times.size, dtype=bool)
+        if stamps is None or stamps.size < 2 or not times.size:
+            return result
+        first, last = float(times.min()), float(times.max())
+        lo = max(int(np.searchsorted(stamps, first, side="right")) - 1, 0)
+        hi = min(int(np.searchsorted(stamps, last, side="left")) + 1, stamps.size)
+        around = stamps[lo:hi]
+        holes = np.flatnonzero(np.diff(around) > max_gap)
+        for start, end in zip(around[holes], around[holes + 1]):
+            result |= (times > start) & (times < end)
+        return result
 
 
 class TfPoses:
