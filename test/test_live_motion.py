@@ -218,7 +218,7 @@ def test_tf_none_misspelt_late_stopping_and_reset_live(roscore, sim_time, procs,
     3 s, none from 9 to 12 s (stopped, then back), an odometry reset at 16 s. One node with fixed frame odom,
     one with a misspelt fixed frame."""
     bag = tmp_path / "wall.bag"
-    duration = 24.0
+    duration = 30.0      # OK again for several diagnostics after the reset
     scans = bagtools.write_wall_bag(str(bag), duration=duration, lag=LAG, scan_stamp="end")
     start, hole, reset = 3.0, (9.0, 12.0), 16.0
     nodes = {"fixed": {"fixed_frame": "odom"}, "misspelt": {"fixed_frame": "odm"}}
