@@ -149,3 +149,14 @@ def test_missing_links_name_the_frames_and_the_gap():
         store.chain("odom", "sweep_base")
     message = str(broken.value)
     assert "not connected" in message and "base_lnk" in message and "odom -> base_link" in message
+
+
+def test_no_pose_across_a_hole_in_the_tf_samples():
+    """TF that stops for more than MAX_TF_GAP (1 s) and comes back: nothing is interpolated across the hole,
+    as the live hook refuses it too (tf2 itself would interpolate)."""
+    times = np.concatenate([np.arange(0.0, 2.0, 0.02), np.arange(3.5, 5.0, 0.02)])
+    xyz = np.zeros((times.size, 3))
+    xyz[:, 0] = 0.05 * times               # slow enough that the hole is no jump
+    track = PoseTrack(times, xyz, yaw_quaternion(np.zeros(times.size)))
+    poses = track.at(np.array([1.0, 2.5, 3.0, 4.0]))
+    assert poses.ok.tolist() == [True, False, False, True]

@@ -21,6 +21,9 @@ import numpy as np
 # nothing is interpolated across it.
 MAX_LINEAR_SPEED = 10.0      # m/s
 MAX_ANGULAR_SPEED = 4.0 * math.pi   # rad/s
+# Samples of a moving link farther apart than this are a hole (TF stopped), not motion to interpolate: tf2 would
+# interpolate across any gap in its cache; the live hook (nodes/tf_poses.py) refuses it with the same limit.
+MAX_TF_GAP = 1.0             # s
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 
@@ -128,8 +131,8 @@ def constant_poses(count, rotation=IDENTITY, translation=(0.0, 0.0, 0.0)):
 
 class PoseTrack:
     """The samples of one transform over time (sorted by time; a later sample at the same time replaces the
-    earlier), interpolated between samples and never beyond them or across a jump. ``static``: one pose that
-    holds at every time (a /tf_static link).
+    earlier), interpolated between samples and never beyond them, across a jump or across a hole longer than
+    MAX_TF_GAP. ``static``: one pose that holds at every time (a /tf_static link).
 
     ``at`` is the per-beam hot path: each segment's slerp angle is worked out once here, so a query costs a
     search, two sines and a few products per beam."""
@@ -167,7 +170,8 @@ class PoseTrack:
             self._theta = np.maximum(np.arccos(dot), 1e-9)
             self._inverse_sin = 1.0 / np.sin(self._theta)
             distance = np.linalg.norm(np.diff(translations, axis=0), axis=1)
-            self.jumps = (distance > MAX_LINEAR_SPEED * dt) | (2.0 * self._theta > MAX_ANGULAR_SPEED * dt)
+            self.jumps = ((distance > MAX_LINEAR_SPEED * dt) | (2.0 * self._theta > MAX_ANGULAR_SPEED * dt)
+                          | (dt > MAX_TF_GAP))
             self._positions = np.arange(times.size, dtype=np.float64)
         else:
             self.jumps = np.zeros(0, dtype=bool)

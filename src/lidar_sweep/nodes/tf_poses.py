@@ -18,14 +18,14 @@ import numpy as np
 import rospy
 import tf2_py
 
-from lidar_sweep.poses import IDENTITY, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, Poses, PoseTrack
+from lidar_sweep.poses import IDENTITY, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, MAX_TF_GAP, Poses, PoseTrack
 
 DEFAULT_STEP = 0.05        # s between looked-up poses: within 0.5 mm of per-beam lookups at 0.5 m/s, 0.5 rad/s
 REFINE_STEP = 0.005        # s between poses looked up again in a segment fast enough to hide a jump
 # A segment of looked-up poses this much faster than a robot drives is looked up again at REFINE_STEP: a jump
 # between two TF samples shows, between looked-up poses that straddle it, as a fraction of its size.
 SUSPICIOUS = 0.2
-DEFAULT_MAX_GAP = 1.0      # s: TF samples of a moving link farther apart than this are a hole (TF stopped)
+DEFAULT_MAX_GAP = MAX_TF_GAP   # s: TF samples of a moving link farther apart than this are a hole (TF stopped)
 MERGE_EVERY = 1024         # stamps of one link collected before they are merged into its sorted array
 
 
