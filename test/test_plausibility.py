@@ -90,6 +90,26 @@ def test_offline_reader_drops_and_counts_the_same_scans(tmp_path):
     assert sum(chunk.dropped.values()) == len(HOSTILE)
 
 
+def test_offline_summary_counts_implausible_angles(tmp_path):
+    """bag_to_cloud says how many angle samples it refused and why (degrees read as radians show here)."""
+    from lidar_sweep.msg import ServoAngle
+    path = tmp_path / "wild.bag"
+
+    def wild(bag):
+        for k, value in enumerate((100.0, 1e30, -50.0)):
+            msg = ServoAngle()
+            msg.header.stamp = rospy.Time.from_sec(bagtools.T0 + 1.0 + 0.5 * k + 0.01)
+            msg.angle = value
+            bag.write("/servo/angle", msg, msg.header.stamp)
+
+    bagtools.write_wall_bag(str(path), duration=4.0, extra=wild)
+    result = subprocess.run([PY, str(REPO / "scripts" / "bag_to_cloud"), str(path), "-o", str(tmp_path / "x.ply")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, universal_newlines=True, timeout=120)
+    assert result.returncode == 0, result.stdout
+    line = next(line for line in result.stdout.splitlines() if "angle samples" in line)
+    assert "3 dropped as implausible" in line, line
+
+
 def test_angle_filter_drops_out_of_range_and_too_fast_samples_and_follows_a_real_jump():
     kept = plausibility.AngleFilter(limit=math.pi, max_speed=20.0)
     t = np.arange(0, 2.0, 0.02)

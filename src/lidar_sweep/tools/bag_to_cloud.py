@@ -314,6 +314,17 @@ def convert(args, config, progress):
     return lines + outputs.notes()
 
 
+def implausible_angles(assembler):
+    """'; N dropped as implausible (reason: n, ...)' for the angle samples the plausibility filter refused (a
+    recording in degrees read as radians shows here), else ''."""
+    dropped = assembler.angle_filter.dropped
+    total = sum(dropped.values())
+    if not total:
+        return ""
+    return "; %d dropped as implausible (%s; see angle_limit, max_servo_speed, --angle-units)" % (
+        total, format_reasons(dropped, exclude=()))
+
+
 def recording_lines(recording, angle_times, max_gap):
     """Summary lines about the recording's clocks, angle samples (``angle_times``: the chunks' arrays) and beam
     timing."""
@@ -397,8 +408,8 @@ def summary(args, config, assembler, passes, merged_points, files, angle_type, u
             if config["target_frame"] and config["target_frame"] != config["fixed_frame"] else "")
          if config["fixed_frame"] else "  motion: none (clouds in %s; --fixed-frame moves them by TF)"
          % config["frame_id"]),
-        "  angle samples: %d%s" % (angle_count, " (%d undecodable, skipped)" % skipped_angles
-                                   if skipped_angles else ""),
+        "  angle samples: %d%s%s" % (angle_count, " (%d undecodable, skipped)" % skipped_angles
+                                     if skipped_angles else "", implausible_angles(assembler)),
         "  sweeps: %d passes (%d complete between two reversals), %d reversals" % (
             len(passes), complete, len(assembler.reversals)),
         ("  points: %d in %d per-sweep files%s" % (sum(p.points for p in passes), len(passes), voxels)
