@@ -1,5 +1,7 @@
 <!-- The whole system without hardware: the live rig simulator, the assembler, RViz.
-     roslaunch lidar_sweep sim.launch [mount:=parallel] [scene:=corridor] [speed:=45] [rviz:=false] [fixed_frame:=odom] -->
+     roslaunch lidar_sweep sim.launch [mount:=parallel] [scene:=corridor] [speed:=45] [rviz:=false] [fixed_frame:=odom]
+                                      [motion:=circle|spin|stop-and-go|straight]
+     A driving robot: roslaunch lidar_sweep sim.launch motion:=circle fixed_frame:=odom -->
 <launch>
   <arg name="mount" default="perpendicular" doc="perpendicular | parallel"/>
   <arg name="scene" default="room" doc="bundled scene name (config/scenes) or a scene YAML file"/>
@@ -10,6 +12,7 @@
   <arg name="fixed_frame" default="" 
        doc="e.g. odom: every point moved by the robot's pose (TF) at its beam time, clouds in that frame (empty: off)"/>
   <arg name="rviz_fixed_frame" value="$(eval arg('fixed_frame') or 'sweep_base')" doc="RViz follows the clouds' frame"/>
+  <arg name="motion" default="none" doc="the simulated robot base: none | circle | spin | stop-and-go | straight (odometry on /tf)"/>
   <arg name="rviz" default="true"/>
 
   <node pkg="lidar_sweep" type="sweep_sim" name="sweep_sim" output="screen">
@@ -19,6 +22,7 @@
     <param name="lag" type="double" value="$(arg lag)"/>
     <param name="seed" type="int" value="$(arg seed)"/>
     <param name="scan_stamp" value="start"/>
+    <param name="motion" value="$(arg motion)"/>
   </node>
 
   <node pkg="lidar_sweep" type="sweep_assembler" name="sweep_assembler" output="screen">

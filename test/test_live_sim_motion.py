@@ -2,6 +2,7 @@
 odom -> base_link on /tf at 50 Hz, stamped late as asked, following the robot's true path; base_link -> sweep_base
 on /tf_static, latched so that a subscriber that comes late still gets it."""
 import math
+import re
 import subprocess
 
 import numpy as np
@@ -83,3 +84,45 @@ def test_a_path_out_of_the_room_is_refused_live_with_one_line(roscore):
     assert result.returncode == 2, result.stderr
     lines = [line for line in result.stderr.splitlines() if line.startswith("sweep_sim: error: ")]
     assert len(lines) == 1 and "leaves room 'walls'" in lines[0], result.stderr
+
+
+def test_a_driving_simulated_robot_gives_clouds_in_odom_at_the_noise_floor(roscore, tmp_path):
+    """The live simulator drives a circle and publishes its odometry on /tf; the assembler with
+    ~fixed_frame:=odom places every beam by its tf2 buffer. With exact odometry odom is the world: each complete
+    pass's cloud is compared with the scene itself (offline the same rig gives 7.6-8.3 mm RMS; without the
+    fixed frame hundreds of mm)."""
+    from lidar_sweep.rosmsg import msg_to_cloud
+    from lidar_sweep.scene import load_scene, surface_error
+
+    from test_live_support import assembler_argv, wait_for_scans
+    procs = Processes(tmp_path)
+    duration, speed, lag = 14.0, 60.0, 0.05
+    try:
+        node = "/drive/assembler"
+        procs.start("assembler", assembler_argv("assembler", "/drive", servo_lag=lag, scan_stamp="start",
+                                                fixed_frame="odom", publish_tf="false"))
+        recording = tmp_path / "clouds.bag"
+        recorder = procs.start("record", record_argv(recording, ["/drive/sweep/cloud", "/diagnostics"],
+                                                     "recorder_drive"))
+        wait_for(subscribed("/drive/scan", node), 30, "the assembler to subscribe", procs=procs)
+        wait_for(subscribed("/drive/sweep/cloud", "/recorder_drive"), 30, "the recorder", procs=procs)
+        sim = procs.start("sim", sim_argv("sweep_sim", "/drive", "--motion", "circle", "--duration", str(duration),
+                                          "--speed", str(speed), "--lag", str(lag), "--seed", "4"))
+        try:
+            sim.wait(duration + 60)
+        except subprocess.TimeoutExpired:
+            raise AssertionError("the simulator did not end\n" + procs.describe())
+        assert sim.returncode == 0, procs.describe()
+        published_scans = int(re.search(r"published (\d+) scans", procs.log(sim)).group(1))
+        wait_for_scans(procs, node, published_scans)
+        procs.stop(recorder)
+        messages = sorted((m for _, m in read_recording(recording, "/drive/sweep/cloud")),
+                          key=lambda m: m.header.seq)
+    finally:
+        procs.close()
+    assert len(messages) >= 4, "only %d clouds" % len(messages)
+    assert {m.header.frame_id for m in messages} == {"odom"}
+    clouds = [msg_to_cloud(m) for m in messages[1:]]          # the first pass began mid-leg
+    points = np.concatenate([c.points for c in clouds])
+    error = surface_error(load_scene("room"), points)
+    assert 1000 * error["rms"] < 12.0 and 1000 * error["p95"] < 25.0, error
