@@ -36,8 +36,10 @@ def build_parser():
         description="Turn a recording of a servo-swept 2D LiDAR (LaserScan + servo angle) into a 3D point "
                     "cloud: one merged PLY/PCD file, or one file per sweep pass.",
         epilog="Student-project recordings (servo angle as std_msgs/UInt16 degrees 0-180 with 90 at the "
-               "centre, scans stamped at the end of each revolution by the manufacturer's driver): "
-               "--angle-units deg --scan-stamp end --servo-zero -90. Outputs are written under temporary names, "
+               "centre, scans from the manufacturer's driver: listed against the turn, stamped at its end): "
+               "--beam-order reverse --scan-stamp end --angle-units deg --servo-zero -90 (sweep_sim --format "
+               "student lists beams in time order: leave --beam-order out for those). Other drivers' layouts: "
+               "see the README's table. Outputs are written under temporary names, "
                "checked and renamed into place at the end: a failure or an interrupt leaves none behind; an "
                "output may not be an input or another output; existing files are replaced (the summary says "
                "so). Exit status: 0 success, 2 bad arguments, unreadable input or an output that cannot be "
