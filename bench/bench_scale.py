@@ -18,7 +18,7 @@ import numpy as np
 import rosbag
 import yaml
 
-from lidar_sweep import bagread
+from lidar_sweep import bagread, filters
 from lidar_sweep import config as configuration
 from lidar_sweep.filters import VoxelGrid
 from lidar_sweep.tools import bag_to_cloud, sweep_sim
@@ -80,12 +80,12 @@ def convert(path, config_path, out, *extra):
 
 def growing_map_convert(*args):
     """bag_to_cloud --voxel with GrowingMapVoxelGrid in place of VoxelGrid (in this process)."""
-    original = bag_to_cloud.VoxelGrid
-    bag_to_cloud.VoxelGrid = GrowingMapVoxelGrid
+    original = filters.VoxelGrid          # bag_to_cloud's Outputs takes it from lidar_sweep.filters when it runs
+    filters.VoxelGrid = GrowingMapVoxelGrid
     try:
         convert(*args)
     finally:
-        bag_to_cloud.VoxelGrid = original
+        filters.VoxelGrid = original
 
 
 def prefetched_chunks(chunks, depth=2):

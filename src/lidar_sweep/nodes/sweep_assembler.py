@@ -13,7 +13,8 @@ into the node's namespace) and, for the node only:
 
   ~rolling_window (s, 0 = off)   publish the points of the last this many seconds on sweep/cloud_live
   ~live_rate (Hz, 5)             how often the rolling cloud (and the obstacle scan from it) is published
-  ~obstacle_bins (360)           beams of sweep/obstacle_scan over the full circle
+  ~obstacle_bins (720)           beams of sweep/obstacle_scan over the full circle (0.5°: a coarser bin puts
+                                 a far obstacle off by its width, 26 mm at 3 m for 1°)
   ~obstacle_empty ("nan")        range of a bearing without a point in the band: nan (unknown) or inf (free)
   ~publish_tf (true)             broadcast sweep base -> laser frame from the servo angle
   ~laser_frame ("laser")         child frame of that transform until a scan names its own frame
@@ -101,7 +102,7 @@ class NodeParams:
             return float(value)
         self.rolling_window = number("rolling_window", 0.0, 0.0)
         self.live_rate = number("live_rate", 5.0, 0.01)
-        self.obstacle_bins = int(number("obstacle_bins", 360, 1))
+        self.obstacle_bins = int(number("obstacle_bins", 720, 1))
         self.obstacle_empty = str(get("~obstacle_empty", "nan"))
         if self.obstacle_empty not in ("nan", "inf"):
             raise configuration.ConfigError("~obstacle_empty must be nan or inf, not %r" % (self.obstacle_empty,))
