@@ -8,9 +8,9 @@
    share (from /proc) and the latency from each pass's last beam to its cloud being published (the node's own
    measure) and received by a subscriber (rosbag record's receive time).
 3. With ~fixed_frame odom (a robot driving a circle; TF odom -> base_link at 50 Hz, 20 ms late, from a
-   TransformBroadcaster): the per-scan time in process beside the one without (the node's tf2 hook on a
-   filled tf2 buffer), the node's CPU share at 10 Hz, and the latency from TF covering a pass's last beam (the
-   first /tf message stamped at or after it, as received) to the pass's cloud received.
+   TransformBroadcaster): the per-scan time in process beside the one without (the node's pose hook filled with
+   the same serialised TF messages), the node's CPU share at 10 Hz, and the latency from TF covering a pass's
+   last beam (the first /tf message stamped at or after it, as received) to the pass's cloud received.
 
 Run: make bench (or, in the ROS environment, python3 bench/bench_live.py). Exits 0; prints a table.
 """
@@ -45,30 +45,32 @@ def simulated_messages(seconds=24.0):
     return scans, list(zip(stamps.tolist(), angles.tolist()))
 
 
-def filled_tf_buffer(scans):
-    """A tf2 buffer holding odom -> base_link (test/test_motion_support: a 0.5 m circle at 0.25 m/s) at 50 Hz
-    over the scans' time and base_link -> sweep_base, as the node's listener fills it, and the stamp log the
-    node keeps beside it."""
-    import rospy
-    import tf2_ros
+def filled_tf_hook(scans):
+    """The node's pose hook (a LivePoses) holding odom -> base_link (test/test_motion_support: a 0.5 m circle at
+    0.25 m/s) at 50 Hz over the scans' time and base_link -> sweep_base, each as a serialised TFMessage as its
+    /tf and /tf_static subscribers receive them."""
     from tf2_msgs.msg import TFMessage
 
-    from lidar_sweep.nodes.tf_poses import TfStampLog
+    from lidar_sweep.nodes.tf_poses import LivePoses
+    from lidar_sweep.poses import TransformStore
 
     import test_motion_support as motion
+
+    def serialised(transform):
+        buffer = io.BytesIO()
+        TFMessage([transform]).serialize(buffer)
+        return buffer.getvalue()
+
     first = scans[0].header.stamp.to_sec() - 1.0
     last = scans[-1].header.stamp.to_sec() + 1.0
-    buffer = tf2_ros.Buffer(rospy.Duration(3600), debug=False)
-    log = TfStampLog()
+    hook = LivePoses(TransformStore(keep=60.0), "odom")
+    hook.add_message(serialised(motion.transform_msg("base_link", "sweep_base", first, *motion.SWEEP_ON_BASE)),
+                     static=True)
     stamps = first + np.arange(int((last - first) * motion.TF_RATE) + 1) / motion.TF_RATE
     xyz, q = motion.base_in_odom(stamps)
     for t, p, r in zip(stamps, xyz, q):
-        transform = motion.transform_msg("odom", "base_link", t, p, r)
-        buffer.set_transform(transform, "bench")
-        log.on_tf(TFMessage([transform]))
-    buffer.set_transform_static(motion.transform_msg("base_link", "sweep_base", first, *motion.SWEEP_ON_BASE),
-                                "bench")
-    return buffer, log
+        hook.add_message(serialised(motion.transform_msg("odom", "base_link", t, p, r)), static=False)
+    return hook
 
 
 def bench_in_process(scans, angles, fixed_frame=""):
@@ -92,9 +94,7 @@ def bench_in_process(scans, angles, fixed_frame=""):
     config = configuration.validate({"servo_lag": LAG, "scan_stamp": "start", "fixed_frame": fixed_frame})
     hook = None
     if fixed_frame:
-        from lidar_sweep.nodes.tf_poses import TfPoses
-        buffer, log = filled_tf_buffer(scans)
-        hook = TfPoses(buffer, fixed_frame, stamp_log=log)      # as the node has it
+        hook = filled_tf_hook(scans)      # as the node has it
         assembler = LiveAssembler(config, poses=hook, pose_wait=0.5)
     else:
         assembler = LiveAssembler(config)
@@ -268,7 +268,7 @@ def main():
     print("%-62s %8.2f x   (goal <= 1.5 x)" % ("per-scan time with a fixed frame / without (wall, best rounds)",
                                                np.mean(moving["scan"]) / np.mean(results["scan"])))
     print("%-62s %8.2f x" % ("the same in CPU time, median of the interleaved rounds", moving["cpu_ratio"]))
-    print("%-62s %8.1f" % ("tf2 lookups per scan", moving["lookups"] / len(scans)))
+    print("%-62s %8.2f" % ("pose queries per scan (one per batch of beams)", moving["lookups"] / len(scans)))
     print("%-62s %7.2f %%   (goal <= 5 %% of one core)" % ("sweep_assembler CPU share at 10 Hz, fixed frame",
                                                           100 * fixed["cpu"]))
     if fixed["after_tf_latency"]:
@@ -277,7 +277,7 @@ def main():
         print("%-62s %s" % ("last beam -> cloud received, fixed frame (ms) mean p95 max",
                             ms(fixed["received_latency"])))
     fd = fixed["diagnostics"]
-    for key in ("passes published", "scans dropped", "beams without transform", "TF lookups"):
+    for key in ("passes published", "scans dropped", "beams without transform", "TF lookups (pose queries)"):
         if key in fd:
             print("%-62s %8s" % ("node diagnostics (fixed frame): " + key, fd[key]))
     return 0

@@ -80,8 +80,10 @@ def start_nodes(procs, tmp_path, nodes, extra_topics=()):
 
 
 def play(procs, bag, rate=2):
-    proc = procs.start("player", ["rosbag", "play", "--clock", "-q", "--wait-for-subscribers", "-r", str(rate),
-                                  str(bag), "__name:=player"])
+    # -d 2: every node's connection is up before the first message (--wait-for-subscribers waits for one
+    # subscriber a topic, and a node that connects a moment later would miss the first scans).
+    proc = procs.start("player", ["rosbag", "play", "--clock", "-q", "--wait-for-subscribers", "-d", "2", "-r",
+                                  str(rate), str(bag), "__name:=player"])
     try:
         assert proc.wait(180) == 0, procs.describe()
     except subprocess.TimeoutExpired:
@@ -174,12 +176,13 @@ def test_moving_robot_live_gives_the_offline_points_and_a_standing_robot_the_sam
         assert int(diagnostics.get("beams without transform", 0)) == 0, (name, diagnostics)
     diagnostics = diagnostics_values(recording, "/fixed/assembler")
     assert diagnostics["fixed frame"] == "odom" and diagnostics["cloud frame"] == "odom"
-    # A few lookups per scan, never one per beam.
-    assert int(diagnostics["TF lookups"]) < 10 * scans
+    # One pose query per batch of beams, never one per beam; every odometry transform received and kept.
+    assert int(diagnostics["TF lookups (pose queries)"]) < scans
+    assert int(diagnostics["TF transforms received"]) > 0
 
     # The obstacle scan: in sweep_base as it is at the scan's stamp, from the newest pass kept in odom.
     config = configuration.validate({})
-    geometry = ObstacleScanGeometry.full_circle(360, config["range_min"], config["range_max"])
+    geometry = ObstacleScanGeometry.full_circle(720, config["range_min"], config["range_max"])   # the default bins
     obstacle = [msg for _, msg in obstacle_scans_of(recording, "fixed")]
     assert len(obstacle) == len(fixed) and {m.header.frame_id for m in obstacle} == {"sweep_base"}
     same_bins, differences = [], []

@@ -62,8 +62,8 @@ def run_nodes(procs, tmp_path, bag, namespace, nodes, scans, rate=RATE):
         node = "%s/%s" % (namespace, name)
         wait_for(subscribed("%s/scan" % namespace, node), 30, "%s to subscribe" % node, procs=procs)
         wait_for(subscribed("%s/servo/angle" % namespace, node), 30, "%s to subscribe" % node, procs=procs)
-    player = procs.start("player", ["rosbag", "play", "--clock", "-q", "--wait-for-subscribers", "-r", str(rate),
-                                    str(bag), "/scan:=%s/scan" % namespace,
+    player = procs.start("player", ["rosbag", "play", "--clock", "-q", "--wait-for-subscribers", "-d", "2",
+                                    "-r", str(rate), str(bag), "/scan:=%s/scan" % namespace,
                                     "/servo/angle:=%s/servo/angle" % namespace])
     try:
         assert player.wait(120) == 0, procs.describe()

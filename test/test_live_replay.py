@@ -50,8 +50,8 @@ def procs(tmp_path):
 
 def play(procs, bag, namespace, name, *extra):
     """rosbag play --clock of ``bag`` into ``namespace``, to the end; returns its exit status."""
-    proc = procs.start(name, ["rosbag", "play", "--clock", "-q", "--wait-for-subscribers", "-r", "2", str(bag),
-                              "__name:=%s" % name,
+    proc = procs.start(name, ["rosbag", "play", "--clock", "-q", "--wait-for-subscribers", "-d", "2", "-r", "2",
+                              str(bag), "__name:=%s" % name,
                               "/scan:=%s/scan" % namespace, "/servo/angle:=%s/servo/angle" % namespace] + list(extra))
     try:
         return proc.wait(120)

@@ -40,7 +40,7 @@ def live_run(roscore, tmp_path_factory):
     try:
         node = "/sim/assembler"
         procs.start("assembler", assembler_argv("assembler", "/sim", servo_lag=LAG, scan_stamp="start",
-                                                rolling_window=2.0, live_rate=4.0))
+                                                rolling_window=2.0, live_rate=4.0, obstacle_bins=360))
         recording = tmp / "recorded.bag"
         recorder = procs.start("record", record_argv(recording, [
             "/sim/sweep/cloud", "/sim/sweep/cloud_live", "/sim/sweep/obstacle_scan", "/tf", "/diagnostics"],

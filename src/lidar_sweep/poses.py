@@ -207,7 +207,8 @@ class PoseTrack:
         lower = np.minimum(position.astype(np.int64), self.size - 2)
         s = position - lower
         if self.jumps.any():
-            ok &= ~self.jumps[lower]
+            # Inside a jump there is no pose; at a sample itself (either end of the segment) there is.
+            ok &= ~(self.jumps[lower] & (s > 0.0) & (s < 1.0))
         theta, inverse_sin = self._theta[lower], self._inverse_sin[lower]
         w0 = np.sin((1.0 - s) * theta) * inverse_sin
         w1 = np.sin(s * theta) * inverse_sin
@@ -228,25 +229,42 @@ class PoseTrack:
 # --- a recording's TF tree -----------------------------------------------------------------------------------
 class TransformStore:
     """Every link of a TF tree, each a PoseTrack (moving, /tf) or one fixed pose (/tf_static). Samples are added
-    in any order; the tracks are built once on first use.
+    in any order (a recording read once, or a live /tf subscription); the tracks are built on first use after
+    a change. ``keep`` (s, live): samples older than this behind each link's newest are let go.
 
-    ``track(target, source)`` composes a chain once for the whole recording: at every sample time of any
-    moving link on it (the knots), each link is interpolated and the chain composed exactly, as tf2 does;
-    between knots the composed pose is interpolated again (slerp is invariant under the static links'
-    rotations, so only a static lever arm on a turning link makes it differ from tf2's per-link result, by
-    r·θ²/8: micrometres at TF rates)."""
+    ``track(target, source)`` composes a chain once over all its samples: at every sample time of any moving
+    link on it (the knots), each link is interpolated and the chain composed exactly, as tf2 does; between
+    knots the composed pose is interpolated again (slerp is invariant under the static links' rotations, so
+    only a static lever arm on a turning link makes it differ from tf2's per-link result, by r·θ²/8:
+    micrometres at TF rates)."""
 
-    def __init__(self):
-        self._samples = {}      # (parent, child) -> [(times, translations, rotations, static), ...]
+    def __init__(self, keep=None):
+        self.keep = keep
+        self.clear()
+
+    def clear(self):
+        self._samples = {}      # (parent, child) -> [(times, translations, rotations), ...]
+        self._static = set()    # links sent on /tf_static (static, even if also sent on /tf)
+        self._parent = {}       # child -> parent: a frame has one parent in a TF tree (the latest wins)
+        self._newest = {}       # link -> newest sample time
         self._tracks = None
         self._chains = {}
 
     def add(self, parent, child, times, translations, rotations, static=False):
         """Samples of the transform parent → child (p_parent = R·p_child + t), quaternions x, y, z, w."""
         parent, child = parent.lstrip("/"), child.lstrip("/")
-        self._samples.setdefault((parent, child), []).append(
-            (np.asarray(times, dtype=np.float64).reshape(-1), np.asarray(translations, dtype=np.float64),
-             np.asarray(rotations, dtype=np.float64), bool(static)))
+        link = (parent, child)
+        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        if not times.size:
+            return
+        self._samples.setdefault(link, []).append(
+            (times, np.asarray(translations, dtype=np.float64).reshape(-1, 3),
+             np.asarray(rotations, dtype=np.float64).reshape(-1, 4)))
+        if static:
+            self._static.add(link)
+        if self._parent.get(child) != parent:
+            self._parent[child] = parent
+        self._newest[link] = max(self._newest.get(link, -math.inf), float(times.max()))
         self._tracks = None
         self._chains = {}
 
@@ -254,15 +272,15 @@ class TransformStore:
         if self._tracks is None:
             self._tracks = {}
             for link, parts in self._samples.items():
-                # A link sent on /tf_static is static, even if it was also sent on /tf.
-                static = any(p[3] for p in parts)
-                parts = [p for p in parts if p[3]] if static else parts
-                self._tracks[link] = PoseTrack(np.concatenate([p[0] for p in parts]),
-                                               np.concatenate([np.reshape(p[1], (-1, 3)) for p in parts]),
-                                               np.concatenate([np.reshape(p[2], (-1, 4)) for p in parts]),
-                                               static=static)
-            # The parent of each child: a frame has one parent in a TF tree (a later definition wins).
-            self._parent = {child: parent for parent, child in self._tracks}
+                static = link in self._static
+                times = np.concatenate([p[0] for p in parts])
+                translations = np.concatenate([p[1] for p in parts])
+                rotations = np.concatenate([p[2] for p in parts])
+                if self.keep is not None and not static:
+                    recent = times >= self._newest[link] - self.keep
+                    times, translations, rotations = times[recent], translations[recent], rotations[recent]
+                self._samples[link] = [(times, translations, rotations)]     # compacted
+                self._tracks[link] = PoseTrack(times, translations, rotations, static=static)
         return self._tracks
 
     @property
@@ -291,7 +309,6 @@ class TransformStore:
     def chain(self, target, source):
         """The links from ``source`` up to the common ancestor and from ``target`` up to it: (up, down) lists
         of (parent, child). Raises PoseError naming what is missing."""
-        self._build()
         target, source = target.lstrip("/"), source.lstrip("/")
         frames = self.frames()
         if self.empty:
@@ -324,6 +341,7 @@ class TransformStore:
         key = (target.lstrip("/"), source.lstrip("/"))
         if key not in self._chains:
             up_links, down_links = self.chain(target, source)
+            self._build()
             links = up_links + down_links
             moving = [self._tracks[link] for link in links if not self._tracks[link].static]
             knots = (np.unique(np.concatenate([track.times for track in moving])) if moving
@@ -343,6 +361,13 @@ class TransformStore:
         track = self.track(target, source)
         return track.start, track.end
 
+    def newest(self, target, source):
+        """The newest time with a pose of ``source`` in ``target`` (+inf for static links only), from the links'
+        newest samples alone: cheap enough to ask after every /tf message."""
+        up_links, down_links = self.chain(target, source)
+        moving = [self._newest[link] for link in up_links + down_links if link not in self._static]
+        return min(moving) if moving else math.inf
+
 
 class FixedFramePoses:
     """The assembler's pose hook for a recording: poses of a frame in ``fixed_frame`` from a TransformStore."""
@@ -359,4 +384,4 @@ class FixedFramePoses:
         return self.store.lookup(self.fixed_frame, frame, times)
 
     def covered_until(self, frame):
-        return self.store.coverage(self.fixed_frame, frame)[1]
+        return self.store.newest(self.fixed_frame, frame)

@@ -32,10 +32,11 @@ into the node's namespace) and, for the node only:
                                  last beam before its beams without a pose are dropped ("no transform")
 
 With ~fixed_frame (a configuration key, e.g. odom) every point is moved by the pose of frame_id in the fixed
-frame at its own beam time, from TF (lidar_sweep.nodes.tf_poses: a tf2 buffer, a few lookups per scan
-interpolated per beam, never extrapolated); sweep/cloud and sweep/cloud_live are then in ~target_frame (default
-the fixed frame), the rolling window is kept in the fixed frame and sweep/obstacle_scan is built from it in
-frame_id as it is at the newest time TF covers. A scan waits for its TF as for its angles; a pass is published as
+frame at its own beam time, from TF (lidar_sweep.nodes.tf_poses: /tf and /tf_static kept in the
+TransformStore that bag_to_cloud fills from a recording, interpolated per beam, never extrapolated);
+sweep/cloud and sweep/cloud_live are then in ~target_frame (default the fixed frame), the rolling window is
+kept in the fixed frame and sweep/obstacle_scan is built from it in frame_id as it is at the newest time TF
+covers. A scan waits for its TF as for its angles; a pass is published as
 soon as TF covers its last beam (checked on each TF message, not only when scans come).
 """
 import math
@@ -355,8 +356,8 @@ class SweepAssemblerNode:
 
     # --- motion: a fixed frame ---------------------------------------------------------------------------
     def _setup_motion(self):
-        """The pose hook (a tf2 buffer and listener) when ~fixed_frame is set; the assembler's keyword
-        arguments for it."""
+        """The pose hook (a TransformStore fed by /tf and /tf_static) when ~fixed_frame is set; the
+        assembler's keyword arguments for it."""
         self.fixed_frame = self.config["fixed_frame"]
         self.cloud_frame = self.config["target_frame"] or self.fixed_frame or self.frame_id
         self.poses = None
@@ -368,8 +369,8 @@ class SweepAssemblerNode:
             return {}
         from lidar_sweep.nodes.tf_poses import make_tf_poses
         # The cache outlasts a pass: a pass held open up to max_pass_time may still need its first poses.
-        self.poses = make_tf_poses(self.fixed_frame, max(60.0, 2.0 * self.params.max_pass_time),
-                                   on_tf=self._on_tf)
+        self.poses = make_tf_poses(self.fixed_frame, max(60.0, 2.0 * self.params.max_pass_time), self.lock,
+                                   on_tf=self._on_tf, own_name=self.rospy.get_name())
         return {"poses": self.poses, "pose_wait": self.params.tf_timeout}
 
     def _note_pose_coverage(self):
@@ -424,9 +425,7 @@ class SweepAssemblerNode:
 
     def _clear_motion(self):
         """Time jumped back: TF of the old timeline must not place scans of the new one."""
-        self.poses.buffer.clear()
-        if self.poses.stamp_log is not None:
-            self.poses.stamp_log.clear()
+        self.poses.clear()
         self.posed_at_process = -math.inf
 
     def _motion_status(self, level, message, now):
@@ -445,7 +444,8 @@ class SweepAssemblerNode:
         newest = self.assembler.newest_scan_end
         stat.add("TF behind newest scan (s)", "%.3f" % (newest - covered) if math.isfinite(newest) and
                  math.isfinite(covered) else ("none" if covered == -math.inf else "static"))
-        stat.add("TF lookups", str(self.poses.lookups))
+        stat.add("TF lookups (pose queries)", str(self.poses.lookups))
+        stat.add("TF transforms received", str(self.poses.transforms))
         stat.add("obstacle scans skipped without TF", str(self.obstacle_scans_without_tf))
         if self.poses.last_error:
             stat.add("last TF error", self.poses.last_error)
