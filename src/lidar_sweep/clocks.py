@@ -177,3 +177,51 @@ def format_offset(seconds):
     if abs(seconds) >= 1:
         return "%+.3f s" % seconds
     return "%+.1f ms" % (1e3 * seconds)
+
+
+class LiveStamps:
+    """The live node's ``stamps`` mode, topic by topic: the header stamp as it is, or mapped onto the node's
+    receive clock (ROS time at arrival) by the topic's ReceiveClock. ``auto`` decides per topic from the median
+    (receive − stamp) of its first ``decide_after`` messages, once: one wild stamp (a stranger's zero) cannot
+    switch a topic's clock. A stamp of zero is passed on as it is, for the node's stamp check to drop."""
+
+    def __init__(self, mode, decide_after=10):
+        if mode not in STAMPS_MODES:
+            raise ValueError("stamps must be one of %s, not %r" % ("|".join(STAMPS_MODES), mode))
+        self.mode = mode
+        self.decide_after = int(decide_after)
+        self._clocks = {}
+        self._delays = {}
+        self.receive = {}          # topic -> True (mapped), False (header); decided topics only
+
+    def map(self, topic, stamp, received, latest=0.0):
+        """The stamp to use for a message stamped ``stamp`` received at ``received``; ``latest``: how far after
+        its stamp the message's latest measurement lies (a scan's last beam), so that the envelope sees the
+        transport delay alone."""
+        if self.mode == "header" or stamp == 0.0:
+            return stamp
+        measured = stamp + latest
+        clock = self._clocks.setdefault(topic, ReceiveClock())
+        clock.add([measured], [received])
+        use = self.receive.get(topic)
+        if use is None:
+            if self.mode == "receive":
+                use = True
+            else:
+                delays = self._delays.setdefault(topic, [])
+                delays.append(received - measured)
+                if len(delays) < self.decide_after:
+                    return stamp
+                use = not abs(float(np.median(delays))) <= DIFFERENT_CLOCK
+                del self._delays[topic]
+            self.receive[topic] = use
+        if not use:
+            return stamp
+        return float(clock.map(np.array([measured]))[0]) - latest
+
+    def describe(self):
+        if self.mode == "header":
+            return "header stamps (~stamps header)"
+        mapped = sorted(t for t, use in self.receive.items() if use)
+        return ("mapped onto the receive clock: %s" % ", ".join(mapped) if mapped else
+                "header stamps (~stamps %s%s)" % (self.mode, "" if self.receive else ", deciding"))

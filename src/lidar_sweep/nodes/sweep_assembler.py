@@ -47,6 +47,7 @@ import time
 import numpy as np
 
 from lidar_sweep import config as configuration
+from lidar_sweep.clocks import LiveStamps
 from lidar_sweep.live import (
     DEFAULT_PROCESS_PERIOD,
     JumpDetector,
@@ -145,6 +146,7 @@ class SweepAssemblerNode:
         self.obstacle_geometry = ObstacleScanGeometry.full_circle(params.obstacle_bins, config["range_min"],
                                                                   config["range_max"])
         self.jumps = JumpDetector(params.jump_threshold)
+        self.stamps = LiveStamps(config["stamps"])
         self.scan_rate, self.angle_rate = RateMeter(), RateMeter(250)
         self.scan_seconds = []       # per-scan processing time (s), newest TIMING_WINDOW
         self.pass_seconds = []       # per-pass publishing time (s)
@@ -181,6 +183,7 @@ class SweepAssemblerNode:
         with self.lock:
             now = time.monotonic()
             self.angle_rate.tick(now)
+            stamp = self.stamps.map("servo/angle", stamp, self.rospy.get_time())
             self._admit("servo/angle", stamp, (stamp, angle), now)
 
     def on_scan(self, msg):
@@ -188,9 +191,23 @@ class SweepAssemblerNode:
         with self.lock:
             now = time.monotonic()
             self.scan_rate.tick(now)
-            published = self._admit("scan", msg.header.stamp.to_sec(), msg, now)
+            stamp = msg.header.stamp.to_sec()
+            if self.stamps.mode != "header":
+                mapped = self.stamps.map("scan", stamp, self.rospy.get_time(), self._latest_after_stamp(msg))
+                if mapped != stamp:
+                    from lidar_sweep.rosmsg import to_ros_time
+                    msg.header.stamp, stamp = to_ros_time(mapped), mapped
+            published = self._admit("scan", stamp, msg, now)
             elapsed = time.perf_counter() - started - published
             _keep(self.scan_seconds, elapsed)
+
+    def _latest_after_stamp(self, msg):
+        """How long after its stamp a scan's latest beam was measured (the envelope of ~stamps receive must see
+        the transport delay alone): its duration for a start stamp, nothing for an end stamp."""
+        if self.config["scan_stamp"] == "end":
+            return 0.0
+        duration = msg.scan_time if msg.scan_time > 0 else max(len(msg.ranges) - 1, 0) * abs(msg.time_increment)
+        return float(duration) if math.isfinite(duration) else 0.0
 
     def _admit(self, topic, stamp, item, now):
         """Through the stamp check (lidar_sweep.live.JumpDetector): clear the state on a believed time jump,
@@ -340,6 +357,7 @@ class SweepAssemblerNode:
 
     def _time_jump(self, topic, stamp):
         self.time_jumps += 1
+        self.stamps = LiveStamps(self.config["stamps"])     # the clocks' offsets belong to the old timeline
         self.rospy.logwarn("time jumped backwards or ahead (%s; at a %s stamped %.3f): clearing the sweep state "
                            "and going on", self.jumps.last_jump, topic, stamp)
         self.assembler.reset()
@@ -503,6 +521,7 @@ class SweepAssemblerNode:
             stat.add("scans waiting for angles", str(self.assembler.pending_scans))
             stat.add("passes published", str(self.passes_published))
             stat.add("time jumps", str(self.time_jumps))
+            stat.add("stamps", self.stamps.describe())
             stamp_drops = self.jumps.dropped
             stat.add("messages dropped for their stamps", str(sum(stamp_drops.values())))
             for reason, count in sorted(stamp_drops.items()):
