@@ -71,7 +71,7 @@ def test_auto_maps_a_device_clock_onto_the_receive_clock_live(device_clock_run):
     # The same rig offline converts at the sensor's floor (8.0 mm RMS); 1.5x that live.
     assert 1000 * error["rms"] < 12.0, error
     diagnostics = diagnostics_values(recording, "/auto/assembler")
-    assert "mapped onto the receive clock: scan" in diagnostics["stamps"], diagnostics
+    assert "mapped onto the receive clock (~stamps auto; different clocks" in diagnostics["stamps"], diagnostics
 
 
 def test_header_stamps_from_another_clock_meet_no_angle(device_clock_run):

@@ -180,19 +180,27 @@ def format_offset(seconds):
 
 
 class LiveStamps:
-    """The live node's ``stamps`` mode, topic by topic: the header stamp as it is, or mapped onto the node's
-    receive clock (ROS time at arrival) by the topic's ReceiveClock. ``auto`` decides per topic from the median
-    (receive − stamp) of its first ``decide_after`` messages, once: one wild stamp (a stranger's zero) cannot
-    switch a topic's clock. A stamp of zero is passed on as it is, for the node's stamp check to drop."""
+    """The live node's ``stamps`` mode: every topic's header stamps as they are, or mapped onto the node's receive
+    clock (ROS time at arrival), each by its own ReceiveClock.
 
-    def __init__(self, mode, decide_after=10):
+    ``auto`` maps when the topics' stamps plainly come from different clocks (DESIGN.md, Timing): once each of
+    ``topics`` has ``decide_after`` messages in a row whose delays (receive − stamp) agree within ``spread`` s (a
+    clock, not a stranger's scattered stamps), it compares the topics' delays: apart by more than
+    DIFFERENT_CLOCK s, every topic is mapped from then on; otherwise the stamps stay as they are. A timeline that
+    is merely shifted for all topics alike (a simulator started in the past, a replay) is one clock. Until the
+    decision the stamps pass as they are, and a stamp of zero always does, for the node's stamp check."""
+
+    def __init__(self, mode, topics=("scan", "servo/angle"), decide_after=20, spread=0.5):
         if mode not in STAMPS_MODES:
             raise ValueError("stamps must be one of %s, not %r" % ("|".join(STAMPS_MODES), mode))
         self.mode = mode
+        self.topics = tuple(topics)
         self.decide_after = int(decide_after)
+        self.spread = float(spread)
         self._clocks = {}
-        self._delays = {}
-        self.receive = {}          # topic -> True (mapped), False (header); decided topics only
+        self._delays = {topic: [] for topic in self.topics}
+        self.mapping = True if mode == "receive" else (False if mode == "header" else None)
+        self.reason = ""
 
     def map(self, topic, stamp, received, latest=0.0):
         """The stamp to use for a message stamped ``stamp`` received at ``received``; ``latest``: how far after
@@ -203,25 +211,33 @@ class LiveStamps:
         measured = stamp + latest
         clock = self._clocks.setdefault(topic, ReceiveClock())
         clock.add([measured], [received])
-        use = self.receive.get(topic)
-        if use is None:
-            if self.mode == "receive":
-                use = True
-            else:
-                delays = self._delays.setdefault(topic, [])
-                delays.append(received - measured)
-                if len(delays) < self.decide_after:
-                    return stamp
-                use = not abs(float(np.median(delays))) <= DIFFERENT_CLOCK
-                del self._delays[topic]
-            self.receive[topic] = use
-        if not use:
+        if self.mapping is None:
+            self._decide(topic, received - measured)
+        if not self.mapping:
             return stamp
         return float(clock.map(np.array([measured]))[0]) - latest
 
+    def _decide(self, topic, delay):
+        delays = self._delays.setdefault(topic, [])
+        delays.append(delay)
+        if len(delays) > self.decide_after:
+            del delays[0]
+        medians = {}
+        for name in self.topics:
+            window = self._delays.get(name, [])
+            if len(window) < self.decide_after:
+                return
+            median = float(np.median(window))
+            if max(abs(d - median) for d in window) > self.spread:
+                return           # not one clock yet (scattered stamps): wait
+            medians[name] = median
+        self.mapping = max(medians.values()) - min(medians.values()) > DIFFERENT_CLOCK
+        self.reason = ", ".join("%s %s" % (name, format_offset(value)) for name, value in sorted(medians.items()))
+
     def describe(self):
-        if self.mode == "header":
-            return "header stamps (~stamps header)"
-        mapped = sorted(t for t, use in self.receive.items() if use)
-        return ("mapped onto the receive clock: %s" % ", ".join(mapped) if mapped else
-                "header stamps (~stamps %s%s)" % (self.mode, "" if self.receive else ", deciding"))
+        if self.mapping is None:
+            return "header stamps until the topics' clocks are known (~stamps auto)"
+        if not self.mapping:
+            return "header stamps (~stamps %s%s)" % (self.mode, "; one clock: " + self.reason if self.reason else "")
+        return "mapped onto the receive clock (~stamps %s%s)" % (
+            self.mode, "; different clocks: " + self.reason if self.reason else "")
