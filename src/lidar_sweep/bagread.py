@@ -111,7 +111,7 @@ def _records(buffer, start=0, end=None):
         offset += data_length
 
 
-def _decompress(compression, data, size):
+def _decompress(compression, data):
     if compression == b"none":
         return data
     if compression == b"bz2":
@@ -212,12 +212,6 @@ class BagReader:
         """{topic: type} of every connection."""
         return {c.topic: c.type for c in self.connections.values()}
 
-    def time_span(self):
-        """(start, end) receive time of the bag's messages, (0, 0) when it has none."""
-        if not self.chunks:
-            return 0.0, 0.0
-        return min(c[1] for c in self.chunks), max(c[2] for c in self.chunks)
-
     def connections_on(self, topic):
         return [c for c in self.connections.values() if c.topic == topic]
 
@@ -253,7 +247,7 @@ class BagReader:
         data = self._file.read(data_length)
         if len(data) < data_length:
             raise BagError("chunk cut short")
-        raw = _decompress(fields["compression"], data, _U32.unpack(fields["size"])[0])
+        raw = _decompress(fields["compression"], data)
         if len(raw) != _U32.unpack(fields["size"])[0]:
             raise BagError("chunk decompresses to %d bytes, not the %d its header says"
                            % (len(raw), _U32.unpack(fields["size"])[0]))

@@ -345,13 +345,5 @@ class PeriodMeter:
         return None
 
 
-def timing_summary(samples):
-    """(mean, p95, max) of a sequence of durations in seconds, or Nones when empty."""
-    if not len(samples):
-        return None, None, None
-    values = np.asarray(samples, dtype=np.float64)
-    return float(values.mean()), float(np.percentile(values, 95)), float(values.max())
-
-
-__all__ = ("LiveAssembler", "RollingWindow", "RateMeter", "JumpDetector", "Admission", "PeriodMeter", "timing_summary",
+__all__ = ("LiveAssembler", "RollingWindow", "RateMeter", "JumpDetector", "Admission", "PeriodMeter",
            "DEFAULT_REORDER_WINDOW", "DEFAULT_HOLD_TIME", "DEFAULT_JUMP_BACK", "DEFAULT_PROCESS_PERIOD")

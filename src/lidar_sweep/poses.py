@@ -65,14 +65,6 @@ def rotate(q, v):
     return np.moveaxis(out, 0, -1)
 
 
-def quaternion_to_matrix(q):
-    """3×3 rotation matrix of one unit quaternion."""
-    x, y, z, w = (float(c) for c in q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 def normalise(q):
     q = np.asarray(q, dtype=np.float64)
     return q / np.linalg.norm(q, axis=-1, keepdims=True)

@@ -185,10 +185,6 @@ class Rosbag2Reader:
     def time_ordered(self, slack):
         return True      # rosbags yields rosbag2 messages in receive-time order
 
-    def time_span(self):
-        start, end = self._reader.start_time, self._reader.end_time
-        return (start * 1e-9, end * 1e-9) if self._reader.message_count else (0.0, 0.0)
-
     def decoder(self):
         return Decoder(True, [(c.type, c.definition, c.definition_format) for c in self.connections.values()])
 

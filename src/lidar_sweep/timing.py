@@ -25,10 +25,6 @@ class ScanBatch(NamedTuple):
     def size(self):
         return int(self.stamp.size)
 
-    def scan_of_beam(self):
-        """Index of the scan each beam belongs to."""
-        return np.repeat(np.arange(self.size), self.counts)
-
     def beam_index(self):
         """Index of each beam within its own scan (0 … count−1)."""
         starts = np.cumsum(self.counts) - self.counts

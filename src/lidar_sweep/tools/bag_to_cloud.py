@@ -19,7 +19,7 @@ from lidar_sweep.tools.recording_args import add_recording_arguments, configurat
 # after the arguments are parsed: --help and argument errors answer at Python's start-up speed. Open3D is
 # imported only for --preview (the cloud files are written by NumPy).
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_BAD_INPUT = 0, 2
 # Offline stream settings: how far (s) scans may come out of order in a recording, and how long (s of newer
 # scans) a scan waits for angles that may never come (a recording whose angles stop).
 REORDER_WINDOW = 1.0
