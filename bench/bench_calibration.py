@@ -1,4 +1,4 @@
-"""Benchmark of calibrate_sweep (issue 5): simulated recordings with known truth, over servo lags and both
+"""Benchmark of calibrate_sweep: simulated recordings with known truth, over servo lags and both
 mounts; the calibration's errors, its runtime, and the scene-surface RMS of the cloud built with the
 estimates next to the one built with the true values.
 

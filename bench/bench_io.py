@@ -1,6 +1,6 @@
 """Output bench (make bench): cloud files written by lidar_sweep's NumPy writers against Open3D's writer and
 against the raw disk write of the same bytes; and the whole-process time of short bag_to_cloud jobs against
-Python's own start-up and its import of NumPy and rospy (issue 12).
+Python's own start-up and its import of NumPy and rospy.
 
 Every figure is printed from this run (best of --repeat); nothing is asserted.
 Usage: bench/bench_io.py [--points N] [--repeat K] [--out DIR]
@@ -132,7 +132,7 @@ def process_table(folder, repeat):
     for name, seconds in rows:
         print("| %s | %.3f | %.2f |" % (name, seconds, seconds / reference))
     print()
-    print("Goals (issue 12): the 5 s recording to PLY in <= 2.5x the NumPy + rospy import; --help at Python's "
+    print("Goals: the 5 s recording to PLY in <= 2.5x the NumPy + rospy import; --help at Python's "
           "start-up speed.")
 
 

@@ -1,4 +1,4 @@
-"""Recording readers bench (issue 13): which reader bag_to_cloud keeps for ROS 1, and what the driver-layout
+"""Recording readers bench: which reader bag_to_cloud keeps for ROS 1, and what the driver-layout
 flags are worth.
 
 1. Throughput on the same simulated ROS 1 bag (scans/s, best of --repeat runs), side by side:

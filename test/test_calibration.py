@@ -1,4 +1,4 @@
-"""calibrate_sweep (issue 5) on short simulated recordings with known truth: the real sweep_sim and
+"""calibrate_sweep on short simulated recordings with known truth: the real sweep_sim and
 calibrate_sweep processes, the YAML they write loaded back by config.validate and by bag_to_cloud --config,
 warnings for what a recording cannot show, and clean exit 2 on bad input."""
 import math

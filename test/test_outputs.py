@@ -1,5 +1,5 @@
-"""Outputs written whole or not at all (issue 10): full disks, I/O errors, outputs that are inputs, folders,
-stale per-sweep files, modes, SIGINT/SIGTERM; and the imports that --help and a plain PLY run need (issue 12).
+"""Outputs written whole or not at all: full disks, I/O errors, outputs that are inputs, folders,
+stale per-sweep files, modes, SIGINT/SIGTERM; and the imports that --help and a plain PLY run need.
 
 The full disk is real where the machine allows it: a 256 KiB tmpfs mounted by the test (we run as root);
 elsewhere those tests skip and the fake full-disk / I/O-error writers below still run.

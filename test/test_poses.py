@@ -10,7 +10,7 @@ from geometry_msgs.msg import TransformStamped
 
 from lidar_sweep.poses import PoseError, PoseTrack, TransformStore, rotate
 
-SPEED, YAW_RATE = 0.5, 0.5            # m/s, rad/s: the worst case
+SPEED, YAW_RATE = 0.5, 0.5            # m/s, rad/s: the fastest motion the fixed frame is specified for
 T0, DURATION, RATE = 1000.0, 6.0, 50.0
 
 

@@ -1,4 +1,4 @@
-"""calibrate_sweep tells forward from reverse beam order (issue 13) on recordings in the drivers' layouts,
+"""calibrate_sweep tells forward from reverse beam order on recordings in the drivers' layouts,
 read as rosbag2 (mcap): a wrong order makes the forward and backward passes disagree at every lag."""
 import pytest
 import yaml

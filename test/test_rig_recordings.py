@@ -1,4 +1,4 @@
-"""Recordings as other rigs and drivers make them (issue 13), written with the rosbags writer from the rig
+"""Recordings as other rigs and drivers make them, written with the rosbags writer from the rig
 simulator: ROS 1 and ROS 2 (sqlite3, mcap), every angle source, device clocks, time_increment 0, driver beam
 layouts. Each converts at the noise floor against the scene (the LD19's 10 mm range noise gives 8.0 mm RMS
 point-to-surface here) or fails with the helpful error."""
@@ -111,7 +111,7 @@ def test_tf_angle_errors(tmp_path, capsys):
 @pytest.mark.parametrize("storage", ["ros1", "sqlite3"])
 def test_device_clock_with_offset_and_drift_is_mapped_onto_the_receive_clock(tmp_path, capsys, storage):
     """Scans stamped by the device's clock since boot (100 s, running 50 ppm fast); angles unstamped Int32
-    degrees as in the RPLIDAR recording of issue 13: auto maps the scans onto the receive clock."""
+    degrees as in a real RPLIDAR recording: auto maps the scans onto the receive clock."""
     path = recording_path(tmp_path, storage)
     flags = write_rig_recording(path, storage, "float64_deg", device_clock=(100.0, 5e-5), duration=12.0)
     status, out, err, cloud = convert(tmp_path, path, flags, capsys)
@@ -196,8 +196,8 @@ def test_bad_scans_are_dropped_and_counted(tmp_path, capsys, storage):
 
 
 def test_the_issue_rplidar_recording(tmp_path, capsys):
-    """As issue 13 found it: ROS 2 (sqlite3), an RPLIDAR layout stamped by the device's clock since boot, the
-    angle as std_msgs/Int32 degrees (unstamped)."""
+    """As a real RPLIDAR rig recorded it: ROS 2 (sqlite3), an RPLIDAR layout stamped by the device's clock since
+    boot, the angle as std_msgs/Int32 degrees (unstamped)."""
     path = recording_path(tmp_path, "sqlite3")
     flags = write_rig_recording(path, "sqlite3", "int32_deg", layout="rplidar_ros", device_clock=(176.0, -3e-5),
                                 duration=12.0)

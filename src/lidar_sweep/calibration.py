@@ -1,5 +1,5 @@
 """Calibration of a swept 2D LiDAR from an ordinary recording: servo lag, servo zero and the laser's mounting
-offset and tilt (issue 5). ROS-free; the calibrate_sweep tool reads the bag and prints what this finds.
+offset and tilt. ROS-free; the calibrate_sweep tool reads the bag and prints what this finds.
 
 The signal
 ----------

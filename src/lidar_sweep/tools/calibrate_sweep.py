@@ -1,5 +1,5 @@
 """calibrate_sweep: estimate servo lag, servo zero and the laser's mounting offset and tilt from an ordinary
-recording, and write them as a configuration YAML (issue 5).
+recording, and write them as a configuration YAML (the keys of DESIGN.md, Configuration keys).
 
     rosrun lidar_sweep calibrate_sweep IN.bag --mount perpendicular|parallel [--config start.yaml] -o cal.yaml
 
