@@ -8,7 +8,7 @@ from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.cloud import Cloud
 from lidar_sweep.geometry import mount_from_config
 from lidar_sweep.scene import load_scene, surface_error
-from lidar_sweep.sim import LD19Model, RigSimulator, ServoModel
+from lidar_sweep.sim import Ld19Model, RigSimulator, ServoModel
 from lidar_sweep.timing import ScanBatch
 
 LAG = 0.05
@@ -19,7 +19,7 @@ def recording():
     """14 s of the room scene, perpendicular mount, 1 cm range noise: (scene, ScanBatch, angle stamps, angles)."""
     scene = load_scene("room")
     mount = mount_from_config(configuration.validate({}))
-    simulator = RigSimulator(scene, mount, LD19Model(range_noise=0.01), ServoModel(lag=LAG), seed=2)
+    simulator = RigSimulator(scene, mount, Ld19Model(range_noise=0.01), ServoModel(lag=LAG), seed=2)
     revolutions = list(simulator.revolutions(14.0))
     batch = ScanBatch(
         np.array([r.t_end for r in revolutions]), np.array([r.ranges.size for r in revolutions]),

@@ -303,7 +303,7 @@ def test_valid_packets_with_absurd_fields_never_raise():
 
 
 def test_emitter_refuses_counter_clockwise_revolutions():
-    """The rig simulator's own Revolution lays beams out counter-clockwise in time (as the manufacturer's
+    """The rig simulator's own SimulatedRevolution lays beams out counter-clockwise in time (as the manufacturer's
     driver publishes them); an LD19 cannot send that, so the emitter says so instead of sending nonsense."""
     from lidar_sweep import geometry, scene, sim
     rig = sim.RigSimulator(scene.load_scene("room"), geometry.Mount.preset("perpendicular"))

@@ -7,7 +7,7 @@ import pytest
 
 from lidar_sweep.geometry import Mount
 from lidar_sweep.scene import load_scene
-from lidar_sweep.sim import DEFAULT_T0, LD19Model, RigSimulator, ServoModel
+from lidar_sweep.sim import DEFAULT_T0, Ld19Model, RigSimulator, ServoModel
 
 
 @pytest.fixture(scope="module")
@@ -176,7 +176,7 @@ def test_models_refuse_bad_settings(room):
     with pytest.raises(ValueError, match="speed"):
         ServoModel(speed=0)
     with pytest.raises(ValueError, match="range_noise"):
-        LD19Model(range_noise=-0.01)
+        Ld19Model(range_noise=-0.01)
     with pytest.raises(ValueError, match="seed"):
         RigSimulator(room, Mount.preset("parallel"), seed=-1)
 

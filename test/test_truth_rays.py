@@ -9,7 +9,7 @@ from truth_rays import BoxRoom, TruthRig
 
 from lidar_sweep.geometry import Mount
 from lidar_sweep.scene import load_scene
-from lidar_sweep.sim import LD19Model, RigSimulator, ServoModel
+from lidar_sweep.sim import Ld19Model, RigSimulator, ServoModel
 
 DEG = math.pi / 180.0
 RNG = np.random.default_rng(14)
@@ -80,7 +80,7 @@ def test_the_simulated_ranges_put_points_on_an_off_centre_box_in_all_three_coord
         {"type": "room", "min": room.low.tolist(), "max": room.high.tolist()}]})
     for preset, axis in (("perpendicular", None), ("parallel", None), ("parallel", (0.0, 1.0, 0.0))):
         mount = Mount.preset(preset, axis=axis)
-        simulator = RigSimulator(scene, mount, seed=2, ld19=LD19Model(range_noise=0.0, range_resolution=0.0),
+        simulator = RigSimulator(scene, mount, seed=2, ld19=Ld19Model(range_noise=0.0, range_resolution=0.0),
                                  servo=ServoModel(limits=(-90.0, 90.0), speed=180.0, lag=0.0, shaft_jitter=0.0))
         truth = TruthRig(preset, axis=axis)
         for revolution in list(simulator.revolutions(1.0))[:10]:

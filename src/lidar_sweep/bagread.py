@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from lidar_sweep import clocks, msgpath, plausibility, timing
+from lidar_sweep.plausibility import LENGTH_MISMATCH, NO_BEAMS
 from lidar_sweep.timing import ScanBatch, empty_batch
 
 MAGIC = b"#ROSBAG V2.0\n"
@@ -46,9 +47,7 @@ _HEADER_START = struct.Struct("<4I")       # seq, stamp.secs, stamp.nsecs, len(f
 _SCAN_FIELDS = struct.Struct("<7fI")       # angle_min … range_max, len(ranges)
 
 
-# Reasons a LaserScan cannot be used at all.
-NO_BEAMS = "no beams"
-LENGTH_MISMATCH = "ranges and intensities of different lengths"
+# Reasons a LaserScan cannot be used at all (the reader's own; the others are lidar_sweep.plausibility's).
 MALFORMED = "malformed message"
 
 

@@ -2,7 +2,7 @@
 
 The pipeline, each stage a small class that can be tested on its own:
 
-    bytes --Ld19Parser--> PacketBatch --Ld19Driver (SensorClock, RevolutionAssembler)--> Revolution
+    bytes --Ld19Parser--> PacketBatch --Ld19Driver (SensorClock, RevolutionAssembler)--> SensorRevolution
           --revolution_to_scan--> ScanData (the fields of a sensor_msgs/LaserScan, as plain numbers and arrays)
 
 Packet (47 bytes, little-endian): 0x54 0x2C, u16 speed (deg/s), u16 start angle (0.01 deg), 12 x (u16 distance mm,
@@ -286,7 +286,7 @@ class SensorClock:
         return min(self._gaps)
 
 
-class Revolution:
+class SensorRevolution:
     """One revolution's points in sensor terms plus its time model.
 
     theta: (n,) sensor angles (deg, clockwise, within [0, 360), increasing); distance (mm), intensity: (n,);
@@ -463,7 +463,7 @@ class RevolutionAssembler:
             t0 = float((times - slope * angle).min())
         # The mean of 0.01-degree-quantised packet spans is a finer step than any one of them.
         step = float(self._pkt_step[pkts].sum()) / count
-        return Revolution(theta, dist, inten, t0, slope, step, int(np.count_nonzero(pkts)))
+        return SensorRevolution(theta, dist, inten, t0, slope, step, int(np.count_nonzero(pkts)))
 
 
 class ScanData:
@@ -536,7 +536,7 @@ def _check_direction(direction):
 
 
 def revolution_to_scan(rev, bins=0, direction="ccw", crop_windows=(), range_min=0.02, range_max=12.0):
-    """Turn a Revolution into ScanData.
+    """Turn a SensorRevolution into ScanData.
 
     bins: 0 keeps the sensor's native beam spacing (a beam per point, holes as NaN); N > 0 resamples into exactly
     N fixed bins of 360/N deg whose edges fall on the wrap, keeping the nearest return per bin.

@@ -2,7 +2,7 @@
 
 A revolution is any object with `t_start`, `times` (n,) absolute beam times (s), `bearings` (n,) REP-103 radians
 in the laser frame, `ranges` (n,) metres (NaN = no return, 0 = zero reading) and `intensities` (n,) 0-255, as the
-rig simulator (lidar_sweep.sim) produces and Ld19Revolution below is. The beams of successive revolutions form one
+rig simulator (lidar_sweep.sim) produces and RevolutionBeams below is. The beams of successive revolutions form one
 continuous stream cut into 12-point packets, as the sensor does, so packets straddle revolution boundaries.
 
 Timing follows the model the driver assumes (lidar_sweep.ld19): a packet is sent when its last point is measured,
@@ -25,7 +25,7 @@ from lidar_sweep.ld19 import (
 )
 
 
-class Ld19Revolution:
+class RevolutionBeams:
     """One simulated revolution of beams (see the module docstring)."""
 
     __slots__ = ("bearings", "intensities", "ranges", "t_start", "times")
@@ -224,7 +224,7 @@ def synthetic_revolutions(t_start, duration=None, rate_hz=10.0, points_per_secon
         ranges[draw < no_return_fraction] = np.nan
         ranges[(draw >= no_return_fraction) & (draw < no_return_fraction + zero_fraction)] = 0.0
         intensities = rng.randint(20, 256, n).astype(np.float64)
-        yield Ld19Revolution(times, bearings, ranges, intensities)
+        yield RevolutionBeams(times, bearings, ranges, intensities)
         k += n
         theta = theta + n * deg_per_beam - 360.0
 

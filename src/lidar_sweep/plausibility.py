@@ -13,7 +13,9 @@ MAX_BEAMS = 100000
 # A single scan lasting longer than this (s) is no LiDAR's revolution.
 MAX_SCAN_SECONDS = 10.0
 
-# Reasons a whole scan is dropped, as diagnostics and summaries print them.
+# Reasons a whole scan is dropped, as diagnostics and summaries print them (every reader and the live node).
+NO_BEAMS = "no beams"
+LENGTH_MISMATCH = "ranges and intensities of different lengths"
 TOO_MANY_BEAMS = "more beams than any LiDAR makes (> %d)" % MAX_BEAMS
 BAD_ANGLE_MIN = "angle_min not finite or absurd"
 BAD_ANGLE_INCREMENT = "angle_increment not finite or absurd"

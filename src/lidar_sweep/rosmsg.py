@@ -4,7 +4,6 @@ import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
 from lidar_sweep import plausibility
-from lidar_sweep.bagread import LENGTH_MISMATCH, NO_BEAMS
 from lidar_sweep.cloud import FIELDS, POINT_DTYPE, Cloud
 from lidar_sweep.timing import ScanBatch
 
@@ -75,11 +74,11 @@ def batch_from_scan(scan):
     when the scan cannot be used (lidar_sweep.plausibility names implausible header fields)."""
     count = len(scan.ranges)
     if count == 0:
-        return NO_BEAMS
+        return plausibility.NO_BEAMS
     if count > plausibility.MAX_BEAMS:
         return plausibility.TOO_MANY_BEAMS
     if len(scan.intensities) not in (0, count):
-        return LENGTH_MISMATCH
+        return plausibility.LENGTH_MISMATCH
     ranges = np.asarray(scan.ranges, dtype=np.float32)
     intensities = (np.asarray(scan.intensities, dtype=np.float32) if len(scan.intensities)
                    else np.zeros(count, dtype=np.float32))
@@ -95,8 +94,8 @@ def batch_from_scan(scan):
 LD19_RANGE_MIN, LD19_RANGE_MAX = 0.02, 12.0
 
 
-def revolution_to_scan(revolution, seq, frame_id, scan_stamp):
-    """A LaserScan of one simulated revolution (lidar_sweep.sim.Revolution) laid out as the manufacturer's
+def revolution_to_msg(revolution, seq, frame_id, scan_stamp):
+    """A LaserScan of one simulated revolution (lidar_sweep.sim.SimulatedRevolution) laid out as the manufacturer's
     driver publishes it: beams 0 … 2π, stamped at the first beam (``start``) or the last (``end``); a beam
     without a return has NaN range and intensity, as in the real recording."""
     from sensor_msgs.msg import LaserScan

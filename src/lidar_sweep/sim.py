@@ -1,10 +1,10 @@
 """The rig simulator: an LDROBOT LD19 on a sweeping servo inside a Scene, with the real sensor's statistics.
 
-- LD19Model: revolution timing, beam counts, range noise, dropouts, zero readings, maximum range and intensities,
+- Ld19Model: revolution timing, beam counts, range noise, dropouts, zero readings, maximum range and intensities,
   fitted to a real recording (see the constants' comments).
 - ServoModel: the servo's commanded (reported) angle over time, and the shaft that trails it.
-- RigSimulator: combines a Scene, a geometry.Mount, an LD19Model, a ServoModel and optionally the robot base
-  that carries the rig (lidar_sweep.robot_motion.RobotBase); yields Revolution objects and the angle samples
+- RigSimulator: combines a Scene, a geometry.Mount, an Ld19Model, a ServoModel and optionally the robot base
+  that carries the rig (lidar_sweep.robot_motion.RobotBase); yields SimulatedRevolution objects and the angle samples
   the servo would report. Deterministic for a seed.
 
 Every beam is cast at the TRUE shaft angle and from the robot's TRUE pose at its own time, so lag, sweep motion
@@ -21,7 +21,7 @@ DEFAULT_SEED = 1
 PROFILES = ("triangle", "smooth")
 
 
-class Revolution(NamedTuple):
+class SimulatedRevolution(NamedTuple):
     """One LD19 revolution as the sensor measured it (another tool turns these into LD19 byte streams).
 
     Beam i is measured at ``times[i] = t_start + i·scan_time/(n−1)`` at bearing ``bearings[i] = i·2π/(n−1)``
@@ -80,7 +80,7 @@ def _bursts(rng, count, fraction, mean_run):
     return np.cumsum(edges[:count]) > 0
 
 
-class LD19Model:
+class Ld19Model:
     """What an LD19 reports, with constants fitted to ../shared/data/ld19_room_static.bag.
 
     That recording (597 scans, 60 s, manufacturer's driver) was read once with rosbag to measure: the stamp
@@ -273,7 +273,7 @@ class RigSimulator:
         self.scene = scene
         self.mount = mount
         self.base = base
-        self.ld19 = LD19Model() if ld19 is None else ld19
+        self.ld19 = Ld19Model() if ld19 is None else ld19
         self.servo = ServoModel() if servo is None else servo
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, not {seed!r}")
@@ -287,13 +287,13 @@ class RigSimulator:
         return np.random.default_rng([self.seed, *stream])
 
     def revolutions(self, duration, t0=DEFAULT_T0, layout="driver"):
-        """Yield the Revolution objects of a recording of ``duration`` s starting at ``t0``.
+        """Yield the SimulatedRevolution objects of a recording of ``duration`` s starting at ``t0``.
 
         ``layout="driver"``: beams as the manufacturer's driver publishes them, beam i of n at
         ``t_start + i·scan_time/(n−1)`` and bearing ``i·2π/(n−1)`` (counter-clockwise), the first at ``t0``.
         ``layout="sensor"``: beams in the order the clockwise-turning sensor measures them, beam i at
         ``t_start + (i + ½)·scan_time/n`` and bearing ``−(i + ½)·2π/n`` (for an LD19 byte-stream emitter; the
-        increments properties of Revolution describe the driver layout only). Same seed, same scene truth.
+        increments properties of SimulatedRevolution describe the driver layout only). Same seed, same scene truth.
         """
         duration = _check("duration", duration, 0.0, 1e6)
         if layout not in ("driver", "sensor"):
@@ -330,7 +330,7 @@ class RigSimulator:
             split = np.cumsum(chunk_counts)[:-1]
             for k, (t, b, s, e) in enumerate(zip(*(np.split(a, split) for a in (times, bearings, shaft, exact)))):
                 ranges, intensities = self.ld19.measure(generators[k], e)
-                yield Revolution(t_start=float(starts[k]), scan_time=float(ends[k] - starts[k]), times=t,
+                yield SimulatedRevolution(t_start=float(starts[k]), scan_time=float(ends[k] - starts[k]), times=t,
                                  bearings=b, ranges=ranges, intensities=intensities, shaft_angles=s,
                                  exact_ranges=e)
 
@@ -351,4 +351,4 @@ class RigSimulator:
         return times, angles
 
 
-__all__ = ("DEFAULT_SEED", "DEFAULT_T0", "PROFILES", "LD19Model", "Revolution", "RigSimulator", "ServoModel")
+__all__ = ("DEFAULT_SEED", "DEFAULT_T0", "PROFILES", "Ld19Model", "SimulatedRevolution", "RigSimulator", "ServoModel")

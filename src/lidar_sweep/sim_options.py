@@ -24,7 +24,7 @@ from lidar_sweep.robot_motion import (
     RobotBase,
 )
 from lidar_sweep.scene import load_scene
-from lidar_sweep.sim import DEFAULT_SEED, DEFAULT_T0, PROFILES, LD19Model, RigSimulator, ServoModel
+from lidar_sweep.sim import DEFAULT_SEED, DEFAULT_T0, PROFILES, Ld19Model, RigSimulator, ServoModel
 
 FORMATS = ("design", "student")
 STUDENT_ANGLE_RATE = 20.0              # Hz, the student project's Arduino loop
@@ -164,7 +164,7 @@ class SimSetup(NamedTuple):
     mount: object
     config: dict          # the rig's configuration (keys of lidar_sweep.config), validated
     servo: ServoModel
-    ld19: LD19Model
+    ld19: Ld19Model
     base: RobotBase
     odometry: Odometry
     simulator: RigSimulator
@@ -291,7 +291,7 @@ def build(options, live=False):
                            lag=lag,
                            shaft_jitter=_number(options, "shaft_jitter"), rate=float(rate),
                            stamp_jitter=_number(options, "angle_stamp_jitter"), t_ref=t_ref)
-        ld19 = LD19Model(range_noise=_number(options, "range_noise"))
+        ld19 = Ld19Model(range_noise=_number(options, "range_noise"))
         base = RobotBase(
             kind=kind,
             drive_speed=DEFAULT_DRIVE_SPEED if options["drive_speed"] is None else _number(options, "drive_speed"),

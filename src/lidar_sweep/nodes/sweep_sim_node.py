@@ -54,7 +54,7 @@ def build(options):
 
 class LiveStream:
     """The simulator's messages in publishing order, computed ahead in a thread: (publish time, kind, data)
-    with kind "scan" (a sim.Revolution), "angle" ((stamp, radians)) or "odom" ((stamp, x, y, z, yaw), only
+    with kind "scan" (a sim.SimulatedRevolution), "angle" ((stamp, radians)) or "odom" ((stamp, x, y, z, yaw), only
     when the setup writes TF)."""
 
     def __init__(self, setup, t0, duration):
@@ -127,8 +127,8 @@ class LiveStream:
 
 
 def scan_message(revolution, seq, frame_id, scan_stamp):
-    from lidar_sweep.rosmsg import revolution_to_scan
-    return revolution_to_scan(revolution, seq, frame_id, scan_stamp)
+    from lidar_sweep.rosmsg import revolution_to_msg
+    return revolution_to_msg(revolution, seq, frame_id, scan_stamp)
 
 
 def transform_message(stamp, parent, child, x, y, z, yaw, seq=0):

@@ -98,7 +98,7 @@ def _write_bag(path, setup, delay_rng, tf_delay_rng):
     import rosbag
     import rospy
 
-    from lidar_sweep.rosmsg import revolution_to_scan
+    from lidar_sweep.rosmsg import revolution_to_msg
 
     simulator, options = setup.simulator, setup.options
     student = options["format"] == "student"
@@ -109,7 +109,7 @@ def _write_bag(path, setup, delay_rng, tf_delay_rng):
         for seq, revolution in enumerate(simulator.revolutions(duration, t0=t0)):
             count = len(revolution.ranges)
             # The manufacturer's driver stamps a revolution when it publishes it: at its last beam.
-            msg = revolution_to_scan(revolution, seq, frame_id, scan_stamp)
+            msg = revolution_to_msg(revolution, seq, frame_id, scan_stamp)
             stats["beams"].append(count)
             stats["no_return"] += int(np.isnan(revolution.ranges).sum())
             received = revolution.t_end + float(_delays(delay_rng, 1, SCAN_DELAY)[0])
