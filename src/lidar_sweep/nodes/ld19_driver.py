@@ -17,6 +17,7 @@ import serial
 from diagnostic_msgs.msg import DiagnosticStatus
 from sensor_msgs.msg import LaserScan
 
+from lidar_sweep.config import ConfigError
 from lidar_sweep.ld19 import BAUD, Ld19Driver
 
 READ_PERIOD = 0.02        # s between reads: ~7 packets a read, 50 wake-ups a second rather than one a packet
@@ -25,22 +26,18 @@ STALE_AFTER = 0.5         # s: a revolution whose last beam is older than this o
 REOPEN_AFTER_SILENCE = 3.0  # s without a single byte: close and reopen the port (a wedged adapter)
 
 
-class ParameterError(ValueError):
-    pass
-
-
 def _number(name, value, low=None, integer=False):
     if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
-        raise ParameterError(f"~{name} must be a number, not {value!r}")
+        raise ConfigError(f"~{name} must be a number, not {value!r}")
     if integer and int(value) != value:
-        raise ParameterError(f"~{name} must be a whole number, not {value!r}")
+        raise ConfigError(f"~{name} must be a whole number, not {value!r}")
     if low is not None and value < low:
-        raise ParameterError(f"~{name} must be >= {low:g}, not {value!r}")
+        raise ConfigError(f"~{name} must be >= {low:g}, not {value!r}")
     return int(value) if integer else float(value)
 
 
 def read_params(get=rospy.get_param):
-    """The node's private parameters, checked; raises ParameterError with a message naming the bad one."""
+    """The node's private parameters, checked; raises ConfigError with a message naming the bad one."""
     p = {
         "port": str(get("~port", "/dev/ttyUSB0")),
         "baud": _number("baud", get("~baud", BAUD), 1, integer=True),
@@ -54,7 +51,7 @@ def read_params(get=rospy.get_param):
         "reconnect_max": _number("reconnect_max", get("~reconnect_max", 5.0), 0.1),
     }
     if p["direction"] not in ("ccw", "sensor", "cw"):
-        raise ParameterError("~direction must be 'ccw' (REP-103 order) or 'sensor' (the sensor's clockwise order), "
+        raise ConfigError("~direction must be 'ccw' (REP-103 order) or 'sensor' (the sensor's clockwise order), "
                              "not {!r}".format(p["direction"]))
     windows = get("~crop_windows", [])
     try:
@@ -62,7 +59,7 @@ def read_params(get=rospy.get_param):
         if any(len(w) != 2 for w in windows):
             raise ValueError
     except (TypeError, ValueError, IndexError, KeyError):
-        raise ParameterError(f"~crop_windows must be a list of [from_deg, to_deg] pairs, not {windows!r}")
+        raise ConfigError(f"~crop_windows must be a list of [from_deg, to_deg] pairs, not {windows!r}")
     return p
 
 
@@ -267,7 +264,7 @@ def main(argv=None):
     rospy.init_node("ld19_driver")
     try:
         params = read_params()
-    except ParameterError as exc:
+    except ConfigError as exc:
         rospy.logfatal("ld19_driver: %s", exc)
         return 2
     node = Ld19Node(params)

@@ -19,6 +19,7 @@ import rospy
 import serial
 from std_msgs.msg import String
 
+from lidar_sweep.config import ConfigError
 from lidar_sweep.servo_link import FrameDecoder, LogLine, SampleStamper, sweep_command
 
 SWEEP_KEYS = ("min_deg", "max_deg", "speed_dps", "accel_dps2", "rate_hz", "center_us", "us_per_deg")
@@ -27,12 +28,8 @@ SILENCE_TIMEOUT = 2.0     # s without a frame: the device is gone or wedged; reo
 STATUS_FIRST, STATUS_EVERY = 10.0, 300.0  # s: when to log the clock estimate and frame losses
 
 
-class ParameterError(ValueError):
-    pass
-
-
 def read_params(get=rospy.get_param):
-    """The node's private parameters, checked; raises ParameterError naming the bad one."""
+    """The node's private parameters, checked; raises ConfigError naming the bad one."""
     p = {
         "port": get("~port", "/dev/ttyACM0"),
         "baud": get("~baud", 115200),
@@ -42,13 +39,13 @@ def read_params(get=rospy.get_param):
         "reconnect_max": get("~reconnect_max", 5.0),
     }
     if not isinstance(p["port"], str) or not p["port"]:
-        raise ParameterError(f"~port must be a device path, not {p['port']!r}")
+        raise ConfigError(f"~port must be a device path, not {p['port']!r}")
     if not isinstance(p["frame_id"], str):
-        raise ParameterError(f"~frame_id must be a string, not {p['frame_id']!r}")
+        raise ConfigError(f"~frame_id must be a string, not {p['frame_id']!r}")
     for name, low in (("baud", 300), ("latency", 0.0), ("clock_window", 5.0), ("reconnect_max", 0.1)):
         value = p[name]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= low:
-            raise ParameterError(f"~{name} must be a number >= {low:g}, not {value!r}")
+            raise ConfigError(f"~{name} must be a number >= {low:g}, not {value!r}")
     p["baud"] = int(p["baud"])
     sweep = {}
     for key in SWEEP_KEYS:
@@ -56,7 +53,7 @@ def read_params(get=rospy.get_param):
         if value is None:
             continue
         if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
-            raise ParameterError(f"~{key} must be a number, not {value!r}")
+            raise ConfigError(f"~{key} must be a number, not {value!r}")
         sweep[key] = float(value)
     p["sweep_command"] = sweep_command(sweep)
     return p
@@ -165,7 +162,7 @@ def main():
     rospy.init_node("servo_bridge")
     try:
         params = read_params()
-    except ParameterError as exc:
+    except ConfigError as exc:
         rospy.logfatal(f"servo_bridge: {exc}")
         return 2
     from lidar_sweep.msg import ServoAngle

@@ -13,7 +13,7 @@ import sys
 import time
 from typing import NamedTuple
 
-from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from, open_recording
+from lidar_sweep.tools.recording_args import InputError, add_recording_arguments, configuration_from, open_recording
 
 # What needs NumPy or rospy (the reader, the assembler, the writers) is imported in the functions that use it,
 # after the arguments are parsed: --help and argument errors answer at Python's start-up speed. Open3D is
@@ -24,10 +24,6 @@ EXIT_OK, EXIT_BAD_INPUT = 0, 2
 # scans) a scan waits for angles that may never come (a recording whose angles stop).
 REORDER_WINDOW = 1.0
 HOLD_TIME = 5.0
-
-
-class InputError(Exception):
-    """Bad arguments or unusable input: printed as one line, exit status 2."""
 
 
 def build_parser():

@@ -18,7 +18,7 @@ from lidar_sweep import bagread, calibration
 from lidar_sweep import config as configuration
 from lidar_sweep.cloud_io import OutputError, check_distinct, interrupt_on_signals, stage_text
 from lidar_sweep.timing import ScanBatch
-from lidar_sweep.tools.recording_args import add_recording_arguments, configuration_from, open_recording
+from lidar_sweep.tools.recording_args import InputError, add_recording_arguments, configuration_from, open_recording
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 
@@ -49,10 +49,6 @@ points and are not independent (on simulated recordings the errors stay within t
 
 Exit status: 0 success (also when a parameter had to be kept: see the warnings), 2 bad arguments or
 unreadable input."""
-
-
-class InputError(Exception):
-    """Bad arguments or unusable input: printed as one line, exit status 2."""
 
 
 class _Parser(argparse.ArgumentParser):

@@ -6,6 +6,10 @@ MOUNTS = ("perpendicular", "parallel")
 STAMPS_MODES = ("auto", "header", "receive")
 
 
+class InputError(Exception):
+    """Bad arguments or unusable input: printed as one line, exit status 2 (every tool that reads a recording)."""
+
+
 def add_recording_arguments(parser, config_help):
     """IN.bag, --mount, --config, the topics and angle sources, --angle-units, --scan-stamp, --beam-order,
     --stamps, --max-angle-gap."""
