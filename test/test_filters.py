@@ -1,7 +1,7 @@
 """Which ranges make points, bearing windows, voxel downsampling."""
 import numpy as np
 
-from lidar_sweep.filters import VoxelGrid, bearing_mask, valid_ranges, voxel_downsample
+from lidar_sweep.filters import VoxelGrid, bearing_mask, in_bearing_windows, valid_ranges, voxel_downsample
 
 
 def test_invalid_ranges_never_make_points():
@@ -23,6 +23,21 @@ def test_bearing_windows_wrap_around():
     np.testing.assert_array_equal(bearing_mask(bearings, [[0, 10], [80, 95]]),
                                   [False, False, True, False, True, False, False, False])
     assert bearing_mask(bearings, []).all()
+
+
+def test_bearing_windows_full_circle_and_wrap_are_one_rule():
+    """The windows of keep_bearings and of the LD19 driver's crop_windows: 360° or wider is the whole circle
+    (whatever the remainder), from > to wraps counter-clockwise through 0°, [a, a] is one bearing."""
+    degrees = np.array([-170.0, 0.0, 5.0, 40.0, 90.0, 180.0, 355.0, 400.0])
+    for whole in ([0, 360], [0, 400], [-180, 540], [90, 450]):
+        assert in_bearing_windows(degrees, [whole]).all(), whole
+        assert bearing_mask(np.radians(degrees), [whole]).all(), whole
+    # [350, 10]: the 20° around 0° (355°, 0°, 5°; 400° = 40° is outside), as the driver's crop expects.
+    np.testing.assert_array_equal(in_bearing_windows(degrees, [[350, 10]]),
+                                  [False, True, True, False, False, False, True, False])
+    np.testing.assert_array_equal(in_bearing_windows(degrees, [[40, 40]]),
+                                  [False, False, False, True, False, False, False, True])
+    assert not in_bearing_windows(degrees, []).any()
 
 
 def test_voxel_downsample_centroids_mean_intensity_earliest_time():

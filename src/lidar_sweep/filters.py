@@ -12,23 +12,32 @@ def valid_ranges(ranges, range_min, range_max):
         return np.isfinite(ranges) & (ranges > 0) & (ranges >= range_min) & (ranges <= range_max)
 
 
-def bearing_mask(bearings, windows_deg):
-    """True where a bearing (radians) lies in one of the windows [from_deg, to_deg] to keep.
+def in_bearing_windows(degrees, windows_deg):
+    """True where a bearing (degrees, any turn) lies in one of the windows [from_deg, to_deg] (edges included).
 
-    Windows wrap around the circle (a window [170, 190] keeps the beams behind the laser), so a bearing of
-    −170° and one of 190° are the same. No windows keeps every bearing.
+    A window runs counter-clockwise from ``from`` to ``to`` and wraps around the circle: [170, 190] is what is
+    behind the laser, so −170° and 190° are the same bearing, and [350, 10] is the 20° around 0°. A window
+    360° or more wide (to − from ≥ 360, e.g. [0, 360] or [-180, 540]) is the whole circle; [a, a] is the one
+    bearing a. No windows: nothing is inside. The one implementation of bearing windows (the assembler's
+    keep_bearings, the LD19 driver's crop_windows).
     """
+    degrees = np.asarray(degrees, dtype=np.float64)
+    inside = np.zeros(degrees.shape, dtype=bool)
+    for low, high in windows_deg:
+        if high - low >= 360.0:
+            inside[:] = True
+        else:
+            inside |= np.mod(degrees - low, 360.0) <= (high - low) % 360.0
+    return inside
+
+
+def bearing_mask(bearings, windows_deg):
+    """True where a bearing (radians) lies in one of the windows [from_deg, to_deg] to keep
+    (in_bearing_windows); no windows keeps every bearing."""
     bearings = np.asarray(bearings, dtype=np.float64)
     if not len(windows_deg):
         return np.ones(bearings.shape, dtype=bool)
-    degrees = np.degrees(bearings)
-    keep = np.zeros(bearings.shape, dtype=bool)
-    for low, high in windows_deg:
-        if high - low >= 360.0:
-            keep[:] = True
-        else:
-            keep |= np.mod(degrees - low, 360.0) <= (high - low)
-    return keep
+    return in_bearing_windows(np.degrees(bearings), windows_deg)
 
 
 class VoxelGrid:

@@ -19,6 +19,8 @@ import math
 
 import numpy as np
 
+from lidar_sweep.filters import in_bearing_windows
+
 BAUD = 230400
 BYTE_TIME = 10.0 / BAUD  # 8N1: ten bit times a byte
 PACKET_LEN = 47
@@ -514,18 +516,6 @@ def _best_per_slot(slot, ranges, intensities, n):
     return out_r, out_i
 
 
-def in_windows(angles_deg, windows):
-    """Boolean mask: angles (deg, any turn) inside any [from, to] window, counter-clockwise from `from` to `to`."""
-    angles = np.mod(np.asarray(angles_deg, dtype=np.float64), 360.0)
-    mask = np.zeros(angles.shape, dtype=bool)
-    for start, end in windows:
-        width = (end - start) % 360.0
-        if width == 0.0 and end != start:
-            width = 360.0  # e.g. [0, 360]: the whole turn
-        mask |= np.mod(angles - start, 360.0) <= width
-    return mask
-
-
 def _check_direction(direction):
     if direction == "cw":
         return "sensor"
@@ -581,7 +571,7 @@ def revolution_to_scan(rev, bins=0, direction="ccw", crop_windows=(), range_min=
         angle_increment = -step
     angle_min = 360.0 - theta_first
     if crop_windows:
-        crop = in_windows(angle_min + np.arange(n) * angle_increment, crop_windows)
+        crop = in_bearing_windows(angle_min + np.arange(n) * angle_increment, crop_windows)
         out_r[crop] = np.nan
         out_i[crop] = 0.0
     seconds_per_degree = rev.seconds_per_degree
