@@ -34,13 +34,13 @@ SPEED, LAG = 30.0, 0.05
 def simulated_messages(seconds=24.0):
     """(scans, angles): LaserScan messages and (stamp, angle) samples of the room, as the live simulator sends."""
     from lidar_sweep.geometry import Mount
-    from lidar_sweep.nodes.sweep_sim_node import scan_message
+    from lidar_sweep.rosmsg import revolution_to_msg
     from lidar_sweep.scene import load_scene
     from lidar_sweep.sim import RigSimulator, ServoModel
     t0 = 1700000000.0
     sim = RigSimulator(load_scene("room"), Mount.preset("perpendicular"),
                        servo=ServoModel(speed=SPEED, lag=LAG, t_ref=t0), seed=5)
-    scans = [scan_message(r, k, "laser", "start") for k, r in enumerate(sim.revolutions(seconds, t0=t0))]
+    scans = [revolution_to_msg(r, k, "laser", "start") for k, r in enumerate(sim.revolutions(seconds, t0=t0))]
     stamps, angles = sim.angle_samples(seconds, t0=t0)
     return scans, list(zip(stamps.tolist(), angles.tolist()))
 

@@ -1,5 +1,7 @@
 """Conversions between the core's arrays and ROS messages (the only core-side module that imports ROS
 message classes). PointCloud2 is built straight from the structured NumPy array: no per-point packing."""
+import math
+
 import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
@@ -34,6 +36,27 @@ def cloud_to_msg(cloud, seq=0):
     msg.is_dense = bool(np.isfinite(cloud.points).all())
     msg.data = cloud.structured().tobytes()
     return msg
+
+
+def transform_to_msg(stamp, parent, child, translation, rotation, seq=0):
+    """geometry_msgs/TransformStamped from ``parent`` to ``child`` at ``stamp`` (s): ``translation`` (x, y, z)
+    and ``rotation`` a unit quaternion (x, y, z, w)."""
+    from geometry_msgs.msg import TransformStamped
+    msg = TransformStamped()
+    msg.header.seq = seq
+    msg.header.stamp = to_ros_time(stamp)
+    msg.header.frame_id, msg.child_frame_id = parent, child
+    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = (
+        float(v) for v in translation)
+    msg.transform.rotation.x, msg.transform.rotation.y, msg.transform.rotation.z, msg.transform.rotation.w = (
+        float(v) for v in rotation)
+    return msg
+
+
+def planar_transform_to_msg(stamp, parent, child, x, y, z, yaw, seq=0):
+    """transform_to_msg of a planar pose (yaw about z, radians): the simulated robot's odometry and mount."""
+    return transform_to_msg(stamp, parent, child, (x, y, z), (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)),
+                            seq)
 
 
 def obstacle_scan_to_msg(ranges, geometry, stamp, frame_id, scan_time=0.0):

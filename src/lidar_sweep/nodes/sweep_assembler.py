@@ -320,19 +320,10 @@ class SweepAssemblerNode:
     def _broadcast_tf(self, stamp, angle):
         """sweep base -> laser at the instant the shaft is at ``angle`` (the sample's time + lag); tf's
         interpolation between consecutive samples is then the interpolated servo angle."""
-        from geometry_msgs.msg import TransformStamped
-
-        from lidar_sweep.rosmsg import to_ros_time
+        from lidar_sweep.rosmsg import transform_to_msg
         rotation, origin = self.mount.laser_pose(angle)
-        qx, qy, qz, qw = quaternion_from_matrix(rotation)
-        t = TransformStamped()
-        t.header.stamp = to_ros_time(stamp + self.config["servo_lag"])
-        t.header.frame_id = self.frame_id
-        t.child_frame_id = self.laser_frame
-        t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = (float(v) for v in origin)
-        t.transform.rotation.x, t.transform.rotation.y = qx, qy
-        t.transform.rotation.z, t.transform.rotation.w = qz, qw
-        self.tf.sendTransform(t)
+        self.tf.sendTransform(transform_to_msg(stamp + self.config["servo_lag"], self.frame_id, self.laser_frame,
+                                               origin, quaternion_from_matrix(rotation)))
         self.last_tf_stamp = stamp
         self.tf_sent += 1
 

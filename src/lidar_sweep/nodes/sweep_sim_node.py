@@ -126,25 +126,6 @@ class LiveStream:
         self.stop.set()
 
 
-def scan_message(revolution, seq, frame_id, scan_stamp):
-    from lidar_sweep.rosmsg import revolution_to_msg
-    return revolution_to_msg(revolution, seq, frame_id, scan_stamp)
-
-
-def transform_message(stamp, parent, child, x, y, z, yaw, seq=0):
-    """geometry_msgs/TransformStamped of a planar pose (yaw about z, radians); the bag writer uses it too."""
-    from geometry_msgs.msg import TransformStamped
-
-    from lidar_sweep.rosmsg import to_ros_time
-    msg = TransformStamped()
-    msg.header.seq = seq
-    msg.header.stamp = to_ros_time(stamp)
-    msg.header.frame_id, msg.child_frame_id = parent, child
-    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = x, y, z
-    msg.transform.rotation.z, msg.transform.rotation.w = math.sin(yaw / 2.0), math.cos(yaw / 2.0)
-    return msg
-
-
 def main(argv=None):
     import rospy
     argv = rospy.myargv(["sweep_sim"] + list(sys.argv[1:] if argv is None else argv))[1:]
@@ -161,7 +142,7 @@ def main(argv=None):
     from sensor_msgs.msg import LaserScan
 
     from lidar_sweep.msg import ServoAngle
-    from lidar_sweep.rosmsg import to_ros_time
+    from lidar_sweep.rosmsg import planar_transform_to_msg, revolution_to_msg, to_ros_time
     scan_pub = rospy.Publisher("scan", LaserScan, queue_size=20)
     angle_pub = rospy.Publisher("servo/angle", ServoAngle, queue_size=100)
 
@@ -177,8 +158,8 @@ def main(argv=None):
         odom_broadcaster = tf2_ros.TransformBroadcaster()
         static_broadcaster = tf2_ros.StaticTransformBroadcaster()     # latched: late subscribers get it too
         bx, by, bz, byaw = setup.base.base_to_sweep
-        static_broadcaster.sendTransform(transform_message(t0, BASE_FRAME, sweep_frame, bx, by, bz,
-                                                           math.radians(byaw)))
+        static_broadcaster.sendTransform(planar_transform_to_msg(t0, BASE_FRAME, sweep_frame, bx, by, bz,
+                                                                 math.radians(byaw)))
     wall_origin = time.monotonic()
     duration = float(options["duration"])
     stream = LiveStream(setup, t0, duration)
@@ -209,10 +190,10 @@ def main(argv=None):
             if rospy.is_shutdown():
                 break
             if kind == "scan":
-                scan_pub.publish(scan_message(data, scans, frame_id, scan_stamp))
+                scan_pub.publish(revolution_to_msg(data, scans, frame_id, scan_stamp))
                 scans += 1
             elif kind == "odom":
-                odom_broadcaster.sendTransform(transform_message(data[0], ODOM_FRAME, BASE_FRAME, *data[1:]))
+                odom_broadcaster.sendTransform(planar_transform_to_msg(data[0], ODOM_FRAME, BASE_FRAME, *data[1:]))
                 transforms += 1
             else:
                 msg = ServoAngle(angle=float(data[1]))

@@ -79,15 +79,15 @@ def _plain(value):
 
 def static_transform(setup, stamp):
     """base_link -> sweep base frame (the rig on the robot) as a TransformStamped."""
-    from lidar_sweep.nodes.sweep_sim_node import transform_message
+    from lidar_sweep.rosmsg import planar_transform_to_msg
     bx, by, bz, byaw = setup.base.base_to_sweep
-    return transform_message(stamp, BASE_FRAME, setup.config["frame_id"], bx, by, bz, math.radians(byaw))
+    return planar_transform_to_msg(stamp, BASE_FRAME, setup.config["frame_id"], bx, by, bz, math.radians(byaw))
 
 
 def odometry_transforms(setup, stamps, x, y, z, yaw, first_seq=0):
     """odom -> base_link TransformStamped messages of odometry samples (arrays of Odometry.blocks)."""
-    from lidar_sweep.nodes.sweep_sim_node import transform_message
-    return [transform_message(t, ODOM_FRAME, BASE_FRAME, a, b, c, d, first_seq + k)
+    from lidar_sweep.rosmsg import planar_transform_to_msg
+    return [planar_transform_to_msg(t, ODOM_FRAME, BASE_FRAME, a, b, c, d, first_seq + k)
             for k, (t, a, b, c, d) in enumerate(zip(stamps.tolist(), x.tolist(), y.tolist(), z.tolist(),
                                                     yaw.tolist()))]
 
