@@ -20,6 +20,7 @@ import serial
 from std_msgs.msg import String
 
 from lidar_sweep.config import ConfigError
+from lidar_sweep.msg import ServoAngle
 from lidar_sweep.servo_link import FrameDecoder, LogLine, SampleStamper, sweep_command
 
 SWEEP_KEYS = ("min_deg", "max_deg", "speed_dps", "accel_dps2", "rate_hz", "center_us", "us_per_deg")
@@ -165,8 +166,6 @@ def main():
     except ConfigError as exc:
         rospy.logfatal(f"servo_bridge: {exc}")
         return 2
-    from lidar_sweep.msg import ServoAngle
-
     pub = rospy.Publisher("servo/angle", ServoAngle, queue_size=50)
     msg = ServoAngle()
     msg.header.frame_id = params["frame_id"]

@@ -42,9 +42,17 @@ import sys
 import threading
 import time
 
+import diagnostic_updater
 import numpy as np
+import rospy
+import tf2_ros
+from diagnostic_msgs.msg import DiagnosticStatus
+from rospy.numpy_msg import numpy_msg
+from sensor_msgs.msg import LaserScan, PointCloud2
 
 from lidar_sweep import config as configuration
+from lidar_sweep.beams import NO_TRANSFORM
+from lidar_sweep.cloud import Cloud
 from lidar_sweep.live import (
     DEFAULT_PROCESS_PERIOD,
     JumpDetector,
@@ -53,7 +61,10 @@ from lidar_sweep.live import (
     RateMeter,
     RollingWindow,
 )
+from lidar_sweep.msg import ServoAngle
+from lidar_sweep.nodes.tf_poses import make_tf_poses
 from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
+from lidar_sweep.rosmsg import batch_from_scan, cloud_to_msg, obstacle_scan_to_msg, transform_to_msg
 
 # Per-message timings kept for diagnostics (and the bench).
 TIMING_WINDOW = 200
@@ -120,12 +131,6 @@ class SweepAssemblerNode:
     """The node's state; every callback takes ``self.lock`` (rospy runs each subscription in its thread)."""
 
     def __init__(self, config, params):
-        import rospy
-        import tf2_ros
-        from sensor_msgs.msg import LaserScan, PointCloud2
-
-        from lidar_sweep.msg import ServoAngle
-
         self.rospy = rospy
         self.config = config
         self.params = params
@@ -166,7 +171,6 @@ class SweepAssemblerNode:
         self._setup_diagnostics()
         # Large buffers: the callbacks are quick, but a busy machine must not make rospy drop messages. Scans
         # are deserialised straight into NumPy arrays (rospy.numpy_msg), not into tuples of Python floats.
-        from rospy.numpy_msg import numpy_msg
         self.angle_sub = rospy.Subscriber("servo/angle", ServoAngle, self.on_angle, queue_size=500,
                                           tcp_nodelay=True)
         self.scan_sub = rospy.Subscriber("scan", numpy_msg(LaserScan), self.on_scan, queue_size=50,
@@ -217,7 +221,6 @@ class SweepAssemblerNode:
         return 0.0
 
     def _take_scan(self, msg):
-        from lidar_sweep.rosmsg import batch_from_scan
         batch = batch_from_scan(msg)
         if isinstance(batch, str):
             self.assembler.count_dropped(batch)
@@ -274,7 +277,6 @@ class SweepAssemblerNode:
         return math.isfinite(opened) and newest - opened > self.params.max_pass_time
 
     def _publish_pass(self, sweep_pass):
-        from lidar_sweep.rosmsg import cloud_to_msg
         cloud = sweep_pass.cloud
         msg = cloud_to_msg(cloud, seq=self.seq)
         self.seq += 1
@@ -288,7 +290,6 @@ class SweepAssemblerNode:
         self._publish_obstacles()
 
     def _publish_live(self):
-        from lidar_sweep.rosmsg import cloud_to_msg
         cloud = self.rolling.cloud()
         if cloud.size and self.poses is not None:
             cloud = self.assembler.in_target_frame(cloud)    # kept in the fixed frame, published in the target
@@ -299,7 +300,6 @@ class SweepAssemblerNode:
     def _publish_obstacles(self):
         """The obstacle scan from the newest pass and the rolling window together: the pass covers every
         bearing, the window brings what moved since."""
-        from lidar_sweep.rosmsg import obstacle_scan_to_msg
         clouds = [c for c in (self.last_pass_cloud, self.rolling.cloud() if self.rolling else None)
                   if c is not None and c.size]
         if not clouds:
@@ -320,7 +320,6 @@ class SweepAssemblerNode:
     def _broadcast_tf(self, stamp, angle):
         """sweep base -> laser at the instant the shaft is at ``angle`` (the sample's time + lag); tf's
         interpolation between consecutive samples is then the interpolated servo angle."""
-        from lidar_sweep.rosmsg import transform_to_msg
         rotation, origin = self.mount.laser_pose(angle)
         self.tf.sendTransform(transform_to_msg(stamp + self.config["servo_lag"], self.frame_id, self.laser_frame,
                                                origin, quaternion_from_matrix(rotation)))
@@ -356,7 +355,6 @@ class SweepAssemblerNode:
         self.obstacle_scans_without_tf = 0
         if not self.fixed_frame:
             return {}
-        from lidar_sweep.nodes.tf_poses import make_tf_poses
         # The cache outlasts a pass: a pass held open up to max_pass_time may still need its first poses.
         self.poses = make_tf_poses(self.fixed_frame, max(60.0, 2.0 * self.params.max_pass_time),
                                    on_tf=self._on_tf)
@@ -381,7 +379,6 @@ class SweepAssemblerNode:
                 self._process()
 
     def _check_transform_drops(self):
-        from lidar_sweep.beams import NO_TRANSFORM
         dropped = self.assembler.beams.get(NO_TRANSFORM, 0)
         if dropped > self.transform_drops:
             self.rospy.logwarn_throttle(
@@ -393,7 +390,6 @@ class SweepAssemblerNode:
 
     def _in_fixed_frame(self, cloud):
         """A pass's cloud back in the fixed frame (the obstacle scan is built there) from the target frame."""
-        from lidar_sweep.cloud import Cloud
         if cloud.frame_id == self.fixed_frame or not cloud.size:
             return Cloud(cloud.points, cloud.intensity, cloud.times, self.fixed_frame)
         pose = self.poses.poses(cloud.frame_id, np.array([cloud.stamp]))
@@ -420,14 +416,12 @@ class SweepAssemblerNode:
         self.posed_at_process = -math.inf
 
     def _motion_status(self, level, message, now):
-        from diagnostic_msgs.msg import DiagnosticStatus
         if level == DiagnosticStatus.OK and now - self.last_transform_drop < NO_TF_WARN_SECONDS:
             return DiagnosticStatus.WARN, "no transform from %s to %s: %d beams dropped" % (
                 self.fixed_frame, self.frame_id, self.transform_drops)
         return level, message
 
     def _motion_values(self, stat, beams):
-        from lidar_sweep.beams import NO_TRANSFORM
         stat.add("fixed frame", self.fixed_frame)
         stat.add("cloud frame", self.cloud_frame)
         stat.add("beams without transform", str(beams.get(NO_TRANSFORM, 0)))
@@ -442,13 +436,11 @@ class SweepAssemblerNode:
 
     # --- diagnostics -------------------------------------------------------------------------------------
     def _setup_diagnostics(self):
-        import diagnostic_updater
         self.updater = diagnostic_updater.Updater()
         self.updater.setHardwareID("sweep assembler (%s mount)" % self.config["mount"])
         self.updater.add("Sweep assembler", self._diagnose)
 
     def _diagnose(self, stat):
-        from diagnostic_msgs.msg import DiagnosticStatus
         with self.lock:
             now = time.monotonic()
             scans = dict(self.assembler.scans)
@@ -556,7 +548,6 @@ def _keep(values, value):
 
 
 def main(argv=None):
-    import rospy
     argv = rospy.myargv(sys.argv if argv is None else ["sweep_assembler"] + list(argv))
     if len(argv) > 1:
         sys.stderr.write("sweep_assembler: takes no arguments but ROS remappings and _param:=value, not %s\n"

@@ -19,8 +19,14 @@ import sys
 import threading
 import time
 
+import rospy
+import tf2_ros
+from sensor_msgs.msg import LaserScan
+
 from lidar_sweep import sim_options
+from lidar_sweep.msg import ServoAngle
 from lidar_sweep.robot_motion import BASE_FRAME, ODOM_FRAME
+from lidar_sweep.rosmsg import planar_transform_to_msg, revolution_to_msg, to_ros_time
 from lidar_sweep.sim import RigSimulator
 from lidar_sweep.sim_options import SimOptionError
 
@@ -127,7 +133,6 @@ class LiveStream:
 
 
 def main(argv=None):
-    import rospy
     argv = rospy.myargv(["sweep_sim"] + list(sys.argv[1:] if argv is None else argv))[1:]
     args = build_parser().parse_args(argv)
     rospy.init_node("sweep_sim")
@@ -139,10 +144,6 @@ def main(argv=None):
         rospy.logfatal("sweep_sim: %s" % error)
         return 2
 
-    from sensor_msgs.msg import LaserScan
-
-    from lidar_sweep.msg import ServoAngle
-    from lidar_sweep.rosmsg import planar_transform_to_msg, revolution_to_msg, to_ros_time
     scan_pub = rospy.Publisher("scan", LaserScan, queue_size=20)
     angle_pub = rospy.Publisher("servo/angle", ServoAngle, queue_size=100)
 
@@ -154,7 +155,6 @@ def main(argv=None):
     sweep_frame = setup.config["frame_id"]
     odom_broadcaster = None
     if setup.writes_tf:
-        import tf2_ros
         odom_broadcaster = tf2_ros.TransformBroadcaster()
         static_broadcaster = tf2_ros.StaticTransformBroadcaster()     # latched: late subscribers get it too
         bx, by, bz, byaw = setup.base.base_to_sweep

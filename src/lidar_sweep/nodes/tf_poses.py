@@ -17,6 +17,7 @@ import threading
 import numpy as np
 import rospy
 import tf2_py
+import tf2_ros
 
 from lidar_sweep.poses import IDENTITY, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, Poses, PoseTrack
 
@@ -251,7 +252,6 @@ def make_tf_poses(fixed_frame, cache_time, on_tf=None, max_gap=DEFAULT_MAX_GAP):
     """A TfPoses on a tf2_ros.Buffer of ``cache_time`` s filled by a tf2_ros.TransformListener (in a running
     node) whose /tf callback also feeds the stamp log and then calls ``on_tf()``: one callback per message
     (rospy costs about 0.1 ms per callback), and the node learns at once that TF has come to cover held scans."""
-    import tf2_ros
     stamp_log = TfStampLog(keep=cache_time)
 
     class Listener(tf2_ros.TransformListener):
