@@ -8,9 +8,8 @@ import pytest
 from lidar_sweep import config as configuration
 from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.cloud import Cloud
-from lidar_sweep.geometry import Mount, rotation_about_axis
+from lidar_sweep.geometry import Mount, quaternion_from_matrix, rotation_about_axis
 from lidar_sweep.live import STAMP_FAR_FROM_CLOCK, STAMP_ZERO, JumpDetector, LiveAssembler, RollingWindow
-from lidar_sweep.nodes.sweep_assembler import quaternion_from_matrix
 from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
 
 from test_assembler import wall  # noqa: F401  (fixture)

@@ -44,7 +44,7 @@ from typing import NamedTuple, Optional
 import numpy as np
 
 from lidar_sweep import beams as beam_pipeline
-from lidar_sweep.geometry import Mount, mount_from_config, rotation_about_axis
+from lidar_sweep.geometry import Mount, mount_from_config, rotation_about_axis, rotation_from_matrix
 from lidar_sweep.sweeps import find_reversals
 
 # Free parameters, their display units and the step (in those units) of the finite-difference Jacobian.
@@ -145,11 +145,8 @@ class Rig(NamedTuple):
 
 def rpy_of_matrix(matrix):
     """(roll, pitch, yaw) in radians of R = Rz(yaw)·Ry(pitch)·Rx(roll) (geometry.rpy_matrix's convention)."""
-    m = np.asarray(matrix, dtype=np.float64)
-    pitch = math.asin(max(-1.0, min(1.0, -m[2, 0])))
-    roll = math.atan2(m[2, 1], m[2, 2])
-    yaw = math.atan2(m[1, 0], m[0, 0])
-    return roll, pitch, yaw
+    roll, pitch, yaw = rotation_from_matrix(matrix).as_euler("xyz")    # lower case: fixed axes, as in tf
+    return float(roll), float(pitch), float(yaw)
 
 
 def _unit(v):

@@ -23,6 +23,20 @@ def rotation_about_axis(axis, angle):
     return c * np.eye(3) + s * ux + (1.0 - c) * np.outer(u, u)
 
 
+def rotation_from_matrix(matrix):
+    """SciPy's Rotation of a 3×3 rotation matrix, for one-off conversions (quaternions, roll-pitch-yaw); not
+    for per-beam work. SciPy is imported here, not with the module: the core's numbers need only NumPy."""
+    from scipy.spatial.transform import Rotation
+    # from_matrix since SciPy 1.4; Ubuntu 20.04 has 1.3, where it is from_dcm (removed in 1.6).
+    make = getattr(Rotation, "from_matrix", None) or Rotation.from_dcm
+    return make(np.asarray(matrix, dtype=np.float64))
+
+
+def quaternion_from_matrix(matrix):
+    """(x, y, z, w) of a rotation matrix (the live node's TF of the laser frame)."""
+    return tuple(float(v) for v in rotation_from_matrix(matrix).as_quat())
+
+
 def rpy_matrix(roll, pitch, yaw):
     """Rotation for fixed-axis roll, pitch, yaw in radians (R = Rz(yaw)·Ry(pitch)·Rx(roll), as in tf)."""
     return (rotation_about_axis((0, 0, 1), yaw) @ rotation_about_axis((0, 1, 0), pitch)

@@ -53,6 +53,7 @@ from sensor_msgs.msg import LaserScan, PointCloud2
 from lidar_sweep import config as configuration
 from lidar_sweep.beams import NO_TRANSFORM
 from lidar_sweep.cloud import Cloud
+from lidar_sweep.geometry import quaternion_from_matrix
 from lidar_sweep.live import (
     DEFAULT_PROCESS_PERIOD,
     JumpDetector,
@@ -70,26 +71,6 @@ from lidar_sweep.rosmsg import batch_from_scan, cloud_to_msg, obstacle_scan_to_m
 TIMING_WINDOW = 200
 TRIM_PERIOD = 10.0    # s between returns of freed memory to the system
 NO_TF_WARN_SECONDS = 5.0    # s (wall) the diagnostics stay WARN after beams were last dropped for want of TF
-
-
-def quaternion_from_matrix(matrix):
-    """(x, y, z, w) of a proper rotation matrix (Shepperd's method, numerically safe)."""
-    m = np.asarray(matrix, dtype=np.float64)
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(trace + 1.0)
-        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = (0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = ((m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
-    norm = math.sqrt(sum(v * v for v in q))
-    return tuple(v / norm for v in q)
 
 
 def read_config(get, has):
