@@ -717,51 +717,82 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
               log=None, seed=0, **options):
     """Run the whole calibration; returns a Result. ``estimate``: auto (lag always, the mount parameters
     when observable), lag, or an iterable of parameter names. ``zero_mode``: keep, sweep-centre,
-    level-floor."""
+    level-floor.
+
+    Three steps, each keeping what it cannot observe at its starting value and saying why in a warning: the
+    servo lag (forward against backward passes), the mount (offset and tilt, with the lag, against planes),
+    the servo zero (by ``zero_mode``, on the final cloud's planes)."""
     log = log or (lambda message: None)
     calibrator = Calibrator(recording, config, seed=seed, log=log, lag_range=lag_range, **options)
-    warnings, notes = [], []
+    warnings = []
     start_rig = rig_of_config(config)
+    values = {name: 0.0 for name in PARAMETERS}
+    values["lag"] = float(config["servo_lag"])
+    estimates = {}     # parameter -> one-sigma, for the parameters estimated
 
+    values, lag_observable = _lag_step(calibrator, recording, config, values, estimates, start_rig, lag_range,
+                                       lag_step, log, warnings)
+    values = _mount_step(calibrator, config, estimate, values, estimates, lag_observable, warnings)
+    final_rig = Parametrisation(config, []).rig(values)
+    # The large planes of the final cloud: planarity before and after is measured on the same points, and
+    # the level-floor reference looks for its floor among them.
+    final_members = calibrator.plane_members(final_rig)
+    zero_deg, zero_estimate = _zero_step(recording, config, zero_mode, final_rig, final_members, warnings)
+
+    calibrated = Parametrisation(config, []).config_of(values, zero_deg)
+    before = calibrator.metrics(start_rig, final_members)
+    after = calibrator.metrics(rig_of_config(calibrated), final_members)
+    out = []
+    for name in PARAMETERS:
+        if name in estimates:
+            out.append(Estimate(name, values[name], estimates[name], True))
+        else:
+            out.append(Estimate(name, values[name], None, False, "kept at the starting value"))
+    notes = ["the offset along the servo axis and any rotation about it are a shift / turn of the whole "
+             "cloud: not observable, kept as given"]
+    return Result(calibrated, out, zero_estimate, before, after, warnings, notes)
+
+
+def _lag_step(calibrator, recording, config, values, estimates, start_rig, lag_range, lag_step, log, warnings):
+    """The servo lag alone: a coarse search, then a fit of the lag against the correspondences between the
+    passes. Returns (values, lag_observable); adds the lag's sigma to ``estimates`` when it is observable."""
     # Is there anything to compare? Both directions need points.
     direction = calibrator.directions(config["servo_lag"])
     n_forward, n_backward = int((direction > 0).sum()), int((direction < 0).sum())
-    estimates = {}
-    values = {name: 0.0 for name in PARAMETERS}
-    values["lag"] = float(config["servo_lag"])
-    lag_observable = n_forward >= 500 and n_backward >= 500
-    if not lag_observable:
+    if not (n_forward >= 500 and n_backward >= 500):
         warnings.append("servo lag is not observable: the recording has %s (%d forward and %d backward beams "
                         "at speed); it needs at least one reversal with sweeping on both sides. Kept at %.4f s"
                         % ("no sweep reversal" if recording.reversals.size == 0 else "too little sweeping",
                            n_forward, n_backward, values["lag"]))
-    else:
-        coarse, lags, profile = calibrator.coarse_lag(start_rig, lag_range, lag_step)
-        if coarse is None:
-            lag_observable = False
-            warnings.append("servo lag is not observable: no planar surface is seen by both the forward and "
-                            "the backward passes (a featureless scene?). Kept at %.4f s" % values["lag"])
-        else:
-            log("coarse lag search %.3f..%.3f s: best %.4f s" % (lags[0], lags[-1], coarse))
-            values["lag"] = coarse
-            param = Parametrisation(config, ["lag"])
-            trial, sigma, count, _ = calibrator.solve(param, values, use_planes=False)
-            lag_sigma = sigma.get("lag", math.inf)
-            if not lag_sigma <= OBSERVABLE_SIGMA["lag"]:
-                lag_observable = False
-                values["lag"] = float(config["servo_lag"])
-                warnings.append("servo lag is not observable: the best fit (%.4f s) has a one-sigma of %s, "
-                                "more than %s; the forward and backward passes look alike at any lag "
-                                "(a featureless scene, or one symmetric about the servo axis?). Kept at "
-                                "%.4f s" % (trial["lag"], format_sigma("lag", lag_sigma),
-                                            format_value("lag", OBSERVABLE_SIGMA["lag"]), values["lag"]))
-            else:
-                values = trial
-                estimates["lag"] = lag_sigma
-            if lag_observable and count < 200:
-                warnings.append("servo lag rests on only %d point-to-plane residuals: few surfaces are seen by "
-                                "both passes" % count)
+        return values, False
+    coarse, lags, profile = calibrator.coarse_lag(start_rig, lag_range, lag_step)
+    if coarse is None:
+        warnings.append("servo lag is not observable: no planar surface is seen by both the forward and "
+                        "the backward passes (a featureless scene?). Kept at %.4f s" % values["lag"])
+        return values, False
+    log("coarse lag search %.3f..%.3f s: best %.4f s" % (lags[0], lags[-1], coarse))
+    values["lag"] = coarse
+    trial, sigma, count, _ = calibrator.solve(Parametrisation(config, ["lag"]), values, use_planes=False)
+    lag_sigma = sigma.get("lag", math.inf)
+    if not lag_sigma <= OBSERVABLE_SIGMA["lag"]:
+        values["lag"] = float(config["servo_lag"])
+        warnings.append("servo lag is not observable: the best fit (%.4f s) has a one-sigma of %s, "
+                        "more than %s; the forward and backward passes look alike at any lag "
+                        "(a featureless scene, or one symmetric about the servo axis?). Kept at "
+                        "%.4f s" % (trial["lag"], format_sigma("lag", lag_sigma),
+                                    format_value("lag", OBSERVABLE_SIGMA["lag"]), values["lag"]))
+        return values, False
+    estimates["lag"] = lag_sigma
+    if count < 200:
+        warnings.append("servo lag rests on only %d point-to-plane residuals: few surfaces are seen by "
+                        "both passes" % count)
+    return trial, True
 
+
+def _mount_step(calibrator, config, estimate, values, estimates, lag_observable, warnings):
+    """The mount parameters asked for (``estimate``), with the lag when it is observable, against the large
+    planes; with ``auto``, those the recording cannot constrain are dropped and the rest fitted again.
+    Returns the values; adds each fitted parameter's sigma to ``estimates``."""
     free_mount = []
     if estimate == "auto":
         free_mount = list(MOUNT_PARAMETERS)
@@ -771,76 +802,62 @@ def calibrate(recording, config, estimate="auto", zero_mode="keep", lag_range=(-
         warnings.append("no large planar surface (wall, floor, ceiling) was found, so the laser's offset and "
                         "tilt are not observable from this recording: kept at their starting values")
         free_mount = []
-    if free_mount:
+    if not free_mount:
+        return values
+    free = (["lag"] if lag_observable else []) + free_mount
+    trial, sigma, count, _ = calibrator.solve(Parametrisation(config, free), values, use_planes=True)
+    unobservable = [name for name in free_mount if not sigma.get(name, math.inf) <= OBSERVABLE_SIGMA[name]]
+    if unobservable and estimate == "auto":
+        for name in unobservable:
+            if name in calibrator.at_bound:
+                warnings.append("%s is not observable from this recording (the fit ran to the search "
+                                "bound, %s from the start): kept at its starting value"
+                                % (DESCRIPTION[name], format_value(name, SEARCH_BOUND[name])))
+                continue
+            warnings.append("%s is not observable from this recording (one-sigma %s > %s): kept at its "
+                            "starting value" % (DESCRIPTION[name], format_sigma(name, sigma.get(name)),
+                                                format_value(name, OBSERVABLE_SIGMA[name])))
+        free_mount = [name for name in free_mount if name not in unobservable]
         free = (["lag"] if lag_observable else []) + free_mount
-        trial, sigma, count, _ = calibrator.solve(Parametrisation(config, free), values, use_planes=True)
-        unobservable = [name for name in free_mount if not sigma.get(name, math.inf) <= OBSERVABLE_SIGMA[name]]
-        if unobservable and estimate == "auto":
-            for name in unobservable:
-                if name in calibrator.at_bound:
-                    warnings.append("%s is not observable from this recording (the fit ran to the search "
-                                    "bound, %s from the start): kept at its starting value"
-                                    % (DESCRIPTION[name], format_value(name, SEARCH_BOUND[name])))
-                    continue
-                warnings.append("%s is not observable from this recording (one-sigma %s > %s): kept at its "
-                                "starting value" % (DESCRIPTION[name], format_sigma(name, sigma.get(name)),
-                                                    format_value(name, OBSERVABLE_SIGMA[name])))
-            free_mount = [name for name in free_mount if name not in unobservable]
-            free = (["lag"] if lag_observable else []) + free_mount
-            if free_mount:
-                trial, sigma, count, _ = calibrator.solve(Parametrisation(config, free), values,
-                                                          use_planes=True)
-            else:
-                trial, sigma, free = values, {}, []
-        elif unobservable:
-            for name in unobservable:
-                warnings.append("%s is poorly constrained by this recording (one-sigma %s)"
-                                % (DESCRIPTION[name], format_sigma(name, sigma.get(name))))
-        values = trial
-        for name in free:
-            estimates[name] = sigma.get(name, math.inf)
+        if free_mount:
+            trial, sigma, count, _ = calibrator.solve(Parametrisation(config, free), values, use_planes=True)
+        else:
+            trial, sigma, free = values, {}, []
+    elif unobservable:
+        for name in unobservable:
+            warnings.append("%s is poorly constrained by this recording (one-sigma %s)"
+                            % (DESCRIPTION[name], format_sigma(name, sigma.get(name))))
+    for name in free:
+        estimates[name] = sigma.get(name, math.inf)
+    return trial
 
-    final_rig = Parametrisation(config, []).rig(values)
-    # The large planes of the final cloud: planarity before and after is measured on the same points, and
-    # the level-floor reference looks for its floor among them.
-    final_members = calibrator.plane_members(final_rig)
-    # The servo zero.
+
+def _zero_step(recording, config, zero_mode, final_rig, final_members, warnings):
+    """The servo zero by ``zero_mode``: kept (not observable from self-consistency), the middle of the sweep,
+    or the turn that levels the floor. Returns (zero in degrees, its Estimate)."""
     zero_deg = float(config["servo_zero"])
-    zero_estimate = Estimate("servo_zero", math.radians(zero_deg), None, False,
-                             "not observable from self-consistency (a rotation of the whole cloud about the "
-                             "servo axis); kept as given")
     if zero_mode == "sweep-centre":
         low, high = recording.sweep_span()
         centre = 0.5 * (low + high)
         zero_deg = -math.degrees(centre * config["servo_direction"])
-        zero_estimate = Estimate("servo_zero", math.radians(zero_deg), None, True,
-                                 "assumed: the middle of the reported sweep (%.2f deg) points along the base "
-                                 "frame's zero" % math.degrees(centre))
-    elif zero_mode == "level-floor":
-        found = level_floor_zero(recording, final_rig, final_members)
-        if found is None:
-            reason = ("the servo axis is vertical, so turning about it cannot level a floor"
-                      if abs(final_rig.mount.axis[2]) > 0.5 else "no floor plane was found below the sensor")
-            warnings.append("servo zero not estimated from a level floor: %s; kept at %.3f deg"
-                            % (reason, zero_deg))
-        else:
-            epsilon, sigma_zero = found
-            zero_deg = math.degrees(final_rig.mount.zero + epsilon)
-            zero_estimate = Estimate("servo_zero", math.radians(zero_deg), sigma_zero, True,
-                                     "assumed: the floor is level in the sweep base frame")
-    param = Parametrisation(config, [])
-    calibrated = param.config_of(values, zero_deg)
-    before = calibrator.metrics(start_rig, final_members)
-    after = calibrator.metrics(rig_of_config(calibrated), final_members)
-    out = []
-    for name in PARAMETERS:
-        if name in estimates:
-            out.append(Estimate(name, values[name], estimates[name], True))
-        else:
-            out.append(Estimate(name, values[name], None, False, "kept at the starting value"))
-    notes.append("the offset along the servo axis and any rotation about it are a shift / turn of the whole "
-                 "cloud: not observable, kept as given")
-    return Result(calibrated, out, zero_estimate, before, after, warnings, notes)
+        return zero_deg, Estimate("servo_zero", math.radians(zero_deg), None, True,
+                                  "assumed: the middle of the reported sweep (%.2f deg) points along the base "
+                                  "frame's zero" % math.degrees(centre))
+    kept = Estimate("servo_zero", math.radians(zero_deg), None, False,
+                    "not observable from self-consistency (a rotation of the whole cloud about the servo axis); "
+                    "kept as given")
+    if zero_mode != "level-floor":
+        return zero_deg, kept
+    found = level_floor_zero(recording, final_rig, final_members)
+    if found is None:
+        reason = ("the servo axis is vertical, so turning about it cannot level a floor"
+                  if abs(final_rig.mount.axis[2]) > 0.5 else "no floor plane was found below the sensor")
+        warnings.append("servo zero not estimated from a level floor: %s; kept at %.3f deg" % (reason, zero_deg))
+        return zero_deg, kept
+    epsilon, sigma_zero = found
+    zero_deg = math.degrees(final_rig.mount.zero + epsilon)
+    return zero_deg, Estimate("servo_zero", math.radians(zero_deg), sigma_zero, True,
+                              "assumed: the floor is level in the sweep base frame")
 
 
 def format_sigma(name, sigma):
