@@ -39,19 +39,21 @@ DEFAULTS = {
 }
 
 
-def _number(key, value, low=-math.inf, high=math.inf, low_open=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError("%s must be a number, not %r" % (key, value))
-    value = float(value)
-    if not math.isfinite(value) or value < low or value > high or (low_open and value == low):
-        raise ConfigError("%s = %r is out of range (%s%s, %s]" % (key, value, "(" if low_open else "[", low, high))
-    return value
+def finite_number(name, value, low=-math.inf, high=math.inf, low_open=False):
+    """``value`` as a float, checked: a finite number (not a bool, not a string) in [low, high] (or (low, high]
+    with ``low_open``). The core's one check of a numeric setting; ConfigError names ``name`` and the
+    problem."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError("%s must be a finite number, not %r" % (name, value))
+    if value < low or value > high or (low_open and value == low):
+        raise ConfigError("%s = %g is out of range %s%g, %g]" % (name, value, "(" if low_open else "[", low, high))
+    return float(value)
 
 
 def _vector3(key, value):
     if not isinstance(value, (list, tuple)) or len(value) != 3:
         raise ConfigError("%s must be a list of three numbers [x, y, z], not %r" % (key, value))
-    return [_number(key, v) for v in value]
+    return [finite_number(key, v) for v in value]
 
 
 def validate(overrides, base=None):
@@ -74,8 +76,8 @@ def validate(overrides, base=None):
         config["servo_axis"] = axis
     if not isinstance(config["frame_id"], str) or not config["frame_id"]:
         raise ConfigError("frame_id must be a non-empty string, not %r" % (config["frame_id"],))
-    config["servo_lag"] = _number("servo_lag", config["servo_lag"], -1.0, 1.0)
-    config["servo_zero"] = _number("servo_zero", config["servo_zero"], -360.0, 360.0)
+    config["servo_lag"] = finite_number("servo_lag", config["servo_lag"], -1.0, 1.0)
+    config["servo_zero"] = finite_number("servo_zero", config["servo_zero"], -360.0, 360.0)
     if config["servo_direction"] not in (1, -1) or isinstance(config["servo_direction"], bool):
         raise ConfigError("servo_direction must be 1 or -1, not %r" % (config["servo_direction"],))
     config["servo_direction"] = int(config["servo_direction"])
@@ -100,9 +102,9 @@ def validate(overrides, base=None):
     if config["fixed_frame"] and config["fixed_frame"] == config["frame_id"]:
         raise ConfigError("fixed_frame must differ from frame_id (%s): the clouds are in frame_id already"
                           % config["frame_id"])
-    config["max_angle_gap"] = _number("max_angle_gap", config["max_angle_gap"], 0.0, 60.0, low_open=True)
-    config["range_min"] = _number("range_min", config["range_min"], 0.0)
-    config["range_max"] = _number("range_max", config["range_max"], 0.0, low_open=True)
+    config["max_angle_gap"] = finite_number("max_angle_gap", config["max_angle_gap"], 0.0, 60.0, low_open=True)
+    config["range_min"] = finite_number("range_min", config["range_min"], 0.0)
+    config["range_max"] = finite_number("range_max", config["range_max"], 0.0, low_open=True)
     if config["range_max"] <= config["range_min"]:
         raise ConfigError("range_max (%g) must be greater than range_min (%g)"
                           % (config["range_max"], config["range_min"]))
@@ -113,22 +115,22 @@ def validate(overrides, base=None):
     for window in windows:
         if not isinstance(window, (list, tuple)) or len(window) != 2:
             raise ConfigError("keep_bearings entries must be [from_deg, to_deg] pairs, not %r" % (window,))
-        low, high = (_number("keep_bearings", v, -720.0, 720.0) for v in window)
+        low, high = (finite_number("keep_bearings", v, -720.0, 720.0) for v in window)
         if high <= low:
             raise ConfigError("keep_bearings window %r is empty: to_deg must exceed from_deg" % (window,))
         checked.append([low, high])
     config["keep_bearings"] = checked
-    config["voxel_size"] = _number("voxel_size", config["voxel_size"], 0.0, 100.0)
-    config["reversal_hysteresis"] = _number("reversal_hysteresis", config["reversal_hysteresis"], 0.0, 90.0,
+    config["voxel_size"] = finite_number("voxel_size", config["voxel_size"], 0.0, 100.0)
+    config["reversal_hysteresis"] = finite_number("reversal_hysteresis", config["reversal_hysteresis"], 0.0, 90.0,
                                             low_open=True)
     if config["angle_units"] not in (None, "deg", "rad"):
         raise ConfigError("angle_units must be deg or rad, not %r" % (config["angle_units"],))
-    config["min_height"] = _number("min_height", config["min_height"])
-    config["max_height"] = _number("max_height", config["max_height"])
+    config["min_height"] = finite_number("min_height", config["min_height"])
+    config["max_height"] = finite_number("max_height", config["max_height"])
     if config["max_height"] <= config["min_height"]:
         raise ConfigError("max_height must be greater than min_height")
-    config["angle_limit"] = _number("angle_limit", config["angle_limit"], 0.0, 1000.0, low_open=True)
-    config["max_servo_speed"] = _number("max_servo_speed", config["max_servo_speed"], 0.0, 1e4, low_open=True)
+    config["angle_limit"] = finite_number("angle_limit", config["angle_limit"], 0.0, 1000.0, low_open=True)
+    config["max_servo_speed"] = finite_number("max_servo_speed", config["max_servo_speed"], 0.0, 1e4, low_open=True)
     return config
 
 

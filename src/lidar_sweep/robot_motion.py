@@ -17,6 +17,8 @@ import math
 
 import numpy as np
 
+from lidar_sweep.config import finite_number
+
 MOTIONS = ("none", "circle", "straight", "spin", "stop-and-go")
 STOP_AND_GO_PATHS = ("circle", "straight")
 ODOM_FRAME, BASE_FRAME = "odom", "base_link"
@@ -31,18 +33,10 @@ RAMP = 0.25                          # s
 ODOM_BLOCK = 1000                    # odometry samples drawn per noise generator (see Odometry.blocks)
 
 
-def _finite(name, value, low=-math.inf, high=math.inf, low_open=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError("%s must be a finite number, not %r" % (name, value))
-    if value < low or value > high or (low_open and value == low):
-        raise ValueError("%s = %g is out of range %s%g, %g]" % (name, value, "(" if low_open else "[", low, high))
-    return float(value)
-
-
 def _numbers(name, values, count):
     if not isinstance(values, (list, tuple)) or len(values) != count:
         raise ValueError("%s must be %d numbers, not %r" % (name, count, values))
-    return tuple(_finite(name, v, -1000.0, 1000.0) for v in values)
+    return tuple(finite_number(name, v, -1000.0, 1000.0) for v in values)
 
 
 class RobotBase:
@@ -65,7 +59,7 @@ class RobotBase:
                              % ("|".join(STOP_AND_GO_PATHS), stop_and_go_path))
         self.kind = kind
         self.stop_and_go_path = stop_and_go_path
-        self.drive_speed = _finite("drive_speed", drive_speed, -5.0, 5.0)
+        self.drive_speed = finite_number("drive_speed", drive_speed, -5.0, 5.0)
         path = stop_and_go_path if kind == "stop-and-go" else kind
         if radius is not None and yaw_rate is not None:
             raise ValueError("radius and yaw_rate both set: give one of them (a circle's yaw rate is its "
@@ -73,7 +67,7 @@ class RobotBase:
         if radius is not None:
             if path != "circle":
                 raise ValueError("radius is for a circle, not for motion %s" % kind)
-            radius = _finite("radius", radius, -1000.0, 1000.0)
+            radius = finite_number("radius", radius, -1000.0, 1000.0)
             if abs(radius) < 0.05:
                 raise ValueError("radius = %g m is too tight a circle (at least 0.05 m either way)" % radius)
             if self.drive_speed == 0.0:
@@ -81,7 +75,7 @@ class RobotBase:
             yaw_rate = math.degrees(self.drive_speed / radius)
         if yaw_rate is None:
             yaw_rate = DEFAULT_YAW_RATE.get(path, 0.0)
-        self.yaw_rate = _finite("yaw_rate", yaw_rate, -360.0, 360.0)
+        self.yaw_rate = finite_number("yaw_rate", yaw_rate, -360.0, 360.0)
         if path in ("circle", "spin") and self.yaw_rate == 0.0:
             raise ValueError("yaw_rate must not be 0 for motion %s" % kind)
         if path in ("none", "straight") and self.yaw_rate != 0.0:
@@ -97,7 +91,7 @@ class RobotBase:
         self.ramp = min(RAMP, go / 2.0)
         self.start = _numbers("start", start, 3)
         self.base_to_sweep = _numbers("base_to_sweep", base_to_sweep, 4)
-        self.t_start = _finite("t_start", t_start)
+        self.t_start = finite_number("t_start", t_start)
         # The base's start pose in the world: where it puts sweep_base at ``start``.
         bx, by, bz, byaw = self.base_to_sweep
         sx, sy, syaw = self.start
@@ -312,10 +306,10 @@ class Odometry:
 
     def __init__(self, base, rate=DEFAULT_ODOM_RATE, latency=0.0, noise_xy=0.0, noise_yaw=0.0, seed=1):
         self.base = base
-        self.rate = _finite("odom_rate", rate, 1.0, 1000.0)
-        self.latency = _finite("odom_latency", latency, 0.0, 1.0)
-        self.noise_xy = _finite("odom_noise", noise_xy, 0.0, 1.0)
-        self.noise_yaw = _finite("odom_noise", noise_yaw, 0.0, 90.0)
+        self.rate = finite_number("odom_rate", rate, 1.0, 1000.0)
+        self.latency = finite_number("odom_latency", latency, 0.0, 1.0)
+        self.noise_xy = finite_number("odom_noise", noise_xy, 0.0, 1.0)
+        self.noise_yaw = finite_number("odom_noise", noise_yaw, 0.0, 90.0)
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError("seed must be a non-negative integer, not %r" % (seed,))
         self.seed = seed

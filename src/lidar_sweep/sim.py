@@ -16,6 +16,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lidar_sweep.config import finite_number
+
 DEFAULT_T0 = 1700000000.0   # s, epoch of simulated recordings: realistic stamps, identical from run to run
 DEFAULT_SEED = 1
 PROFILES = ("triangle", "smooth")
@@ -53,15 +55,6 @@ class SimulatedRevolution(NamedTuple):
         return self.scan_time / (len(self.ranges) - 1)
 
 
-def _check(name, value, low=-math.inf, high=math.inf, low_open=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, not {value!r}")
-    if value < low or value > high or (low_open and value == low):
-        bracket = "(" if low_open else "["
-        raise ValueError(f"{name} = {value:g} is out of range {bracket}{low:g}, {high:g}]")
-    return float(value)
-
-
 def _bursts(rng, count, fraction, mean_run):
     """Boolean mask (count,) marking runs of consecutive beams, about ``fraction`` of them in all.
 
@@ -95,22 +88,22 @@ class Ld19Model:
                  beams_sigma=2.8, beams_correlation=0.59, beams_min=447, beams_max=461, range_noise=0.010,
                  range_resolution=0.001, max_range=12.0, dropout_fraction=0.043, dropout_run=2.2,
                  zero_fraction=0.009, zero_run=3.3):
-        self.rate = _check("rate", rate, 0.0, 100.0, low_open=True)
-        self.clock_jitter = _check("clock_jitter", clock_jitter, 0.0, 0.1)
-        self.max_clock_jitter = _check("max_clock_jitter", max_clock_jitter, 0.0, 0.4 / self.rate)
-        self.beams_mean = _check("beams_mean", beams_mean, 3.0)
-        self.beams_sigma = _check("beams_sigma", beams_sigma, 0.0)
-        self.beams_correlation = _check("beams_correlation", beams_correlation, 0.0, 0.999)
+        self.rate = finite_number("rate", rate, 0.0, 100.0, low_open=True)
+        self.clock_jitter = finite_number("clock_jitter", clock_jitter, 0.0, 0.1)
+        self.max_clock_jitter = finite_number("max_clock_jitter", max_clock_jitter, 0.0, 0.4 / self.rate)
+        self.beams_mean = finite_number("beams_mean", beams_mean, 3.0)
+        self.beams_sigma = finite_number("beams_sigma", beams_sigma, 0.0)
+        self.beams_correlation = finite_number("beams_correlation", beams_correlation, 0.0, 0.999)
         if not 3 <= int(beams_min) <= int(beams_max):
             raise ValueError(f"beams_min/beams_max must satisfy 3 <= min <= max, not {beams_min!r}, {beams_max!r}")
         self.beams_min, self.beams_max = int(beams_min), int(beams_max)
-        self.range_noise = _check("range_noise", range_noise, 0.0, 1.0)
-        self.range_resolution = _check("range_resolution", range_resolution, 0.0, 0.1)
-        self.max_range = _check("max_range", max_range, 0.0, 100.0, low_open=True)
-        self.dropout_fraction = _check("dropout_fraction", dropout_fraction, 0.0, 0.9)
-        self.dropout_run = _check("dropout_run", dropout_run, 1.0, 1000.0)
-        self.zero_fraction = _check("zero_fraction", zero_fraction, 0.0, 0.9)
-        self.zero_run = _check("zero_run", zero_run, 1.0, 1000.0)
+        self.range_noise = finite_number("range_noise", range_noise, 0.0, 1.0)
+        self.range_resolution = finite_number("range_resolution", range_resolution, 0.0, 0.1)
+        self.max_range = finite_number("max_range", max_range, 0.0, 100.0, low_open=True)
+        self.dropout_fraction = finite_number("dropout_fraction", dropout_fraction, 0.0, 0.9)
+        self.dropout_run = finite_number("dropout_run", dropout_run, 1.0, 1000.0)
+        self.zero_fraction = finite_number("zero_fraction", zero_fraction, 0.0, 0.9)
+        self.zero_run = finite_number("zero_run", zero_run, 1.0, 1000.0)
 
     # Intensity of a return against its range, from the same recording. Returns fall in a bright mode (median
     # below, spread σ ≈ 6) and, increasingly with range, a dim mode (median ≈ 125, spread ≈ 35).
@@ -194,21 +187,21 @@ class ServoModel:
                  shaft_jitter=0.05, rate=50.0, stamp_jitter=0.0, t_ref=DEFAULT_T0):
         if not isinstance(limits, (list, tuple)) or len(limits) != 2:
             raise ValueError(f"limits must be [min, max] in degrees, not {limits!r}")
-        low, high = (_check("limits", v, -180.0, 180.0) for v in limits)
+        low, high = (finite_number("limits", v, -180.0, 180.0) for v in limits)
         if not high > low:
             raise ValueError(f"limits must have min < max, not {low:g} {high:g}")
         if profile not in PROFILES:
             raise ValueError(f"profile must be one of {'|'.join(PROFILES)}, not {profile!r}")
         self.limits = (low, high)
-        self.speed = _check("speed", speed, 0.0, 10000.0, low_open=True)
+        self.speed = finite_number("speed", speed, 0.0, 10000.0, low_open=True)
         self.profile = profile
-        self.dwell = _check("dwell", dwell, 0.0, 3600.0)
-        self.phase = _check("phase", phase, 0.0, 1.0)
-        self.lag = _check("lag", lag, -1.0, 1.0)
-        self.shaft_jitter = _check("shaft_jitter", shaft_jitter, 0.0, 10.0)
-        self.rate = _check("rate", rate, 0.0, 10000.0, low_open=True)
-        self.stamp_jitter = _check("stamp_jitter", stamp_jitter, 0.0, 1.0)
-        self.t_ref = _check("t_ref", t_ref)
+        self.dwell = finite_number("dwell", dwell, 0.0, 3600.0)
+        self.phase = finite_number("phase", phase, 0.0, 1.0)
+        self.lag = finite_number("lag", lag, -1.0, 1.0)
+        self.shaft_jitter = finite_number("shaft_jitter", shaft_jitter, 0.0, 10.0)
+        self.rate = finite_number("rate", rate, 0.0, 10000.0, low_open=True)
+        self.stamp_jitter = finite_number("stamp_jitter", stamp_jitter, 0.0, 1.0)
+        self.t_ref = finite_number("t_ref", t_ref)
 
     @property
     def leg_time(self):
@@ -295,7 +288,7 @@ class RigSimulator:
         ``t_start + (i + ½)·scan_time/n`` and bearing ``−(i + ½)·2π/n`` (for an LD19 byte-stream emitter; the
         increments properties of SimulatedRevolution describe the driver layout only). Same seed, same scene truth.
         """
-        duration = _check("duration", duration, 0.0, 1e6)
+        duration = finite_number("duration", duration, 0.0, 1e6)
         if layout not in ("driver", "sensor"):
             raise ValueError(f"layout must be driver or sensor, not {layout!r}")
         boundaries, counts = self.ld19.revolution_bounds(self._rng(self._CLOCK), float(t0), duration,
@@ -340,7 +333,7 @@ class RigSimulator:
         Sample k reports ``command(t0 + k/rate)``; its stamp carries the configured stamp jitter (kept below
         40 % of the spacing so stamps stay in order).
         """
-        duration = _check("duration", duration, 0.0, 1e6)
+        duration = finite_number("duration", duration, 0.0, 1e6)
         count = math.floor(duration * self.servo.rate + 1e-9) + 1
         times = float(t0) + np.arange(count) / self.servo.rate
         angles = self.servo.command(times)
