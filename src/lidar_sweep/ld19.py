@@ -520,8 +520,8 @@ def _check_direction(direction):
     if direction == "cw":
         return "sensor"
     if direction not in ("ccw", "sensor"):
-        raise ValueError(f"direction must be 'ccw' (REP-103) or 'sensor' (the sensor's clockwise order), "
-                         f"not {direction!r}")
+        raise ValueError("direction must be 'ccw' (REP-103) or 'sensor' (the sensor's clockwise order), "
+                         "not %r" % (direction,))
     return direction
 
 
@@ -602,7 +602,7 @@ class Ld19Driver:
                  max_gap=0.1):
         direction = _check_direction(direction)
         if bins < 0:
-            raise ValueError(f"bins must be 0 (native) or positive, not {bins!r}")
+            raise ValueError("bins must be 0 (native) or positive, not %r" % (bins,))
         self.scan_options = {"bins": int(bins), "direction": direction,
                              "crop_windows": [tuple(w) for w in crop_windows],
                              "range_min": range_min, "range_max": range_max}

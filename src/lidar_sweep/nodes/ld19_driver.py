@@ -52,7 +52,7 @@ def read_params(get=rospy.get_param):
     }
     if p["direction"] not in ("ccw", "sensor", "cw"):
         raise ConfigError("~direction must be 'ccw' (REP-103 order) or 'sensor' (the sensor's clockwise order), "
-                             "not {!r}".format(p["direction"]))
+                          f"not {p['direction']!r}")
     windows = get("~crop_windows", [])
     try:
         p["crop_windows"] = [(float(w[0]), float(w[1])) for w in windows]
@@ -79,7 +79,7 @@ class Ld19Node:
         self._diag_last = None
         self._last_complaint = {}
         self.updater = diagnostic_updater.Updater()
-        self.updater.setHardwareID("LD19 on {}".format(params["port"]))
+        self.updater.setHardwareID(f"LD19 on {params['port']}")
         self.updater.add("LD19 driver", self._diagnose)
 
     # -- device handling ------------------------------------------------------------------------------------
@@ -96,8 +96,8 @@ class Ld19Node:
                 self._read(port)
             except (serial.SerialException, OSError) as exc:
                 self._set_state(DiagnosticStatus.ERROR, "device lost")
-                self._complain("lost", "LD19 on {} lost ({}): unplugged? reconnecting".format(
-                    self.params["port"], _reason(exc)), rospy.logerr)
+                self._complain("lost", f"LD19 on {self.params['port']} lost ({_reason(exc)}): unplugged? "
+                               "reconnecting", rospy.logerr)
             finally:
                 try:
                     port.close()
@@ -117,8 +117,8 @@ class Ld19Node:
             elif "No such file" in reason:
                 hint = " (is the sensor plugged in?)"
             self._set_state(DiagnosticStatus.ERROR, "cannot open port")
-            self._complain("open:" + reason, "cannot open LD19 port {}: {}{}; retrying".format(
-                self.params["port"], reason, hint), rospy.logerr)
+            self._complain("open:" + reason, f"cannot open LD19 port {self.params['port']}: {reason}{hint}; retrying",
+                           rospy.logerr)
             return None
         self._set_state(DiagnosticStatus.WARN, "port open, waiting for packets")
         rospy.loginfo("opened LD19 port %s at %d baud", self.params["port"], self.params["baud"])
@@ -152,8 +152,8 @@ class Ld19Node:
                 if stalled is not None and self.state != stalled:
                     # Valid packets, yet no revolution: say why instead of "publishing" with nothing published.
                     self._set_state(DiagnosticStatus.ERROR, stalled)
-                    self._complain("stall", "LD19 on {}: {}; publishing nothing until revolutions form".format(
-                        self.params["port"], stalled), rospy.logwarn)
+                    self._complain("stall", f"LD19 on {self.params['port']}: {stalled}; publishing nothing until "
+                                   "revolutions form", rospy.logwarn)
             elif now - last_packet > self.params["silence_timeout"]:
                 if not silent:
                     silent = True
