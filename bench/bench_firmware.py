@@ -14,9 +14,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from lidar_sweep.servo_simcheck import SimRun, compare, make_firmware, percentile
-
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "test"))      # the firmware-in-simavr harness is test support code
+
+from servo_simcheck import SimRun, compare, make_firmware, percentile  # noqa: E402
 
 SECONDS = 20.0
 PPM = 2500.0

@@ -5,7 +5,8 @@ from pathlib import Path
 import pytest
 
 from lidar_sweep.servo_link import FrameDecoder, Sample
-from lidar_sweep.servo_simcheck import make_firmware
+
+from servo_simcheck import make_firmware
 
 FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
 UNO_FLASH = 32256  # 32 KiB less the 512-byte optiboot bootloader

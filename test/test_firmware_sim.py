@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 
-from lidar_sweep.servo_simcheck import (
+from servo_simcheck import (
     SimRun,
     compare,
     make_firmware,

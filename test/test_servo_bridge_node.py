@@ -9,7 +9,8 @@ import time
 import tty
 
 from lidar_sweep.servo_link import encode_sample
-from lidar_sweep.servo_simcheck import read_echo
+
+from servo_simcheck import read_echo
 
 
 class FakeDevice:
