@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from lidar_sweep import clocks, msgpath, plausibility, timing
+from lidar_sweep.plausibility import LENGTH_MISMATCH, NO_BEAMS
 from lidar_sweep.timing import ScanBatch, empty_batch
 
 MAGIC = b"#ROSBAG V2.0\n"
@@ -46,9 +47,7 @@ _HEADER_START = struct.Struct("<4I")       # seq, stamp.secs, stamp.nsecs, len(f
 _SCAN_FIELDS = struct.Struct("<7fI")       # angle_min … range_max, len(ranges)
 
 
-# Reasons a LaserScan cannot be used at all.
-NO_BEAMS = "no beams"
-LENGTH_MISMATCH = "ranges and intensities of different lengths"
+# Reasons a LaserScan cannot be used at all (the reader's own; the others are lidar_sweep.plausibility's).
 MALFORMED = "malformed message"
 
 
@@ -111,7 +110,7 @@ def _records(buffer, start=0, end=None):
         offset += data_length
 
 
-def _decompress(compression, data, size):
+def _decompress(compression, data):
     if compression == b"none":
         return data
     if compression == b"bz2":
@@ -212,12 +211,6 @@ class BagReader:
         """{topic: type} of every connection."""
         return {c.topic: c.type for c in self.connections.values()}
 
-    def time_span(self):
-        """(start, end) receive time of the bag's messages, (0, 0) when it has none."""
-        if not self.chunks:
-            return 0.0, 0.0
-        return min(c[1] for c in self.chunks), max(c[2] for c in self.chunks)
-
     def connections_on(self, topic):
         return [c for c in self.connections.values() if c.topic == topic]
 
@@ -253,7 +246,7 @@ class BagReader:
         data = self._file.read(data_length)
         if len(data) < data_length:
             raise BagError("chunk cut short")
-        raw = _decompress(fields["compression"], data, _U32.unpack(fields["size"])[0])
+        raw = _decompress(fields["compression"], data)
         if len(raw) != _U32.unpack(fields["size"])[0]:
             raise BagError("chunk decompresses to %d bytes, not the %d its header says"
                            % (len(raw), _U32.unpack(fields["size"])[0]))

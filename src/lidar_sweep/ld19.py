@@ -2,7 +2,7 @@
 
 The pipeline, each stage a small class that can be tested on its own:
 
-    bytes --Ld19Parser--> PacketBatch --Ld19Driver (SensorClock, RevolutionAssembler)--> Revolution
+    bytes --Ld19Parser--> PacketBatch --Ld19Driver (SensorClock, RevolutionAssembler)--> SensorRevolution
           --revolution_to_scan--> ScanData (the fields of a sensor_msgs/LaserScan, as plain numbers and arrays)
 
 Packet (47 bytes, little-endian): 0x54 0x2C, u16 speed (deg/s), u16 start angle (0.01 deg), 12 x (u16 distance mm,
@@ -18,6 +18,8 @@ the sensor's millisecond timestamps are a clean clock. The offset between the tw
 import math
 
 import numpy as np
+
+from lidar_sweep.filters import in_bearing_windows
 
 BAUD = 230400
 BYTE_TIME = 10.0 / BAUD  # 8N1: ten bit times a byte
@@ -286,7 +288,7 @@ class SensorClock:
         return min(self._gaps)
 
 
-class Revolution:
+class SensorRevolution:
     """One revolution's points in sensor terms plus its time model.
 
     theta: (n,) sensor angles (deg, clockwise, within [0, 360), increasing); distance (mm), intensity: (n,);
@@ -463,7 +465,7 @@ class RevolutionAssembler:
             t0 = float((times - slope * angle).min())
         # The mean of 0.01-degree-quantised packet spans is a finer step than any one of them.
         step = float(self._pkt_step[pkts].sum()) / count
-        return Revolution(theta, dist, inten, t0, slope, step, int(np.count_nonzero(pkts)))
+        return SensorRevolution(theta, dist, inten, t0, slope, step, int(np.count_nonzero(pkts)))
 
 
 class ScanData:
@@ -514,29 +516,17 @@ def _best_per_slot(slot, ranges, intensities, n):
     return out_r, out_i
 
 
-def in_windows(angles_deg, windows):
-    """Boolean mask: angles (deg, any turn) inside any [from, to] window, counter-clockwise from `from` to `to`."""
-    angles = np.mod(np.asarray(angles_deg, dtype=np.float64), 360.0)
-    mask = np.zeros(angles.shape, dtype=bool)
-    for start, end in windows:
-        width = (end - start) % 360.0
-        if width == 0.0 and end != start:
-            width = 360.0  # e.g. [0, 360]: the whole turn
-        mask |= np.mod(angles - start, 360.0) <= width
-    return mask
-
-
 def _check_direction(direction):
     if direction == "cw":
         return "sensor"
     if direction not in ("ccw", "sensor"):
-        raise ValueError(f"direction must be 'ccw' (REP-103) or 'sensor' (the sensor's clockwise order), "
-                         f"not {direction!r}")
+        raise ValueError("direction must be 'ccw' (REP-103) or 'sensor' (the sensor's clockwise order), "
+                         "not %r" % (direction,))
     return direction
 
 
 def revolution_to_scan(rev, bins=0, direction="ccw", crop_windows=(), range_min=0.02, range_max=12.0):
-    """Turn a Revolution into ScanData.
+    """Turn a SensorRevolution into ScanData.
 
     bins: 0 keeps the sensor's native beam spacing (a beam per point, holes as NaN); N > 0 resamples into exactly
     N fixed bins of 360/N deg whose edges fall on the wrap, keeping the nearest return per bin.
@@ -581,7 +571,7 @@ def revolution_to_scan(rev, bins=0, direction="ccw", crop_windows=(), range_min=
         angle_increment = -step
     angle_min = 360.0 - theta_first
     if crop_windows:
-        crop = in_windows(angle_min + np.arange(n) * angle_increment, crop_windows)
+        crop = in_bearing_windows(angle_min + np.arange(n) * angle_increment, crop_windows)
         out_r[crop] = np.nan
         out_i[crop] = 0.0
     seconds_per_degree = rev.seconds_per_degree
@@ -612,7 +602,7 @@ class Ld19Driver:
                  max_gap=0.1):
         direction = _check_direction(direction)
         if bins < 0:
-            raise ValueError(f"bins must be 0 (native) or positive, not {bins!r}")
+            raise ValueError("bins must be 0 (native) or positive, not %r" % (bins,))
         self.scan_options = {"bins": int(bins), "direction": direction,
                              "crop_windows": [tuple(w) for w in crop_windows],
                              "range_min": range_min, "range_max": range_max}

@@ -1,10 +1,11 @@
 """Conversions between the core's arrays and ROS messages (the only core-side module that imports ROS
 message classes). PointCloud2 is built straight from the structured NumPy array: no per-point packing."""
+import math
+
 import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
 from lidar_sweep import plausibility
-from lidar_sweep.bagread import LENGTH_MISMATCH, NO_BEAMS
 from lidar_sweep.cloud import FIELDS, POINT_DTYPE, Cloud
 from lidar_sweep.timing import ScanBatch
 
@@ -35,6 +36,27 @@ def cloud_to_msg(cloud, seq=0):
     msg.is_dense = bool(np.isfinite(cloud.points).all())
     msg.data = cloud.structured().tobytes()
     return msg
+
+
+def transform_to_msg(stamp, parent, child, translation, rotation, seq=0):
+    """geometry_msgs/TransformStamped from ``parent`` to ``child`` at ``stamp`` (s): ``translation`` (x, y, z)
+    and ``rotation`` a unit quaternion (x, y, z, w)."""
+    from geometry_msgs.msg import TransformStamped
+    msg = TransformStamped()
+    msg.header.seq = seq
+    msg.header.stamp = to_ros_time(stamp)
+    msg.header.frame_id, msg.child_frame_id = parent, child
+    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = (
+        float(v) for v in translation)
+    msg.transform.rotation.x, msg.transform.rotation.y, msg.transform.rotation.z, msg.transform.rotation.w = (
+        float(v) for v in rotation)
+    return msg
+
+
+def planar_transform_to_msg(stamp, parent, child, x, y, z, yaw, seq=0):
+    """transform_to_msg of a planar pose (yaw about z, radians): the simulated robot's odometry and mount."""
+    return transform_to_msg(stamp, parent, child, (x, y, z), (0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)),
+                            seq)
 
 
 def obstacle_scan_to_msg(ranges, geometry, stamp, frame_id, scan_time=0.0):
@@ -75,11 +97,11 @@ def batch_from_scan(scan):
     when the scan cannot be used (lidar_sweep.plausibility names implausible header fields)."""
     count = len(scan.ranges)
     if count == 0:
-        return NO_BEAMS
+        return plausibility.NO_BEAMS
     if count > plausibility.MAX_BEAMS:
         return plausibility.TOO_MANY_BEAMS
     if len(scan.intensities) not in (0, count):
-        return LENGTH_MISMATCH
+        return plausibility.LENGTH_MISMATCH
     ranges = np.asarray(scan.ranges, dtype=np.float32)
     intensities = (np.asarray(scan.intensities, dtype=np.float32) if len(scan.intensities)
                    else np.zeros(count, dtype=np.float32))
@@ -95,8 +117,8 @@ def batch_from_scan(scan):
 LD19_RANGE_MIN, LD19_RANGE_MAX = 0.02, 12.0
 
 
-def revolution_to_scan(revolution, seq, frame_id, scan_stamp):
-    """A LaserScan of one simulated revolution (lidar_sweep.sim.Revolution) laid out as the manufacturer's
+def revolution_to_msg(revolution, seq, frame_id, scan_stamp):
+    """A LaserScan of one simulated revolution (lidar_sweep.sim.SimulatedRevolution) laid out as the manufacturer's
     driver publishes it: beams 0 … 2π, stamped at the first beam (``start``) or the last (``end``); a beam
     without a return has NaN range and intensity, as in the real recording."""
     from sensor_msgs.msg import LaserScan

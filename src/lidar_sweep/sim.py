@@ -1,10 +1,10 @@
 """The rig simulator: an LDROBOT LD19 on a sweeping servo inside a Scene, with the real sensor's statistics.
 
-- LD19Model: revolution timing, beam counts, range noise, dropouts, zero readings, maximum range and intensities,
+- Ld19Model: revolution timing, beam counts, range noise, dropouts, zero readings, maximum range and intensities,
   fitted to a real recording (see the constants' comments).
 - ServoModel: the servo's commanded (reported) angle over time, and the shaft that trails it.
-- RigSimulator: combines a Scene, a geometry.Mount, an LD19Model, a ServoModel and optionally the robot base
-  that carries the rig (lidar_sweep.robot_motion.RobotBase); yields Revolution objects and the angle samples
+- RigSimulator: combines a Scene, a geometry.Mount, an Ld19Model, a ServoModel and optionally the robot base
+  that carries the rig (lidar_sweep.robot_motion.RobotBase); yields SimulatedRevolution objects and the angle samples
   the servo would report. Deterministic for a seed.
 
 Every beam is cast at the TRUE shaft angle and from the robot's TRUE pose at its own time, so lag, sweep motion
@@ -16,12 +16,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lidar_sweep.config import finite_number
+
 DEFAULT_T0 = 1700000000.0   # s, epoch of simulated recordings: realistic stamps, identical from run to run
 DEFAULT_SEED = 1
 PROFILES = ("triangle", "smooth")
 
 
-class Revolution(NamedTuple):
+class SimulatedRevolution(NamedTuple):
     """One LD19 revolution as the sensor measured it (another tool turns these into LD19 byte streams).
 
     Beam i is measured at ``times[i] = t_start + i·scan_time/(n−1)`` at bearing ``bearings[i] = i·2π/(n−1)``
@@ -53,15 +55,6 @@ class Revolution(NamedTuple):
         return self.scan_time / (len(self.ranges) - 1)
 
 
-def _check(name, value, low=-math.inf, high=math.inf, low_open=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, not {value!r}")
-    if value < low or value > high or (low_open and value == low):
-        bracket = "(" if low_open else "["
-        raise ValueError(f"{name} = {value:g} is out of range {bracket}{low:g}, {high:g}]")
-    return float(value)
-
-
 def _bursts(rng, count, fraction, mean_run):
     """Boolean mask (count,) marking runs of consecutive beams, about ``fraction`` of them in all.
 
@@ -80,7 +73,7 @@ def _bursts(rng, count, fraction, mean_run):
     return np.cumsum(edges[:count]) > 0
 
 
-class LD19Model:
+class Ld19Model:
     """What an LD19 reports, with constants fitted to ../shared/data/ld19_room_static.bag.
 
     That recording (597 scans, 60 s, manufacturer's driver) was read once with rosbag to measure: the stamp
@@ -95,22 +88,22 @@ class LD19Model:
                  beams_sigma=2.8, beams_correlation=0.59, beams_min=447, beams_max=461, range_noise=0.010,
                  range_resolution=0.001, max_range=12.0, dropout_fraction=0.043, dropout_run=2.2,
                  zero_fraction=0.009, zero_run=3.3):
-        self.rate = _check("rate", rate, 0.0, 100.0, low_open=True)
-        self.clock_jitter = _check("clock_jitter", clock_jitter, 0.0, 0.1)
-        self.max_clock_jitter = _check("max_clock_jitter", max_clock_jitter, 0.0, 0.4 / self.rate)
-        self.beams_mean = _check("beams_mean", beams_mean, 3.0)
-        self.beams_sigma = _check("beams_sigma", beams_sigma, 0.0)
-        self.beams_correlation = _check("beams_correlation", beams_correlation, 0.0, 0.999)
+        self.rate = finite_number("rate", rate, 0.0, 100.0, low_open=True)
+        self.clock_jitter = finite_number("clock_jitter", clock_jitter, 0.0, 0.1)
+        self.max_clock_jitter = finite_number("max_clock_jitter", max_clock_jitter, 0.0, 0.4 / self.rate)
+        self.beams_mean = finite_number("beams_mean", beams_mean, 3.0)
+        self.beams_sigma = finite_number("beams_sigma", beams_sigma, 0.0)
+        self.beams_correlation = finite_number("beams_correlation", beams_correlation, 0.0, 0.999)
         if not 3 <= int(beams_min) <= int(beams_max):
             raise ValueError(f"beams_min/beams_max must satisfy 3 <= min <= max, not {beams_min!r}, {beams_max!r}")
         self.beams_min, self.beams_max = int(beams_min), int(beams_max)
-        self.range_noise = _check("range_noise", range_noise, 0.0, 1.0)
-        self.range_resolution = _check("range_resolution", range_resolution, 0.0, 0.1)
-        self.max_range = _check("max_range", max_range, 0.0, 100.0, low_open=True)
-        self.dropout_fraction = _check("dropout_fraction", dropout_fraction, 0.0, 0.9)
-        self.dropout_run = _check("dropout_run", dropout_run, 1.0, 1000.0)
-        self.zero_fraction = _check("zero_fraction", zero_fraction, 0.0, 0.9)
-        self.zero_run = _check("zero_run", zero_run, 1.0, 1000.0)
+        self.range_noise = finite_number("range_noise", range_noise, 0.0, 1.0)
+        self.range_resolution = finite_number("range_resolution", range_resolution, 0.0, 0.1)
+        self.max_range = finite_number("max_range", max_range, 0.0, 100.0, low_open=True)
+        self.dropout_fraction = finite_number("dropout_fraction", dropout_fraction, 0.0, 0.9)
+        self.dropout_run = finite_number("dropout_run", dropout_run, 1.0, 1000.0)
+        self.zero_fraction = finite_number("zero_fraction", zero_fraction, 0.0, 0.9)
+        self.zero_run = finite_number("zero_run", zero_run, 1.0, 1000.0)
 
     # Intensity of a return against its range, from the same recording. Returns fall in a bright mode (median
     # below, spread σ ≈ 6) and, increasingly with range, a dim mode (median ≈ 125, spread ≈ 35).
@@ -194,21 +187,21 @@ class ServoModel:
                  shaft_jitter=0.05, rate=50.0, stamp_jitter=0.0, t_ref=DEFAULT_T0):
         if not isinstance(limits, (list, tuple)) or len(limits) != 2:
             raise ValueError(f"limits must be [min, max] in degrees, not {limits!r}")
-        low, high = (_check("limits", v, -180.0, 180.0) for v in limits)
+        low, high = (finite_number("limits", v, -180.0, 180.0) for v in limits)
         if not high > low:
             raise ValueError(f"limits must have min < max, not {low:g} {high:g}")
         if profile not in PROFILES:
             raise ValueError(f"profile must be one of {'|'.join(PROFILES)}, not {profile!r}")
         self.limits = (low, high)
-        self.speed = _check("speed", speed, 0.0, 10000.0, low_open=True)
+        self.speed = finite_number("speed", speed, 0.0, 10000.0, low_open=True)
         self.profile = profile
-        self.dwell = _check("dwell", dwell, 0.0, 3600.0)
-        self.phase = _check("phase", phase, 0.0, 1.0)
-        self.lag = _check("lag", lag, -1.0, 1.0)
-        self.shaft_jitter = _check("shaft_jitter", shaft_jitter, 0.0, 10.0)
-        self.rate = _check("rate", rate, 0.0, 10000.0, low_open=True)
-        self.stamp_jitter = _check("stamp_jitter", stamp_jitter, 0.0, 1.0)
-        self.t_ref = _check("t_ref", t_ref)
+        self.dwell = finite_number("dwell", dwell, 0.0, 3600.0)
+        self.phase = finite_number("phase", phase, 0.0, 1.0)
+        self.lag = finite_number("lag", lag, -1.0, 1.0)
+        self.shaft_jitter = finite_number("shaft_jitter", shaft_jitter, 0.0, 10.0)
+        self.rate = finite_number("rate", rate, 0.0, 10000.0, low_open=True)
+        self.stamp_jitter = finite_number("stamp_jitter", stamp_jitter, 0.0, 1.0)
+        self.t_ref = finite_number("t_ref", t_ref)
 
     @property
     def leg_time(self):
@@ -273,7 +266,7 @@ class RigSimulator:
         self.scene = scene
         self.mount = mount
         self.base = base
-        self.ld19 = LD19Model() if ld19 is None else ld19
+        self.ld19 = Ld19Model() if ld19 is None else ld19
         self.servo = ServoModel() if servo is None else servo
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, not {seed!r}")
@@ -287,15 +280,15 @@ class RigSimulator:
         return np.random.default_rng([self.seed, *stream])
 
     def revolutions(self, duration, t0=DEFAULT_T0, layout="driver"):
-        """Yield the Revolution objects of a recording of ``duration`` s starting at ``t0``.
+        """Yield the SimulatedRevolution objects of a recording of ``duration`` s starting at ``t0``.
 
         ``layout="driver"``: beams as the manufacturer's driver publishes them, beam i of n at
         ``t_start + i·scan_time/(n−1)`` and bearing ``i·2π/(n−1)`` (counter-clockwise), the first at ``t0``.
         ``layout="sensor"``: beams in the order the clockwise-turning sensor measures them, beam i at
         ``t_start + (i + ½)·scan_time/n`` and bearing ``−(i + ½)·2π/n`` (for an LD19 byte-stream emitter; the
-        increments properties of Revolution describe the driver layout only). Same seed, same scene truth.
+        increments properties of SimulatedRevolution describe the driver layout only). Same seed, same scene truth.
         """
-        duration = _check("duration", duration, 0.0, 1e6)
+        duration = finite_number("duration", duration, 0.0, 1e6)
         if layout not in ("driver", "sensor"):
             raise ValueError(f"layout must be driver or sensor, not {layout!r}")
         boundaries, counts = self.ld19.revolution_bounds(self._rng(self._CLOCK), float(t0), duration,
@@ -330,7 +323,7 @@ class RigSimulator:
             split = np.cumsum(chunk_counts)[:-1]
             for k, (t, b, s, e) in enumerate(zip(*(np.split(a, split) for a in (times, bearings, shaft, exact)))):
                 ranges, intensities = self.ld19.measure(generators[k], e)
-                yield Revolution(t_start=float(starts[k]), scan_time=float(ends[k] - starts[k]), times=t,
+                yield SimulatedRevolution(t_start=float(starts[k]), scan_time=float(ends[k] - starts[k]), times=t,
                                  bearings=b, ranges=ranges, intensities=intensities, shaft_angles=s,
                                  exact_ranges=e)
 
@@ -340,7 +333,7 @@ class RigSimulator:
         Sample k reports ``command(t0 + k/rate)``; its stamp carries the configured stamp jitter (kept below
         40 % of the spacing so stamps stay in order).
         """
-        duration = _check("duration", duration, 0.0, 1e6)
+        duration = finite_number("duration", duration, 0.0, 1e6)
         count = math.floor(duration * self.servo.rate + 1e-9) + 1
         times = float(t0) + np.arange(count) / self.servo.rate
         angles = self.servo.command(times)
@@ -351,4 +344,4 @@ class RigSimulator:
         return times, angles
 
 
-__all__ = ("DEFAULT_SEED", "DEFAULT_T0", "PROFILES", "LD19Model", "Revolution", "RigSimulator", "ServoModel")
+__all__ = ("DEFAULT_SEED", "DEFAULT_T0", "PROFILES", "Ld19Model", "SimulatedRevolution", "RigSimulator", "ServoModel")

@@ -19,8 +19,14 @@ import sys
 import threading
 import time
 
+import rospy
+import tf2_ros
+from sensor_msgs.msg import LaserScan
+
 from lidar_sweep import sim_options
+from lidar_sweep.msg import ServoAngle
 from lidar_sweep.robot_motion import BASE_FRAME, ODOM_FRAME
+from lidar_sweep.rosmsg import planar_transform_to_msg, revolution_to_msg, to_ros_time
 from lidar_sweep.sim import RigSimulator
 from lidar_sweep.sim_options import SimOptionError
 
@@ -54,7 +60,7 @@ def build(options):
 
 class LiveStream:
     """The simulator's messages in publishing order, computed ahead in a thread: (publish time, kind, data)
-    with kind "scan" (a sim.Revolution), "angle" ((stamp, radians)) or "odom" ((stamp, x, y, z, yaw), only
+    with kind "scan" (a sim.SimulatedRevolution), "angle" ((stamp, radians)) or "odom" ((stamp, x, y, z, yaw), only
     when the setup writes TF)."""
 
     def __init__(self, setup, t0, duration):
@@ -126,27 +132,7 @@ class LiveStream:
         self.stop.set()
 
 
-def scan_message(revolution, seq, frame_id, scan_stamp):
-    from lidar_sweep.rosmsg import revolution_to_scan
-    return revolution_to_scan(revolution, seq, frame_id, scan_stamp)
-
-
-def transform_message(stamp, parent, child, x, y, z, yaw, seq=0):
-    """geometry_msgs/TransformStamped of a planar pose (yaw about z, radians); the bag writer uses it too."""
-    from geometry_msgs.msg import TransformStamped
-
-    from lidar_sweep.rosmsg import to_ros_time
-    msg = TransformStamped()
-    msg.header.seq = seq
-    msg.header.stamp = to_ros_time(stamp)
-    msg.header.frame_id, msg.child_frame_id = parent, child
-    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = x, y, z
-    msg.transform.rotation.z, msg.transform.rotation.w = math.sin(yaw / 2.0), math.cos(yaw / 2.0)
-    return msg
-
-
 def main(argv=None):
-    import rospy
     argv = rospy.myargv(["sweep_sim"] + list(sys.argv[1:] if argv is None else argv))[1:]
     args = build_parser().parse_args(argv)
     rospy.init_node("sweep_sim")
@@ -158,10 +144,6 @@ def main(argv=None):
         rospy.logfatal("sweep_sim: %s" % error)
         return 2
 
-    from sensor_msgs.msg import LaserScan
-
-    from lidar_sweep.msg import ServoAngle
-    from lidar_sweep.rosmsg import to_ros_time
     scan_pub = rospy.Publisher("scan", LaserScan, queue_size=20)
     angle_pub = rospy.Publisher("servo/angle", ServoAngle, queue_size=100)
 
@@ -173,12 +155,11 @@ def main(argv=None):
     sweep_frame = setup.config["frame_id"]
     odom_broadcaster = None
     if setup.writes_tf:
-        import tf2_ros
         odom_broadcaster = tf2_ros.TransformBroadcaster()
         static_broadcaster = tf2_ros.StaticTransformBroadcaster()     # latched: late subscribers get it too
         bx, by, bz, byaw = setup.base.base_to_sweep
-        static_broadcaster.sendTransform(transform_message(t0, BASE_FRAME, sweep_frame, bx, by, bz,
-                                                           math.radians(byaw)))
+        static_broadcaster.sendTransform(planar_transform_to_msg(t0, BASE_FRAME, sweep_frame, bx, by, bz,
+                                                                 math.radians(byaw)))
     wall_origin = time.monotonic()
     duration = float(options["duration"])
     stream = LiveStream(setup, t0, duration)
@@ -209,10 +190,10 @@ def main(argv=None):
             if rospy.is_shutdown():
                 break
             if kind == "scan":
-                scan_pub.publish(scan_message(data, scans, frame_id, scan_stamp))
+                scan_pub.publish(revolution_to_msg(data, scans, frame_id, scan_stamp))
                 scans += 1
             elif kind == "odom":
-                odom_broadcaster.sendTransform(transform_message(data[0], ODOM_FRAME, BASE_FRAME, *data[1:]))
+                odom_broadcaster.sendTransform(planar_transform_to_msg(data[0], ODOM_FRAME, BASE_FRAME, *data[1:]))
                 transforms += 1
             else:
                 msg = ServoAngle(angle=float(data[1]))
