@@ -192,7 +192,6 @@ def throughput(folder, duration):
                 pass
 
     out = os.path.join(folder, "long.ply")
-    import open3d  # noqa: F401  (loaded once, as a warm process would have it; the cold command is below)
     raw = best_of(raw_read)
     convert = best_of(lambda: bag_to_cloud.main([path, "-o", out, "--config", config_path, "--quiet"]))
     convert_pcd = best_of(lambda: bag_to_cloud.main([path, "-o", out[:-4] + ".pcd", "--config", config_path,
@@ -208,7 +207,7 @@ def throughput(folder, duration):
                                                scans / raw, raw))
     print("  %-62s %9.0f scans/s  (%.3f s)" % ("bag_to_cloud in-process: read, project, write PLY",
                                                scans / convert, convert))
-    print("  %-62s %9.0f scans/s  (%.3f s)" % ("  of which Open3D's PLY writer alone", scans / write_only,
+    print("  %-62s %9.0f scans/s  (%.3f s)" % ("  of which the PLY writer alone (cloud_io.write_cloud)", scans / write_only,
                                                write_only))
     print("  %-62s %9.0f scans/s  (%.3f s)" % ("bag_to_cloud in-process: read, project, write PCD",
                                                scans / convert_pcd, convert_pcd))
