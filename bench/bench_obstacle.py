@@ -91,7 +91,7 @@ def errors(scans, base, scene, skip_until):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=24.0, help="seconds each live run lasts")
-    parser.add_argument("--bins", type=int, default=360, help="~obstacle_bins (default %(default)s)")
+    parser.add_argument("--bins", type=int, default=720, help="~obstacle_bins (default %(default)s, the node's)")
     args = parser.parse_args()
     from lidar_sweep.robot_motion import RobotBase
     from lidar_sweep.scene import load_scene

@@ -207,8 +207,8 @@ def throughput(folder, duration):
                                                scans / raw, raw))
     print("  %-62s %9.0f scans/s  (%.3f s)" % ("bag_to_cloud in-process: read, project, write PLY",
                                                scans / convert, convert))
-    print("  %-62s %9.0f scans/s  (%.3f s)" % ("  of which the PLY writer alone (cloud_io.write_cloud)", scans / write_only,
-                                               write_only))
+    print("  %-62s %9.0f scans/s  (%.3f s)" % ("  of which the PLY writer alone (cloud_io.write_cloud)",
+                                               scans / write_only, write_only))
     print("  %-62s %9.0f scans/s  (%.3f s)" % ("bag_to_cloud in-process: read, project, write PCD",
                                                scans / convert_pcd, convert_pcd))
     print("  %-62s %9.0f scans/s  (%.3f s)" % ("bag_to_cloud without the PLY writer (difference)",

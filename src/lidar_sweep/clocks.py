@@ -206,8 +206,8 @@ class LiveStamps:
         """The stamp to use for a message stamped ``stamp`` received at ``received``; ``latest``: how far after
         its stamp the message's latest measurement lies (a scan's last beam), so that the envelope sees the
         transport delay alone."""
-        if self.mode == "header" or stamp == 0.0:
-            return stamp
+        if self.mapping is False or stamp == 0.0:
+            return stamp         # header stamps (asked for, or decided): no work per message
         measured = stamp + latest
         clock = self._clocks.setdefault(topic, ReceiveClock())
         clock.add([measured], [received])
