@@ -11,45 +11,22 @@ Every figure is printed from this run; nothing is asserted. Usage: bench/bench_m
 """
 import argparse
 import os
-import sys
 import tempfile
 import time
 
 import numpy as np
-import yaml
+from bench_offline import errors, rig_config, simulate  # the same recordings and measures as the offline bench
 
 from lidar_sweep import bagread, beams
-from lidar_sweep import config as configuration
 from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.geometry import mount_from_config
 from lidar_sweep.poses import FixedFramePoses
-from lidar_sweep.scene import Scene, surface_error
-from lidar_sweep.tools import sweep_sim
+from lidar_sweep.scene import Scene
 
 MOUNTS = ("perpendicular", "parallel")
 DRIVES = (("circle", ["--motion", "circle"]), ("spin", ["--motion", "spin"]),
           ("stop-and-go", ["--motion", "stop-and-go"]))
 LATENCIES = (0.0, 0.02, 0.05)
-
-
-def simulate(folder, name, args):
-    path = os.path.join(folder, name + ".bag")
-    with open(os.devnull, "w") as null:
-        stdout, sys.stdout = sys.stdout, null
-        try:
-            status = sweep_sim.main(list(args) + ["-o", path])
-        finally:
-            sys.stdout = stdout
-    if status:
-        raise SystemExit("sweep_sim failed: %s" % (args,))
-    with open(path[:-4] + ".truth.yaml") as stream:
-        return path, yaml.safe_load(stream)
-
-
-def rig_config(truth, **overrides):
-    rig = {k: v for k, v in truth["config"].items() if k in configuration.DEFAULTS}
-    rig.update(overrides)
-    return configuration.validate(rig)
 
 
 def read(path):
@@ -102,11 +79,6 @@ def per_scan_pose(chunks, config, store):
     return np.concatenate(pieces)
 
 
-def errors(scene, points):
-    result = surface_error(scene, points)
-    return 1000 * result["rms"], 1000 * result["p95"]
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="short recordings, exact odometry only")
@@ -125,8 +97,8 @@ def main():
         for drive, drive_args in DRIVES:
             for latency in latencies:
                 name = "%s_%s_%d" % (mount, drive, int(latency * 1000))
-                path, truth = simulate(folder, name, ["--mount", mount, "--duration", duration,
-                                                      "--odom-latency", str(latency)] + drive_args)
+                path, truth = simulate(folder, name, "--mount", mount, "--duration", duration,
+                                       "--odom-latency", str(latency), *drive_args)
                 scene = Scene.from_dict(truth["scene"])
                 config = rig_config(truth)
                 moving = rig_config(truth, fixed_frame="odom")
