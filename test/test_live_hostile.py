@@ -146,8 +146,11 @@ def test_unstamped_publisher_wild_stamps_and_absurd_fields_stop_no_cloud(roscore
     bag = tmp_path / "hostile.bag"
     start = time.time() + 4.0
     write_bag(bag, hostile_bag(bag, start))
-    player = procs.start("player", ["rosbag", "play", "-q", "--delay", "3", str(bag), "__name:=hostile_player",
-                                    "/scan:=%s/scan" % ns, "/servo/angle:=%s/servo/angle" % ns])
+    # --wait-for-subscribers: on a busy machine the node's connection may take longer than the delay, and a
+    # hostile scan sent before it would be missing from the count waited for below.
+    player = procs.start("player", ["rosbag", "play", "-q", "--wait-for-subscribers", "--delay", "3", str(bag),
+                                    "__name:=hostile_player", "/scan:=%s/scan" % ns,
+                                    "/servo/angle:=%s/servo/angle" % ns])
     scans = run_sim(procs, ns, 13.0)
     assert player.wait(30) == 0, procs.describe()
     wait_for_scans(procs, node, scans + 6)
