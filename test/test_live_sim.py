@@ -48,7 +48,7 @@ def live_run(roscore, tmp_path_factory):
         wait_for(subscribed("/sim/scan", node), 30, "the assembler to subscribe", procs=procs)
         wait_for(subscribed("/sim/sweep/cloud_live", "/recorder_sim"), 30, "the recorder", procs=procs)
         wait_for(subscribed("/tf", "/recorder_sim"), 30, "the recorder", procs=procs)
-        sim = procs.start("sim", sim_argv("sweep_sim", "/sim", *SIM_OPTIONS))
+        sim = procs.start("sim", sim_argv("sweep_sim", "/sim", "--wait-for-subscribers", *SIM_OPTIONS))
         try:
             sim.wait(DURATION + 60)
         except subprocess.TimeoutExpired:
@@ -190,3 +190,28 @@ def test_the_rolling_cloud_holds_the_last_seconds(live_run):
         assert 1.8 < span <= 2.0 + 1e-3
         assert 0.8 * 2.0 * 10 * 455 * 0.7 < cloud.size
     assert surface_error(scene, late[-1].points)["p95"] < 0.05
+
+
+def test_waiting_for_subscribers_loses_none_of_the_first_messages(roscore, tmp_path):
+    """--wait-for-subscribers: nothing goes out while nobody listens; the first scan and angle a late subscriber
+    gets are the simulator's very first (seq 1: rospy numbers each topic's messages from 1)."""
+    procs = Processes(tmp_path)
+    try:
+        sim = procs.start("sim", sim_argv("sweep_sim", "/waiting", "--wait-for-subscribers", "--duration", "2"),
+                          env={"PYTHONUNBUFFERED": "1"})
+        wait_for(lambda: "waiting for subscribers" in procs.log(sim), 30, "the simulator to wait", procs=procs)
+        try:
+            sim.wait(3)
+            raise AssertionError("the simulator ran without subscribers\n" + procs.describe())
+        except subprocess.TimeoutExpired:
+            pass
+        echoes = [procs.start("echo_" + topic.split("/")[-1], ["rostopic", "echo", "-n", "1", topic + "/header/seq"])
+                  for topic in ("/waiting/scan", "/waiting/servo/angle")]
+        for echo in echoes:
+            echo.wait(60)
+        sim.wait(60)
+        assert sim.returncode == 0, procs.describe()
+        for echo in echoes:
+            assert procs.log(echo).split()[0] == "1", procs.describe()
+    finally:
+        procs.close()

@@ -106,8 +106,9 @@ def test_a_driving_simulated_robot_gives_clouds_in_odom_at_the_noise_floor(rosco
                                                      "recorder_drive"))
         wait_for(subscribed("/drive/scan", node), 30, "the assembler to subscribe", procs=procs)
         wait_for(subscribed("/drive/sweep/cloud", "/recorder_drive"), 30, "the recorder", procs=procs)
-        sim = procs.start("sim", sim_argv("sweep_sim", "/drive", "--motion", "circle", "--duration", str(duration),
-                                          "--speed", str(speed), "--lag", str(lag), "--seed", "4"))
+        sim = procs.start("sim", sim_argv("sweep_sim", "/drive", "--wait-for-subscribers", "--motion", "circle",
+                                          "--duration", str(duration), "--speed", str(speed), "--lag", str(lag),
+                                          "--seed", "4"))
         try:
             sim.wait(duration + 60)
         except subprocess.TimeoutExpired:

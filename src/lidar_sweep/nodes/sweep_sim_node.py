@@ -45,6 +45,9 @@ def build_parser():
     parser = _Parser(prog="sweep_sim", description="Live rig simulator: publishes scan and servo/angle in real "
                      "time from a scene (without -o; with -o OUT.bag sweep_sim writes a bag instead).")
     sim_options.add_arguments(parser, live=True)
+    parser.add_argument("--wait-for-subscribers", action="store_true",
+                        help="start (and take the default --t0) only once scan and servo/angle each have a "
+                             "subscriber connected, as rosbag play's flag: none of the first messages is lost")
     return parser
 
 
@@ -147,6 +150,11 @@ def main(argv=None):
     scan_pub = rospy.Publisher("scan", LaserScan, queue_size=20)
     angle_pub = rospy.Publisher("servo/angle", ServoAngle, queue_size=100)
 
+    if args.wait_for_subscribers or rospy.get_param("~wait_for_subscribers", False):
+        rospy.loginfo("sweep_sim: waiting for subscribers to %s and %s", scan_pub.resolved_name,
+                      angle_pub.resolved_name)
+        while not rospy.is_shutdown() and min(scan_pub.get_num_connections(), angle_pub.get_num_connections()) < 1:
+            time.sleep(0.05)
     # Data time runs with the ROS clock (wall time unless use_sim_time); wait for a clock under sim time.
     while not rospy.is_shutdown() and rospy.get_time() == 0.0:
         time.sleep(0.05)
