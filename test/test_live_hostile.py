@@ -242,7 +242,8 @@ def test_a_burst_of_scans_leaves_no_memory_held(roscore, procs, tmp_path):
     before = rss_mb(assembler.pid)
     bag = tmp_path / "burst.bag"
     burst_bag(bag, 5000, time.time() + 2.0)
-    player = procs.start("player", ["rosbag", "play", "-q", str(bag), "__name:=burst_player", "/scan:=%s/scan" % ns])
+    player = procs.start("player", ["rosbag", "play", "-q", "--wait-for-subscribers", str(bag),
+                                    "__name:=burst_player", "/scan:=%s/scan" % ns])
     assert player.wait(120) == 0, procs.describe()
     time.sleep(12.0)              # the node gives freed memory back every 10 s
     after = rss_mb(assembler.pid)
