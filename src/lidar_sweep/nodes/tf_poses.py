@@ -10,9 +10,10 @@ the TF samples (tf2 would interpolate across both).
 
 Why not a tf2_ros.Buffer and TransformListener: a lookup from Python costs about 32 µs, so even a few per scan
 cost as much as the whole projection of the scan, and tf2 keeps no record of the holes between its samples.
-The subscriber here takes the messages raw (rospy.AnyMsg), skips the node's own sweep base → laser transforms
-(50 a second, on no chain it asks for) before any decoding, and decodes the rest with the recording reader's
-decoder (lidar_sweep.bagread.decode_transforms).
+The subscriber here takes the messages raw (rospy.AnyMsg) and decodes them with the recording reader's decoder
+(lidar_sweep.bagread.decode_transforms). The node's own sweep base → laser transforms (50 a second, on no chain it
+asks for) never reach it: rospy, unlike roscpp, would connect the node's /tf subscriber to its own /tf publisher
+over TCP loopback, and reading them back only to drop them cost about 3 % of a core (bench_live).
 """
 import math
 
@@ -71,11 +72,38 @@ class LivePoses(FixedFramePoses):
         self.store.clear()
 
 
+def _refuse_own_publisher(topic):
+    """Keep this node's subscriber of ``topic`` from connecting to this node's own publisher of it.
+
+    rospy's registration manager connects a subscriber to every publisher the master lists, its own node's
+    included; its handler's ``_connect_topic`` is wrapped to answer "connected" for that one URI. Without the
+    internals (another rospy), nothing is refused and the callerid check in ``receive`` drops the messages."""
+    try:
+        from rospy.impl.registration import RegManager, get_registration_listeners
+        managers = [listener for listener in get_registration_listeners().listeners
+                    if isinstance(listener, RegManager)]
+    except (ImportError, AttributeError):
+        return False
+    own_uri = rospy.core.get_node_uri()
+    for manager in managers:
+        connect = manager.handler._connect_topic
+
+        def connect_except_own(name, publisher_uri, connect=connect):
+            if name == topic and publisher_uri == own_uri:
+                return 1, "own publisher of %s not connected (lidar_sweep.nodes.tf_poses)" % topic, 0
+            return connect(name, publisher_uri)
+
+        manager.handler._connect_topic = connect_except_own
+    return bool(managers)
+
+
 def make_tf_poses(fixed_frame, cache_time, lock, on_tf=None, own_name=None):
     """A LivePoses fed by subscribers of /tf and /tf_static (raw; messages published by ``own_name``, this node,
-    skipped). Each message is stored under ``lock`` (the node's), then ``on_tf()`` is called, so the node learns
-    at once that TF has come to cover held scans."""
+    not received). Each message is stored under ``lock`` (the node's), then ``on_tf()`` is called, so the node
+    learns at once that TF has come to cover held scans."""
     hook = LivePoses(TransformStore(keep=cache_time), fixed_frame)
+    if own_name is not None:
+        _refuse_own_publisher(rospy.resolve_name("/tf"))
 
     def receive(msg, static):
         if own_name is not None and msg._connection_header.get("callerid") == own_name:
