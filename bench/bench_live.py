@@ -4,13 +4,16 @@
    hold until covered, per-beam interpolated projection) and per-pass publishing work (PointCloud2 built and
    serialised, obstacle scan), beside laser_geometry's LaserProjection.projectLaser (no sweep, no per-beam
    angle) on the very same LaserScan messages.
-2. Live: the simulator node at 10 Hz into the real sweep_assembler node on a private roscore: the node's CPU
-   share (from /proc) and the latency from each pass's last beam to its cloud being published (the node's own
-   measure) and received by a subscriber (rosbag record's receive time).
-3. With ~fixed_frame odom (a robot driving a circle; TF odom -> base_link at 50 Hz, 20 ms late, from a
-   TransformBroadcaster): the per-scan time in process beside the one without (the node's pose hook filled with
-   the same serialised TF messages), the node's CPU share at 10 Hz, and the latency from TF covering a pass's
-   last beam (the first /tf message stamped at or after it, as received) to the pass's cloud received.
+2. Live: the simulator node at 10 Hz into the real sweep_assembler node on a private roscore, with a TF
+   publisher (odom -> base_link at 50 Hz, 20 ms late, from a TransformBroadcaster) and a recorder of /tf (so
+   the node's own sweep base -> laser transforms have a subscriber, as on a robot): the node's CPU share (from
+   /proc) and the latency from each pass's last beam to its cloud being published (the node's own measure)
+   and received by a subscriber (rosbag record's receive time).
+3. The same with ~fixed_frame odom (the robot driving a circle): the per-scan time in process beside the one
+   without (the node's pose hook filled with the same serialised TF messages), the node's CPU share at 10 Hz,
+   and the latency from TF covering a pass's last beam (the first /tf message stamped at or after it, as
+   received) to the pass's cloud received. Plain and fixed-frame runs alternate, three rounds each, and the
+   medians are printed with every round's figure: this machine's CPU shares drift by more than the difference.
 
 Run: make bench (or, in the ROS environment, python3 bench/bench_live.py). Exits 0; prints a table.
 """
@@ -27,7 +30,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "test"))
 
-LIVE_SECONDS = 30.0
+LIVE_SECONDS = 20.0
+LIVE_ROUNDS = 3
 SPEED, LAG = 30.0, 0.05
 
 
@@ -210,6 +214,11 @@ def bench_live(tmp, seconds=LIVE_SECONDS, odometry_late=None, **node_params):
         procs.close()
 
 
+def _median_round(rounds):
+    """The round whose CPU share is the median (its latencies and diagnostics with it)."""
+    return sorted(rounds, key=lambda r: r["cpu"])[len(rounds) // 2]
+
+
 def ms(values):
     values = np.asarray(values, dtype=float) * 1000.0
     return "%8.3f %8.3f %8.3f" % (values.mean(), np.percentile(values, 95), values.max())
@@ -235,9 +244,15 @@ def main():
         tmp = Path(folder)
         for name in ("plain", "rolling", "fixed"):
             (tmp / name / "log").mkdir(parents=True)
-        live = bench_live(tmp / "plain")
-        rolling = bench_live(tmp / "rolling", seconds=20.0, rolling_window=2.0, live_rate=5.0)
-        fixed = bench_live(tmp / "fixed", odometry_late=0.02, fixed_frame="odom")
+        # The CPU shares of this shared machine drift by more than the fixed frame adds (3.5 to 6 % for the
+        # same plain node within an hour): plain and fixed frame alternate, and their medians are compared.
+        plains, fixeds = [], []
+        for _ in range(LIVE_ROUNDS):
+            plains.append(bench_live(tmp / "plain", seconds=LIVE_SECONDS, odometry_late=0.02))
+            fixeds.append(bench_live(tmp / "fixed", seconds=LIVE_SECONDS, odometry_late=0.02, fixed_frame="odom"))
+        rolling = bench_live(tmp / "rolling", seconds=LIVE_SECONDS, rolling_window=2.0, live_rate=5.0)
+        live, fixed = _median_round(plains), _median_round(fixeds)
+        cpu_added = float(np.median([f["cpu"] - p["cpu"] for p, f in zip(plains, fixeds)]))
     speedup = np.mean(results["projectLaser"]) / np.mean(results["scan"])
     scan_period = 0.1
     print("bench_live: room scene, perpendicular mount, %.0f deg/s, %d scans of %.0f beams on average, "
@@ -251,8 +266,11 @@ def main():
                         ms(results["projectLaser"])))
     print("%-62s %8.1f x   (goal >= 4 x)" % ("per-scan speed-up over projectLaser", speedup))
     d = live["diagnostics"]
-    print("live: sweep_sim node at 10 Hz -> sweep_assembler node, %.0f s" % LIVE_SECONDS)
-    print("%-62s %7.2f %%   (goal < 5 %% of one core)" % ("sweep_assembler CPU share", 100 * live["cpu"]))
+    print("live: sweep_sim node at 10 Hz -> sweep_assembler node, TF at 50 Hz, /tf recorded, %.0f s a round"
+          % LIVE_SECONDS)
+    print("%-62s %7.2f %%   (goal < 5 %% of one core)" % ("sweep_assembler CPU share (median of %d rounds)"
+                                                         % LIVE_ROUNDS, 100 * live["cpu"]))
+    print("%-62s %s" % ("  each round (%)", " ".join("%.2f" % (100 * r["cpu"]) for r in plains)))
     print("%-62s %7.2f %%" % ("(sweep_sim node CPU share, for reference)", 100 * live["sim_cpu"]))
     print("%-62s %7.2f %%" % ("sweep_assembler CPU share with a 2 s rolling cloud at 5 Hz", 100 * rolling["cpu"]))
     if live["received_latency"]:
@@ -269,8 +287,12 @@ def main():
                                                np.mean(moving["scan"]) / np.mean(results["scan"])))
     print("%-62s %8.2f x" % ("the same in CPU time, median of the interleaved rounds", moving["cpu_ratio"]))
     print("%-62s %8.2f" % ("pose queries per scan (one per batch of beams)", moving["lookups"] / len(scans)))
-    print("%-62s %7.2f %%   (goal <= 5 %% of one core)" % ("sweep_assembler CPU share at 10 Hz, fixed frame",
+    print("%-62s %7.2f %%   (goal <= 5 %% of one core)" % ("sweep_assembler CPU share at 10 Hz, fixed frame (median)",
                                                           100 * fixed["cpu"]))
+    print("%-62s %s" % ("  each round (%), alternating with the plain ones", " ".join("%.2f" % (100 * r["cpu"])
+                                                                                      for r in fixeds)))
+    print("%-62s %7.2f %%" % ("CPU share the fixed frame adds (median of the rounds' differences)",
+                              100 * cpu_added))
     if fixed["after_tf_latency"]:
         print("%-62s %s   (goal <= 100 ms)" % ("TF covers a pass's last beam -> cloud received (ms) mean p95 max",
                                               ms(fixed["after_tf_latency"])))
