@@ -57,8 +57,8 @@ def start_assembler(procs, tmp_path, ns, tag, **params):
 
 
 def run_sim(procs, ns, duration, *options):
-    sim = procs.start("sim", sim_argv("sweep_sim", ns, "--wait-for-subscribers", "--speed", str(SPEED), "--lag", str(LAG), "--duration",
-                                      str(duration), *options))
+    sim = procs.start("sim", sim_argv("sweep_sim", ns, "--wait-for-subscribers", "--speed", str(SPEED), "--lag",
+                                      str(LAG), "--duration", str(duration), *options))
     try:
         sim.wait(duration + 60)
     except subprocess.TimeoutExpired:
