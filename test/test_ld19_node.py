@@ -348,8 +348,8 @@ def bag_revolutions(bag_path, first_scan, count, t0):
         first = m.header.stamp.to_sec() - m.scan_time + shift
         k = np.arange(n - 1)
         index = n - 1 - k   # sensor order: bag beam N-1 first
-        revs.append(stream.RevolutionBeams(first + (k + 0.5) * m.time_increment, bearings[index], ranges[index],
-                                          intensities[index]))
+        revs.append(stream.revolution_beams(first + (k + 0.5) * m.time_increment, bearings[index], ranges[index],
+                                            intensities[index]))
         expected.append({"stamp": first + (n - 1.5) * m.time_increment, "bearings": bearings[1:],
                          "ranges": ranges[1:], "intensities": intensities[1:], "scan_time": m.scan_time})
     return revs, expected

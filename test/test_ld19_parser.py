@@ -29,7 +29,7 @@ def some_packets(count, seed=0):
 
 def decoded(batches):
     """Concatenate decoded batches into comparable arrays."""
-    batches = [b for b in batches if len(b)]
+    batches = [b for b in batches if b.size]
     if not batches:
         return np.zeros(0), np.zeros((0, 12)), np.zeros((0, 12)), np.zeros(0)
     return (np.concatenate([b.start_angle for b in batches]), np.concatenate([b.distance for b in batches]),
@@ -51,7 +51,7 @@ def test_hand_built_packet_decodes_with_wrapping_angles():
                                [29999]) == packet
     parser = ld19.Ld19Parser()
     batch = parser.feed(packet, 10.0)
-    assert len(batch) == 1 and parser.crc_errors == 0 and parser.skipped_bytes == 0
+    assert batch.size == 1 and parser.crc_errors == 0 and parser.skipped_bytes == 0
     assert batch.speed[0] == 3612 and batch.timestamp[0] == 29999
     assert batch.start_angle[0] == pytest.approx(355.0) and batch.end_angle[0] == pytest.approx(4.0)
     assert batch.distance[0].tolist() == [p[0] for p in points]
@@ -73,7 +73,7 @@ def test_header_bytes_inside_data_are_not_errors():
     packet = hand_packet(3600, 100, points, 980, 7)
     parser = ld19.Ld19Parser()
     batch = parser.feed(packet * 3)
-    assert len(batch) == 3 and parser.crc_errors == 0 and parser.skipped_bytes == 0
+    assert batch.size == 3 and parser.crc_errors == 0 and parser.skipped_bytes == 0
 
 
 def test_garbage_between_packets_is_skipped_and_counted():
@@ -150,9 +150,9 @@ def test_random_chunking_of_a_long_stream():
 def test_random_bytes_yield_no_packets():
     noise = np.random.RandomState(9).randint(0, 256, 400000).astype(np.uint8).tobytes()
     parser = ld19.Ld19Parser()
-    count = sum(len(parser.feed(noise[i:i + 4096])) for i in range(0, len(noise), 4096))
+    count = sum(parser.feed(noise[i:i + 4096]).size for i in range(0, len(noise), 4096))
     assert count == 0 and parser.packets == 0
     assert parser.skipped_bytes >= len(noise) - 47
     # A valid packet after the noise is still found.
     good = some_packets(1)[0]
-    assert len(parser.feed(good)) == 1
+    assert parser.feed(good).size == 1

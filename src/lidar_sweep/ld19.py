@@ -16,6 +16,7 @@ the sensor's millisecond timestamps are a clean clock. The offset between the tw
 (host arrival - transmit time - sensor time) over a sliding window, which rejects scheduling jitter.
 """
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -106,24 +107,34 @@ def encode_packets(speed, start_angle, distance, intensity, end_angle, timestamp
     return rows.tobytes()
 
 
-class PacketBatch:
+class PacketBatch(NamedTuple):
     """Packets decoded from one chunk of bytes, as arrays (K rows).
 
     start_angle, end_angle: sensor degrees (clockwise); speed: deg/s; distance: mm (K, 12); intensity (K, 12);
     timestamp: sensor ms (wrapping); arrival: host time (s) by which the packet's last byte had arrived."""
 
-    __slots__ = ("arrival", "distance", "end_angle", "intensity", "speed", "start_angle", "timestamp")
+    arrival: np.ndarray
+    distance: np.ndarray
+    end_angle: np.ndarray
+    intensity: np.ndarray
+    speed: np.ndarray
+    start_angle: np.ndarray
+    timestamp: np.ndarray
 
-    def __init__(self, packets, arrival):
-        self.speed = packets["speed"].astype(np.float64)
-        self.start_angle = packets["start_angle"] / 100.0
-        self.end_angle = packets["end_angle"] / 100.0
-        self.distance = packets["points"]["distance"].astype(np.float64)
-        self.intensity = packets["points"]["intensity"].astype(np.float64)
-        self.timestamp = packets["timestamp"].astype(np.int64)
-        self.arrival = np.asarray(arrival, dtype=np.float64)
+    @classmethod
+    def of_packets(cls, packets, arrival):
+        """The batch of a structured array of packets (PACKET_DTYPE rows) and their arrival times."""
+        return cls(arrival=np.asarray(arrival, dtype=np.float64),
+                   distance=packets["points"]["distance"].astype(np.float64),
+                   end_angle=packets["end_angle"] / 100.0,
+                   intensity=packets["points"]["intensity"].astype(np.float64),
+                   speed=packets["speed"].astype(np.float64),
+                   start_angle=packets["start_angle"] / 100.0,
+                   timestamp=packets["timestamp"].astype(np.int64))
 
-    def __len__(self):
+    @property
+    def size(self):
+        """The number of packets (len() of a NamedTuple is its number of fields)."""
         return self.speed.shape[0]
 
     @classmethod
@@ -131,10 +142,7 @@ class PacketBatch:
         """One batch of the packets of several, in order."""
         if len(batches) == 1:
             return batches[0]
-        joined = cls.__new__(cls)
-        for name in cls.__slots__:
-            setattr(joined, name, np.concatenate([getattr(b, name) for b in batches]))
-        return joined
+        return cls(*(np.concatenate(arrays) for arrays in zip(*batches)))
 
     def point_angles(self):
         """(K, 12) sensor angles of the points, spread evenly from start to end angle, wrapping at 360."""
@@ -206,7 +214,7 @@ class Ld19Parser:
     def _batch(packets, offsets, t_recv, n):
         # The bytes after a packet took at least their line time to arrive, so this bounds its arrival from above.
         arrival = t_recv - (n - (np.asarray(offsets) + PACKET_LEN)) * BYTE_TIME
-        return PacketBatch(packets, arrival)
+        return PacketBatch.of_packets(packets, arrival)
 
     @staticmethod
     def _non_overlapping(starts, ok):
@@ -288,7 +296,7 @@ class SensorClock:
         return min(self._gaps)
 
 
-class SensorRevolution:
+class SensorRevolution(NamedTuple):
     """One revolution's points in sensor terms plus its time model.
 
     theta: (n,) sensor angles (deg, clockwise, within [0, 360), increasing); distance (mm), intensity: (n,);
@@ -297,14 +305,15 @@ class SensorRevolution:
     before, after: angles of the neighbouring revolutions' nearest points on the same scale (< 0 and >= 360),
     which bound any points lost at its edges."""
 
-    __slots__ = ("after", "before", "distance", "intensity", "packets", "seconds_per_degree", "step", "t0",
-                 "theta")
-
-    def __init__(self, theta, distance, intensity, t0, seconds_per_degree, step, packets, before=-math.inf,
-                 after=math.inf):
-        self.theta, self.distance, self.intensity = theta, distance, intensity
-        self.t0, self.seconds_per_degree, self.step, self.packets = t0, seconds_per_degree, step, packets
-        self.before, self.after = before, after
+    theta: np.ndarray
+    distance: np.ndarray
+    intensity: np.ndarray
+    t0: float
+    seconds_per_degree: float
+    step: float
+    packets: int
+    before: float = -math.inf
+    after: float = math.inf
 
     def time_at(self, theta):
         return self.t0 + self.seconds_per_degree * np.asarray(theta)
@@ -350,7 +359,7 @@ class RevolutionAssembler:
         sensor_s: each packet's continuous sensor time (s, from self.clock.unwrap); tx_host: the host's upper
         bound for its transmit start; use_sensor False times packets by tx_host alone."""
         self._use_sensor = use_sensor
-        if len(batch) == 0:
+        if batch.size == 0:
             return []
         # Most reads end no revolution: queue them with three cheap checks and do the work once a turn.
         start, end = batch.start_angle, batch.end_angle
@@ -358,7 +367,7 @@ class RevolutionAssembler:
                  or (self._queue_last is not None and start[0] < self._queue_last))
         self._queue_last = float(start[-1])
         self._queue.append((batch, sensor_s, tx_host))
-        self._queued += len(batch)
+        self._queued += batch.size
         if not wraps and self._queued < self.QUEUE_LIMIT:
             return []
         queue, self._queue, self._queued = self._queue, [], 0
@@ -366,7 +375,7 @@ class RevolutionAssembler:
                          np.concatenate([q[1] for q in queue]), np.concatenate([q[2] for q in queue]))
 
     def _add(self, batch, sensor_s, tx_host):
-        k = len(batch)
+        k = batch.size
         raw_start = batch.start_angle
         span = np.mod(batch.end_angle - raw_start, 360.0)
         # Unwrap start angles: a step is taken as forward unless it goes back by more than half a turn.
@@ -422,7 +431,7 @@ class RevolutionAssembler:
             if np.max(edges[1:] - edges[:-1]) > self.max_hole:
                 result = None  # begun before we saw it, or with a hole too long to leave as NaN
             elif result is not None:
-                result.before, result.after = float(edges[0]) - lo, float(edges[-1]) - lo
+                result = result._replace(before=float(edges[0]) - lo, after=float(edges[-1]) - lo)
         if result is None:
             self.dropped += 1
         before_next = self._theta[~after]
@@ -468,25 +477,19 @@ class RevolutionAssembler:
         return SensorRevolution(theta, dist, inten, t0, slope, step, int(np.count_nonzero(pkts)))
 
 
-class ScanData:
+class ScanData(NamedTuple):
     """The fields of a sensor_msgs/LaserScan for one revolution (angles in radians, stamp in host seconds)."""
 
-    __slots__ = (
-        "angle_increment",
-        "angle_max",
-        "angle_min",
-        "intensities",
-        "range_max",
-        "range_min",
-        "ranges",
-        "scan_time",
-        "stamp",
-        "time_increment",
-    )
-
-    def __init__(self, **fields):
-        for name in self.__slots__:
-            setattr(self, name, fields[name])
+    angle_increment: float
+    angle_max: float
+    angle_min: float
+    intensities: np.ndarray
+    range_max: float
+    range_min: float
+    ranges: np.ndarray
+    scan_time: float
+    stamp: float
+    time_increment: float
 
     def beam_angles(self):
         return self.angle_min + np.arange(len(self.ranges)) * self.angle_increment
@@ -647,7 +650,7 @@ class Ld19Driver:
 
     def feed(self, data, t_recv):
         batch = self.parser.feed(data, t_recv)
-        if len(batch) == 0:
+        if batch.size == 0:
             return []
         # A silence longer than max_gap between reads with packets breaks the revolution in progress.
         if self.last_packet_time is not None and batch.arrival[0] - self.last_packet_time > self.max_gap + 0.05:

@@ -14,6 +14,7 @@ import os
 import threading
 import time
 import tty
+from typing import NamedTuple
 
 import numpy as np
 
@@ -25,17 +26,23 @@ from lidar_sweep.ld19 import (
 )
 
 
-class RevolutionBeams:
-    """One simulated revolution of beams (see the module docstring)."""
+class RevolutionBeams(NamedTuple):
+    """One simulated revolution of beams (see the module docstring): float64 arrays, t_start the first beam's
+    time unless given (revolution_beams)."""
 
-    __slots__ = ("bearings", "intensities", "ranges", "t_start", "times")
+    times: np.ndarray
+    bearings: np.ndarray
+    ranges: np.ndarray
+    intensities: np.ndarray
+    t_start: float
 
-    def __init__(self, times, bearings, ranges, intensities, t_start=None):
-        self.times = np.asarray(times, dtype=np.float64)
-        self.bearings = np.asarray(bearings, dtype=np.float64)
-        self.ranges = np.asarray(ranges, dtype=np.float64)
-        self.intensities = np.asarray(intensities, dtype=np.float64)
-        self.t_start = float(self.times[0]) if t_start is None else float(t_start)
+
+def revolution_beams(times, bearings, ranges, intensities, t_start=None):
+    """A RevolutionBeams of array-likes; t_start defaults to the first beam's time."""
+    times = np.asarray(times, dtype=np.float64)
+    return RevolutionBeams(times, np.asarray(bearings, dtype=np.float64), np.asarray(ranges, dtype=np.float64),
+                           np.asarray(intensities, dtype=np.float64),
+                           float(times[0]) if t_start is None else float(t_start))
 
 
 def beams_to_packet_fields(times, bearings, ranges, intensities, sensor_clock_offset=0.0):
@@ -224,7 +231,7 @@ def synthetic_revolutions(t_start, duration=None, rate_hz=10.0, points_per_secon
         ranges[draw < no_return_fraction] = np.nan
         ranges[(draw >= no_return_fraction) & (draw < no_return_fraction + zero_fraction)] = 0.0
         intensities = rng.randint(20, 256, n).astype(np.float64)
-        yield RevolutionBeams(times, bearings, ranges, intensities)
+        yield revolution_beams(times, bearings, ranges, intensities)
         k += n
         theta = theta + n * deg_per_beam - 360.0
 

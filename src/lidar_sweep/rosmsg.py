@@ -113,6 +113,22 @@ def batch_from_scan(scan):
     return batch if problem is None else problem
 
 
+def scan_data_to_msg(scan, frame_id, msg=None):
+    """The LaserScan of one decoded LD19 revolution (lidar_sweep.ld19.ScanData), filled into ``msg`` when given
+    (ld19_driver reuses one message: its frame_id and seq stay)."""
+    if msg is None:
+        from sensor_msgs.msg import LaserScan
+        msg = LaserScan()
+    msg.header.stamp = to_ros_time(scan.stamp)
+    msg.header.frame_id = frame_id
+    msg.angle_min, msg.angle_max, msg.angle_increment = scan.angle_min, scan.angle_max, scan.angle_increment
+    msg.time_increment, msg.scan_time = scan.time_increment, scan.scan_time
+    msg.range_min, msg.range_max = scan.range_min, scan.range_max
+    msg.ranges = scan.ranges.tolist()
+    msg.intensities = scan.intensities.tolist()
+    return msg
+
+
 # What the manufacturer's LD19 driver puts in every LaserScan (and the simulator copies).
 LD19_RANGE_MIN, LD19_RANGE_MAX = 0.02, 12.0
 

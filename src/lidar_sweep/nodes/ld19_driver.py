@@ -19,6 +19,7 @@ from sensor_msgs.msg import LaserScan
 
 from lidar_sweep.config import ConfigError
 from lidar_sweep.ld19 import BAUD, Ld19Driver
+from lidar_sweep.rosmsg import scan_data_to_msg
 
 READ_PERIOD = 0.02        # s between reads: ~7 packets a read, 50 wake-ups a second rather than one a packet
 READ_TIMEOUT = 0.1        # s: how long a read of an empty port waits for its first byte
@@ -71,7 +72,6 @@ class Ld19Node:
                                  range_max=params["range_max"], max_hole=params["max_hole"])
         self.pub = rospy.Publisher("scan", LaserScan, queue_size=10)
         self.msg = LaserScan()
-        self.msg.header.frame_id = params["frame_id"]
         self.state, self.state_level = "starting", DiagnosticStatus.WARN
         self.published = 0
         self.stale = 0
@@ -186,14 +186,7 @@ class Ld19Node:
         if now - last_beam > STALE_AFTER:
             self.stale += 1
             return
-        msg = self.msg
-        msg.header.stamp = rospy.Time.from_sec(scan.stamp)
-        msg.angle_min, msg.angle_max, msg.angle_increment = scan.angle_min, scan.angle_max, scan.angle_increment
-        msg.time_increment, msg.scan_time = scan.time_increment, scan.scan_time
-        msg.range_min, msg.range_max = scan.range_min, scan.range_max
-        msg.ranges = scan.ranges.tolist()
-        msg.intensities = scan.intensities.tolist()
-        self.pub.publish(msg)
+        self.pub.publish(scan_data_to_msg(scan, self.params["frame_id"], self.msg))
         self.published += 1
         self.last_beams = len(scan.ranges)
         if self.state_level != DiagnosticStatus.OK:
