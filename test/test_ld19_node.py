@@ -319,7 +319,7 @@ def test_bad_parameter_is_refused_by_name(rig):
     rig.start_node("_bins:=-3")
     assert wait_for(lambda: rig.node.poll() is not None, 15.0)
     assert rig.node.returncode == 2
-    assert "~bins must be >= 0" in rig.node_log() and "Traceback" not in rig.node_log()
+    assert "~bins must be at least 0" in rig.node_log() and "Traceback" not in rig.node_log()
 
 
 def bag_revolutions(bag_path, first_scan, count, t0):

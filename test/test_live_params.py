@@ -215,7 +215,7 @@ def test_reorder_window_max_pass_time_and_hold_time(roscore, sim_time, procs, tm
 @pytest.mark.parametrize("param, message", [
     ("_obstacle_empty:=zero", "~obstacle_empty must be nan or inf"),
     ("_hold_time:=-1", "~hold_time must be at least 0"),
-    ("_obstacle_bins:=many", "~obstacle_bins must be a number"),
+    ("_obstacle_bins:=many", "~obstacle_bins must be a finite number"),
     ("_max_pass_time:=0.5", "~max_pass_time must be at least 1"),
     ("_mount:=sideways", "mount must be one of"),
     ("_servo_lag:=fast", "servo_lag"),

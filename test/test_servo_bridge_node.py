@@ -124,4 +124,4 @@ def test_bad_parameter_is_refused_clearly(roscore, tmp_path):
     proc = subprocess.run(["rosrun", "lidar_sweep", "servo_bridge", "_baud:=-5", "__name:=servo_bridge_bad"],
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=60, check=False)
     assert proc.returncode == 2
-    assert "~baud must be a number >= 300" in proc.stdout
+    assert "~baud must be at least 300" in proc.stdout

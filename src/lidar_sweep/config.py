@@ -39,15 +39,23 @@ DEFAULTS = {
 }
 
 
-def finite_number(name, value, low=-math.inf, high=math.inf, low_open=False):
-    """``value`` as a float, checked: a finite number (not a bool, not a string) in [low, high] (or (low, high]
-    with ``low_open``). The core's one check of a numeric setting; ConfigError names ``name`` and the
-    problem."""
+def finite_number(name, value, low=-math.inf, high=math.inf, low_open=False, integer=False):
+    """``value`` as a float (an int with ``integer``), checked: a finite number (not a bool, not a string) in
+    [low, high] (or (low, high] with ``low_open``), whole with ``integer``. The one check of a numeric setting
+    (configuration keys, node parameters); ConfigError names ``name`` and the problem."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ConfigError("%s must be a finite number, not %r" % (name, value))
+    if integer and int(value) != value:
+        raise ConfigError("%s must be a whole number, not %r" % (name, value))
     if value < low or value > high or (low_open and value == low):
-        raise ConfigError("%s = %g is out of range %s%g, %g]" % (name, value, "(" if low_open else "[", low, high))
-    return float(value)
+        if high == math.inf:
+            bound = "greater than %g" % low if low_open else "at least %g" % low
+        elif low == -math.inf:
+            bound = "at most %g" % high
+        else:
+            bound = "in %s%g, %g]" % ("(" if low_open else "[", low, high)
+        raise ConfigError("%s must be %s, not %r" % (name, bound, value))
+    return int(value) if integer else float(value)
 
 
 def _vector3(key, value):

@@ -8,7 +8,6 @@ with backoff, never dying and never publishing a revolution that is not fresh an
 Private parameters (see docs/ld19_driver.md): port, baud, frame_id, bins, direction, crop_windows, range_min,
 range_max, max_hole, silence_timeout, reconnect_max.
 """
-import math
 import time
 
 import diagnostic_updater
@@ -17,7 +16,7 @@ import serial
 from diagnostic_msgs.msg import DiagnosticStatus
 from sensor_msgs.msg import LaserScan
 
-from lidar_sweep.config import ConfigError
+from lidar_sweep.config import ConfigError, finite_number
 from lidar_sweep.ld19 import BAUD, Ld19Driver
 from lidar_sweep.rosmsg import scan_data_to_msg
 
@@ -27,29 +26,19 @@ STALE_AFTER = 0.5         # s: a revolution whose last beam is older than this o
 REOPEN_AFTER_SILENCE = 3.0  # s without a single byte: close and reopen the port (a wedged adapter)
 
 
-def _number(name, value, low=None, integer=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
-        raise ConfigError(f"~{name} must be a number, not {value!r}")
-    if integer and int(value) != value:
-        raise ConfigError(f"~{name} must be a whole number, not {value!r}")
-    if low is not None and value < low:
-        raise ConfigError(f"~{name} must be >= {low:g}, not {value!r}")
-    return int(value) if integer else float(value)
-
-
 def read_params(get=rospy.get_param):
     """The node's private parameters, checked; raises ConfigError with a message naming the bad one."""
     p = {
         "port": str(get("~port", "/dev/ttyUSB0")),
-        "baud": _number("baud", get("~baud", BAUD), 1, integer=True),
+        "baud": finite_number("~baud", get("~baud", BAUD), 1, integer=True),
         "frame_id": str(get("~frame_id", "laser")),
-        "bins": _number("bins", get("~bins", 0), 0, integer=True),
+        "bins": finite_number("~bins", get("~bins", 0), 0, integer=True),
         "direction": str(get("~direction", "ccw")),
-        "range_min": _number("range_min", get("~range_min", 0.02), 0.0),
-        "range_max": _number("range_max", get("~range_max", 12.0), 0.0),
-        "max_hole": _number("max_hole", get("~max_hole", 30.0), 0.0),
-        "silence_timeout": _number("silence_timeout", get("~silence_timeout", 1.0), 0.05),
-        "reconnect_max": _number("reconnect_max", get("~reconnect_max", 5.0), 0.1),
+        "range_min": finite_number("~range_min", get("~range_min", 0.02), 0.0),
+        "range_max": finite_number("~range_max", get("~range_max", 12.0), 0.0),
+        "max_hole": finite_number("~max_hole", get("~max_hole", 30.0), 0.0),
+        "silence_timeout": finite_number("~silence_timeout", get("~silence_timeout", 1.0), 0.05),
+        "reconnect_max": finite_number("~reconnect_max", get("~reconnect_max", 5.0), 0.1),
     }
     if p["direction"] not in ("ccw", "sensor", "cw"):
         raise ConfigError("~direction must be 'ccw' (REP-103 order) or 'sensor' (the sensor's clockwise order), "

@@ -11,7 +11,6 @@ latency (s, known fixed delay of the USB adapter, default 0), clock_window (s, 3
 sweep parameters sent to the device on every connect when set: min_deg, max_deg, speed_dps, accel_dps2,
 rate_hz, center_us, us_per_deg (see firmware/README.md; the pulse-width-to-angle map is the firmware's).
 """
-import math
 import threading
 import time
 
@@ -19,7 +18,7 @@ import rospy
 import serial
 from std_msgs.msg import String
 
-from lidar_sweep.config import ConfigError
+from lidar_sweep.config import ConfigError, finite_number
 from lidar_sweep.msg import ServoAngle
 from lidar_sweep.servo_link import FrameDecoder, LogLine, SampleStamper, sweep_command
 
@@ -44,18 +43,13 @@ def read_params(get=rospy.get_param):
     if not isinstance(p["frame_id"], str):
         raise ConfigError(f"~frame_id must be a string, not {p['frame_id']!r}")
     for name, low in (("baud", 300), ("latency", 0.0), ("clock_window", 5.0), ("reconnect_max", 0.1)):
-        value = p[name]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= low:
-            raise ConfigError(f"~{name} must be a number >= {low:g}, not {value!r}")
-    p["baud"] = int(p["baud"])
+        p[name] = finite_number("~" + name, p[name], low, integer=name == "baud")
     sweep = {}
     for key in SWEEP_KEYS:
         value = get("~" + key, None)
         if value is None:
             continue
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
-            raise ConfigError(f"~{key} must be a number, not {value!r}")
-        sweep[key] = float(value)
+        sweep[key] = finite_number("~" + key, value)
     p["sweep_command"] = sweep_command(sweep)
     return p
 

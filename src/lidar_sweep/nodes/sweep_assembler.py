@@ -87,13 +87,8 @@ def read_config(get, has):
 
 class NodeParams:
     def __init__(self, get):
-        def number(name, default, low=None):
-            value = get("~" + name, default)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise configuration.ConfigError("~%s must be a number, not %r" % (name, value))
-            if low is not None and value < low:
-                raise configuration.ConfigError("~%s must be at least %g, not %r" % (name, low, value))
-            return float(value)
+        def number(name, default, low=-math.inf):
+            return configuration.finite_number("~" + name, get("~" + name, default), low)
         self.rolling_window = number("rolling_window", 0.0, 0.0)
         self.live_rate = number("live_rate", 5.0, 0.01)
         self.obstacle_bins = int(number("obstacle_bins", 720, 1))
