@@ -3,7 +3,8 @@ simulator (lidar_sweep.sim), so bag_to_cloud's points can be compared with the s
 
 ``write_rig_recording(path, storage, angle, ...)``: storage ros1 (a .bag), sqlite3 or mcap (rosbag2 folders);
 angle one of ANGLE_SOURCES; ``layout``: how the driver lists and stamps the beams (LAYOUTS); ``device_clock``:
-(offset s, drift) of the scan stamps' clock against the receive clock; ``zero_time_increment``: a driver that
+(offset s, drift) of the scan stamps' clock against the receive clock; ``angle_clock``: the same for the stamped
+angle sources' stamps (ServoAngle, JointState, dynamixel, TF); ``zero_time_increment``: a driver that
 does not time its beams; ``zero_joint_stamps``: a JointState publisher that never sets its stamp.
 """
 import math
@@ -119,7 +120,7 @@ def scan_message(store, revolution, layout, stamp_of, zero_time_increment):
 
 def write_rig_recording(path, storage="ros1", angle="servo", layout="forward_end", duration=8.0,
                         device_clock=None, zero_time_increment=False, zero_joint_stamps=False, seed=3,
-                        speed=30.0, rosbag2_version=9, bad_scans=False):
+                        speed=30.0, rosbag2_version=9, bad_scans=False, angle_clock=None):
     """Write the recording; returns the bag_to_cloud flags its layout needs besides the truth config."""
     store = typestore(storage)
     sim = simulator(seed, speed)
@@ -129,6 +130,11 @@ def write_rig_recording(path, storage="ros1", angle="servo", layout="forward_end
 
     def device(t):
         return t - t0 + offset + (t - t0) * drift + (t0 if device_clock is None else 0.0)
+
+    def angle_device(t):
+        if angle_clock is None:
+            return t
+        return t - t0 + angle_clock[0] + (t - t0) * angle_clock[1]
 
     events = []       # (receive time, topic, type, message)
     scan_topic = "/scan"
@@ -161,7 +167,8 @@ def write_rig_recording(path, storage="ros1", angle="servo", layout="forward_end
                            rotation=build(store, "geometry_msgs/msg/Quaternion", w=1.0)))
         events.append((t0, "/tf_static", "tf2_msgs/msg/TFMessage",
                        build(store, "tf2_msgs/msg/TFMessage", transforms=[static])))
-    for stamp, value, received in zip(stamps.tolist(), values.tolist(), arrivals.tolist()):
+    for true_stamp, value, received in zip(stamps.tolist(), values.tolist(), arrivals.tolist()):
+        stamp = angle_device(true_stamp)
         degrees = math.degrees(value)
         if angle == "servo":
             msg = (SERVO_ANGLE[0], build(store, SERVO_ANGLE[0], header=header(store, stamp, "servo"), angle=value))
@@ -191,7 +198,9 @@ def write_rig_recording(path, storage="ros1", angle="servo", layout="forward_end
             continue        # tilt_scan: the angle rides in the scan messages
         topic = {"joint_state": "/joint_states", "dynamixel": "/tilt_controller/state", "tf": "/tf",
                  "stepper_field": "/stepper"}.get(angle, "/servo/angle")
-        events.append((received if angle != "tf" else stamp + 0.0002, topic) + msg)
+        if angle == "tf" and angle_clock is None:
+            received = true_stamp + 0.0002
+        events.append((received, topic) + msg)
     events.sort(key=lambda e: e[0])
     _write(path, storage, store, events, rosbag2_version)
     flags = {

@@ -381,12 +381,13 @@ class SweepRecording:
             raise
         self.units = angle_units or self.default_units
         self._to_radians = np.pi / 180.0 if self.units == "deg" else 1.0
-        self.clock_maps = {}           # role ("scan", "angle") -> clocks.ClockMap, when mapped
+        self.clock_maps = {}           # role ("scan", "angle", ("tf", link)) -> clocks.ClockMap, when mapped
         self.clock_note = None         # one line for the summary: what was done with the stamps and why
         self.increments_filled = 0     # scans whose time_increment was 0
         self.increments_from = set()   # "scan_time" / "the measured scan period"
         self.unjointed = 0             # JointState messages without the servo's joint
         self._recent_stamps = np.zeros(0)
+        self._tf_samples = None        # --angle-from-tf: tf_angles.read_samples, read once
 
     # --- set-up -------------------------------------------------------------------------------------------
     def decoder(self):
@@ -531,12 +532,31 @@ class SweepRecording:
         from lidar_sweep import tf_angles
         return tf_angles.read_store(self.reader, self.decoder)
 
+    def _tf_link_samples(self):
+        """tf_angles.read_samples of the recording (with receive times), read once."""
+        if self._tf_samples is None:
+            from lidar_sweep import tf_angles
+            self._tf_samples = tf_angles.read_samples(self.reader, self.decoder)
+        return self._tf_samples
+
+    def _tf_stamp_samples(self):
+        """{("tf", link): (stamps, receive times)} of the moving links that time the TF angle (the chain
+        between its frames); empty when the frames have no chain (_tf_angles says why)."""
+        from lidar_sweep import tf_angles
+        samples = self._tf_link_samples()
+        links = tf_angles.moving_links(samples, self.angle_from_tf) or []
+        return {("tf", link): (samples[link + (False,)].times, samples[link + (False,)].receive)
+                for link in links}
+
     def _tf_angles(self):
         """(times, angles) of the servo from TF: CHILD's rotation about the servo axis in PARENT, at the
-        sample times of the moving transforms between them."""
+        sample times of the moving transforms between them; each of those links' stamps mapped onto the
+        receive clock first when settle_clocks built its map."""
         from lidar_sweep import tf_angles
+        time_maps = {role[1]: clock_map for role, clock_map in self.clock_maps.items() if role[0] == "tf"}
+        store = tf_angles.store_of(self._tf_link_samples(), time_maps)
         try:
-            return tf_angles.servo_angles_from_tf(self.transforms(), self.angle_from_tf, self.servo_axis)
+            return tf_angles.servo_angles_from_tf(store, self.angle_from_tf, self.servo_axis)
         except tf_angles.TfError as error:
             raise BagError("%s: %s" % (self.path, error))
 
@@ -584,20 +604,33 @@ class SweepRecording:
         if self.stamps == "header":
             self.clock_note = "header stamps as recorded (--stamps header)"
             return
-        topics = {"scan": self.scan_topic, "angle": self.angle_topic}
         samples = self._stamp_samples(CLOCK_CHECK_CHUNKS if self.stamps == "auto" else None)
-        offsets = {topics[role]: clocks.clock_offset(*pair) for role, pair in samples.items() if pair[0].size}
+        # The TF angle's moving links take part as the angle, each link its own stream (its whole /tf read
+        # anyway for the angles); named "/tf PARENT -> CHILD".
+        tf_samples = self._tf_stamp_samples() if self.angle_from_tf else {}
+        samples.update(tf_samples)
+        offsets = {self._role_name(role): clocks.clock_offset(*pair) for role, pair in samples.items()
+                   if pair[0].size}
         use_receive, reason = clocks.choose_stamps(self.stamps, offsets)
         if not use_receive:
             self.clock_note = reason
             return
         if self.stamps == "auto":
             samples = self._stamp_samples()
+            samples.update(tf_samples)
         for role, (stamps, receive) in samples.items():
             self.clock_maps[role] = clocks.lower_envelope(stamps, receive)
-        drifts = ", ".join("%s drift %+.1f ppm" % (topics[role], 1e6 * m.drift)
-                           for role, m in sorted(self.clock_maps.items()))
+        drifts = ", ".join(sorted("%s drift %+.1f ppm" % (self._role_name(role), 1e6 * m.drift)
+                                  for role, m in self.clock_maps.items()))
         self.clock_note = "%s; %s" % (reason, drifts)
+
+    def _role_name(self, role):
+        """The topic (or, for the TF angle, the link) a clock role stands for, in the summary."""
+        if role == "scan":
+            return self.scan_topic
+        if role == "angle":
+            return self.angle_topic
+        return "/tf %s -> %s (TF angle)" % role[1]
 
     def chunks(self):
         """SweepChunk of each chunk (see BagReader.chunk_messages for the order)."""
@@ -874,11 +907,13 @@ def decode_scans(messages):
 _TRANSFORM = struct.Struct("<7d")      # translation x, y, z; rotation x, y, z, w
 
 
-def decode_transforms(messages):
+def decode_transforms(messages, receive_times=False):
     """{(parent, child): (times, translations N×3, quaternions N×4)} of (receive time, TFMessage bytes)
-    pairs, stamped by each transform's header. Raises BagError on a message that does not decode."""
+    pairs, stamped by each transform's header; with ``receive_times``, each value also carries the receive
+    time of each sample's message (for mapping TF stamps onto the receive clock). Raises BagError on a
+    message that does not decode."""
     samples = {}
-    for _, data in messages:
+    for received, data in messages:
         try:
             (count,) = _U32.unpack_from(data, 0)
             offset = 4
@@ -892,16 +927,42 @@ def decode_transforms(messages):
                 offset += 4 + length
                 values = _TRANSFORM.unpack_from(data, offset)
                 offset += _TRANSFORM.size
-                entry = samples.setdefault((parent.lstrip("/"), child.lstrip("/")), ([], []))
+                entry = samples.setdefault((parent.lstrip("/"), child.lstrip("/")), ([], [], []))
                 entry[0].append(secs + 1e-9 * nsecs)
                 entry[1].append(values)
+                if receive_times:
+                    entry[2].append(received)
         except (struct.error, UnicodeDecodeError) as error:
             raise BagError("a TF message does not decode (%s)" % error)
     out = {}
-    for link, (times, values) in samples.items():
+    for link, (times, values, receive) in samples.items():
         values = np.array(values, dtype=np.float64).reshape(-1, 7)
         out[link] = (np.array(times), values[:, :3], values[:, 3:])
+        if receive_times:
+            out[link] += (np.array(receive, dtype=np.float64),)
     return out
+
+
+def transform_chunks(path, topics=TF_TOPICS, receive_times=False):
+    """(static, decode_transforms of one connection's messages in one chunk) for the TF topics of the bag at
+    ``path``, chunk by chunk (static: the connection is /tf_static). Raises BagError."""
+    with BagReader(path) as reader:
+        connections = [c for c in reader.connections.values() if c.topic in topics]
+        for conn in connections:
+            if conn.type not in TF_TYPES:
+                raise BagError("%s: topic %s has type %s, not tf2_msgs/TFMessage" % (path, conn.topic, conn.type))
+        if not connections:
+            return
+        static = {c.id for c in connections if c.topic == "/tf_static"}
+        for messages, _ in reader.chunk_messages([c.id for c in connections]):
+            for conn, pairs in messages.items():
+                if not pairs:
+                    continue
+                try:
+                    links = decode_transforms(pairs, receive_times)
+                except BagError as error:
+                    raise BagError("%s: %s" % (path, error))
+                yield conn in static, links
 
 
 def read_transforms(path, topics=TF_TOPICS):
@@ -909,24 +970,9 @@ def read_transforms(path, topics=TF_TOPICS):
     static). A recording without them gives an empty store. Raises BagError."""
     from lidar_sweep.poses import TransformStore
     store = TransformStore()
-    with BagReader(path) as reader:
-        connections = [c for c in reader.connections.values() if c.topic in topics]
-        for conn in connections:
-            if conn.type not in TF_TYPES:
-                raise BagError("%s: topic %s has type %s, not tf2_msgs/TFMessage" % (path, conn.topic, conn.type))
-        if not connections:
-            return store
-        static = {c.id for c in connections if c.topic == "/tf_static"}
-        for messages, _ in reader.chunk_messages([c.id for c in connections]):
-            for conn, pairs in messages.items():
-                if not pairs:
-                    continue
-                try:
-                    links = decode_transforms(pairs)
-                except BagError as error:
-                    raise BagError("%s: %s" % (path, error))
-                for (parent, child), (times, translations, rotations) in links.items():
-                    store.add(parent, child, times, translations, rotations, static=conn in static)
+    for static, links in transform_chunks(path, topics):
+        for (parent, child), (times, translations, rotations) in links.items():
+            store.add(parent, child, times, translations, rotations, static=static)
     return store
 
 
