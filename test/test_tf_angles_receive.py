@@ -127,3 +127,55 @@ def test_transform_receive_times_match_the_rosbag2_reader(tmp_path):
         ros2 = samples["sqlite3"][key]
         for field in ros1._fields:
             np.testing.assert_allclose(getattr(ros1, field), getattr(ros2, field), rtol=0, atol=1e-6)
+
+
+def add_moving_link(source, target, clock, parent="laser_tilt", child="laser_head", seed=5):
+    """Copy the ROS 1 recording ``source`` to ``target`` with one more moving TF link (parent → child, the
+    identity, 50 Hz) published by another device, stamped by its own ``clock`` (offset s, drift)."""
+    from rigbags import _write, header, typestore
+    from rosbags.rosbag1 import Reader
+
+    from lidar_sweep.sim import DEFAULT_T0
+    store = typestore("ros1")
+    events = []
+    with Reader(source) as reader:
+        for connection, received, raw in reader.messages():
+            events.append((received * 1e-9, connection.topic, connection.msgtype,
+                           store.deserialize_ros1(raw, connection.msgtype)))
+    rng = np.random.default_rng(seed)
+    types = store.types
+    for true in DEFAULT_T0 - 0.1 + np.arange(0.0, 12.3, 0.02):
+        stamp = true - DEFAULT_T0 + clock[0] + (true - DEFAULT_T0) * clock[1]
+        transform = types["geometry_msgs/msg/TransformStamped"](
+            header=header(store, stamp, parent), child_frame_id=child,
+            transform=types["geometry_msgs/msg/Transform"](
+                translation=types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
+                rotation=types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
+        events.append((true + 0.0005 + rng.exponential(0.0003), "/tf", "tf2_msgs/msg/TFMessage",
+                       types["tf2_msgs/msg/TFMessage"](transforms=[transform])))
+    events.sort(key=lambda e: e[0])
+    _write(target, "ros1", store, events)
+
+
+def test_each_moving_link_on_the_chain_is_mapped_by_its_own_envelope(tmp_path, capsys):
+    """Two moving links between the TF angle's frames, each from a device with its own clock (1000 s and
+    5000 s since boot): each is mapped onto the receive clock by its own envelope before the chain is composed.
+    One envelope for both would leave one of them thousands of seconds off."""
+    single = str(tmp_path / "single.bag")
+    write_rig_recording(single, "ros1", "tf", angle_clock=TF_CLOCK, duration=12.0)
+    path = str(tmp_path / "rec.bag")
+    add_moving_link(single, path, clock=(5000.0, 2e-5))
+    flags = ["--angle-from-tf", "servo_base", "laser_head", "--scan-stamp", "end"]
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    line = clock_line(out)
+    head = "/tf laser_tilt -> laser_head (TF angle)"
+    assert "stamps from another clock" in line and TF_LINK in line and head in line
+    assert drift_of(line, TF_LINK) == pytest.approx(-30.0, abs=3.0)
+    assert drift_of(line, head) == pytest.approx(20.0, abs=3.0)
+    rms = rms_of(cloud)
+    assert rms < FLOOR_RMS
+    # As recorded, the two links' stamps (1000 s and 5000 s) never meet: no composed angle at all.
+    status, _, err, _ = convert(tmp_path, path, flags + ["--stamps", "header"], capsys)
+    assert status == 2 and "never overlap in time" in err, err
+    print("two moving TF links on two device clocks: RMS auto %.2f mm" % (1e3 * rms))
