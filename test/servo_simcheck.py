@@ -32,12 +32,12 @@ def make_firmware(firmware_dir, *targets, timeout=300):
     with the tail of it, and says which tool is missing if one is."""
     for tool in ("make", "g++", "gcc", "avr-gcc", "avr-size"):
         if shutil.which(tool) is None:
-            raise RuntimeError(f"{tool} is not installed (apt-packages.txt lists build-essential, gcc-avr, "
-                               "avr-libc, arduino-core-avr, simavr, libsimavr-dev, libgtest-dev)")
+            raise RuntimeError("%s is not installed (apt-packages.txt lists build-essential, gcc-avr, "
+                               "avr-libc, arduino-core-avr, simavr, libsimavr-dev, libgtest-dev)" % tool)
     proc = subprocess.run(["make", "-j2", "-C", str(firmware_dir), *targets], stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True, timeout=timeout, check=False)
     if proc.returncode != 0:
-        raise RuntimeError(f"make -C {firmware_dir} {' '.join(targets)} failed:\n{proc.stdout[-4000:]}")
+        raise RuntimeError("make -C %s %s failed:\n%s" % (firmware_dir, " ".join(targets), proc.stdout[-4000:]))
     return proc.stdout
 
 
@@ -70,7 +70,7 @@ def read_sim_log(path):
             elif kind == "L":
                 max_lag_s, dropped = int(parts[1]) * 1e-9, int(parts[2])
     if t0_ns is None:
-        raise ValueError(f"{path}: no header line; did servo_sim start?")
+        raise ValueError("%s: no header line; did servo_sim start?" % (path,))
     write_cycles = [c for c, _ in writes]
     times, widths, cycles = [], [], []
     for c in rises:
@@ -179,10 +179,10 @@ class SimRun:
         sim = os.path.join(self.repo, "firmware", "build", "sim", "servo_sim")
         for path in (elf, sim):
             if not os.path.exists(path):
-                raise RuntimeError(f"{path} is missing: run make -C firmware avr sim first")
+                raise RuntimeError("%s is missing: run make -C firmware avr sim first" % path)
         try:
             # The bridge first, on a port that does not exist yet: it must say so and keep retrying.
-            self._start(["rosrun", "lidar_sweep", "servo_bridge", f"_port:={self.link}", "_reconnect_max:=0.5",
+            self._start(["rosrun", "lidar_sweep", "servo_bridge", "_port:=%s" % self.link, "_reconnect_max:=0.5",
                          "__name:=servo_bridge_sim", *self.bridge_args], self.bridge_log)
             self._start(["rostopic", "echo", "-p", "/servo/angle"], self.echo_out)
             self._wait_for_bridge("cannot open serial port", 30.0)
@@ -203,7 +203,7 @@ class SimRun:
                 raise RuntimeError("servo_sim did not finish in time") from None
             if sim_proc.returncode != 0:
                 with open(os.path.join(self.workdir, "sim.out")) as f:
-                    raise RuntimeError(f"servo_sim failed ({sim_proc.returncode}): {f.read()[-2000:]}")
+                    raise RuntimeError("servo_sim failed (%s): %s" % (sim_proc.returncode, f.read()[-2000:]))
             time.sleep(0.5)  # the last frames through the bridge and the recorder
         finally:
             self.stop()
@@ -213,7 +213,7 @@ class SimRun:
         deadline = time.monotonic() + timeout
         while text not in self.bridge_output():
             if time.monotonic() > deadline or self.procs[0].poll() is not None:
-                raise RuntimeError(f"servo_bridge did not report {text!r}:\n{self.bridge_output()[-2000:]}")
+                raise RuntimeError("servo_bridge did not report %r:\n%s" % (text, self.bridge_output()[-2000:]))
             time.sleep(0.1)
 
     def stop(self):

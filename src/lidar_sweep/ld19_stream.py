@@ -269,15 +269,15 @@ def main(argv=None):
         try:
             rig = sim.RigSimulator(scene.load_scene(args.scene), geometry.Mount.preset(args.mount), seed=args.seed)
         except ValueError as error:
-            parser.exit(2, f"{parser.prog}: error: {error}\n")
+            parser.exit(2, "%s: error: %s\n" % (parser.prog, error))
         revolutions = clockwise_revolutions(rig, args.duration, t0=t0)
     port = Ld19PtyPort(args.link)
     try:
         port.plug()
     except OSError as error:
-        parser.exit(2, f"{parser.prog}: error: cannot create the pty link {args.link}: {error.strerror}\n")
-    print(f"LD19 stream on {args.link} -> {port.slave_name}; run: rosrun lidar_sweep ld19_driver _port:={args.link}",
-          file=sys.stderr)
+        parser.exit(2, "%s: error: cannot create the pty link %s: %s\n" % (parser.prog, args.link, error.strerror))
+    print("LD19 stream on %s -> %s; run: rosrun lidar_sweep ld19_driver _port:=%s"
+          % (args.link, port.slave_name, args.link), file=sys.stderr)
     try:
         stream_to_pty(revolutions, port)
     except KeyboardInterrupt:

@@ -54,51 +54,51 @@ def available_scenes():
 def _numbers(where, key, value, count):
     if (not isinstance(value, (list, tuple)) or len(value) != count
             or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)):
-        raise SceneError(f"{where}: {key} must be a list of {count} numbers, not {value!r}")
+        raise SceneError("%s: %s must be a list of %s numbers, not %r" % (where, key, count, value))
     values = [float(v) for v in value]
     if not all(math.isfinite(v) for v in values):
-        raise SceneError(f"{where}: {key} must be finite, not {value!r}")
+        raise SceneError("%s: %s must be finite, not %r" % (where, key, value))
     return values
 
 
 def _positive(where, key, value):
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise SceneError(f"{where}: {key} must be a positive number, not {value!r}")
+        raise SceneError("%s: %s must be a positive number, not %r" % (where, key, value))
     return float(value)
 
 
 def _check_solid(index, solid, source):
     """A normalised copy of one solid's mapping (floats, lists), or ValueError naming the problem."""
-    where = f"{source}: solid {index}"
+    where = "%s: solid %s" % (source, index)
     if not isinstance(solid, dict):
-        raise SceneError(f"{where} must be a mapping with a type, not {solid!r}")
+        raise SceneError("%s must be a mapping with a type, not %r" % (where, solid))
     if "name" in solid:
-        where += f" ({solid['name']})"
+        where += " (%s)" % (solid["name"],)
     kind = solid.get("type")
     if kind not in SOLID_KEYS:
         known = ", ".join(sorted(SOLID_KEYS))
-        raise SceneError(f"{where}: unknown solid type {kind!r} (known: {known})")
+        raise SceneError("%s: unknown solid type %r (known: %s)" % (where, kind, known))
     required = SOLID_KEYS[kind]
     missing = [key for key in required if key not in solid]
     if missing:
         plural = "s" if len(missing) > 1 else ""
-        raise SceneError(f"{where}: {kind} needs key{plural} {', '.join(missing)}")
+        raise SceneError("%s: %s needs key%s %s" % (where, kind, plural, ", ".join(missing)))
     unknown = sorted(set(solid) - set(required) - {"type", "name"})
     if unknown:
         plural, known = "s" if len(unknown) > 1 else "", ", ".join(("name",) + required)
-        raise SceneError(f"{where}: unknown key{plural} {', '.join(unknown)} for a {kind} (known: {known})")
+        raise SceneError("%s: unknown key%s %s for a %s (known: %s)" % (where, plural, ", ".join(unknown), kind, known))
     out = {"type": kind}
     if "name" in solid:
         out["name"] = str(solid["name"])
     if kind in ("box", "room"):
         low, high = _numbers(where, "min", solid["min"], 3), _numbers(where, "max", solid["max"], 3)
         if not all(a < b for a, b in zip(low, high)):
-            raise SceneError(f"{where}: min {low!r} must be below max {high!r} on every axis")
+            raise SceneError("%s: min %r must be below max %r on every axis" % (where, low, high))
         out.update(min=low, max=high)
     elif kind == "cylinder":
         bottom, top = _numbers(where, "z", solid["z"], 2)
         if not bottom < top:
-            raise SceneError(f"{where}: z = [bottom, top] needs bottom < top, not {[bottom, top]!r}")
+            raise SceneError("%s: z = [bottom, top] needs bottom < top, not %r" % (where, [bottom, top]))
         out.update(center=_numbers(where, "center", solid["center"], 2),
                    radius=_positive(where, "radius", solid["radius"]), z=[bottom, top])
     else:
@@ -114,7 +114,7 @@ class Scene:
         self.name = str(name)
         self.description = str(description or "")
         if not isinstance(solids, (list, tuple)) or not solids:
-            raise SceneError(f"scene {self.name}: solids must be a non-empty list")
+            raise SceneError("scene %s: solids must be a non-empty list" % self.name)
         self.solids = [_check_solid(i, s, "scene " + self.name) for i, s in enumerate(solids)]
         boxes = [s for s in self.solids if s["type"] in ("box", "room")]
         cylinders = [s for s in self.solids if s["type"] == "cylinder"]
@@ -132,17 +132,17 @@ class Scene:
     def from_dict(cls, data, source="scene"):
         """A Scene from the mapping a scene YAML file holds (``name``, optional ``description``, ``solids``)."""
         if not isinstance(data, dict):
-            raise SceneError(f"{source} must hold a mapping with name and solids, not {type(data).__name__}")
+            raise SceneError("%s must hold a mapping with name and solids, not %s" % (source, type(data).__name__))
         unknown = sorted(set(data) - {"name", "description", "solids"})
         if unknown:
             plural = "s" if len(unknown) > 1 else ""
-            raise SceneError(f"{source}: unknown top-level key{plural} {', '.join(unknown)} "
-                             "(known: name, description, solids)")
+            raise SceneError("%s: unknown top-level key%s %s (known: name, description, solids)"
+                             % (source, plural, ", ".join(unknown)))
         if "solids" not in data:
-            raise SceneError(f"{source}: missing key solids (a list of solids)")
+            raise SceneError("%s: missing key solids (a list of solids)" % (source,))
         solids = data["solids"]
         if not isinstance(solids, list) or not solids:
-            raise SceneError(f"{source}: solids must be a non-empty list, not {solids!r}")
+            raise SceneError("%s: solids must be a non-empty list, not %r" % (source, solids))
         checked = [_check_solid(i, s, source) for i, s in enumerate(solids)]
         return cls(data.get("name", source), checked, data.get("description", ""))
 
@@ -156,7 +156,7 @@ class Scene:
         return out
 
     def __repr__(self):
-        return f"Scene({self.name!r}, {len(self.solids)} solids)"
+        return "Scene(%r, %d solids)" % (self.name, len(self.solids))
 
     # -- ray casting ------------------------------------------------------------------------------------------
     def ray_cast(self, origins, directions):
@@ -168,7 +168,7 @@ class Scene:
         o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
         if o.shape != d.shape:
-            raise SceneError(f"origins {o.shape} and directions {d.shape} must have the same shape")
+            raise SceneError("origins %s and directions %s must have the same shape" % (o.shape, d.shape))
         best = np.full(o.shape[0], np.inf)
         if o.shape[0] == 0:
             return best
@@ -286,17 +286,17 @@ def load_scene(name_or_path):
     if not looks_like_path:
         path = scenes_dir() / (text + ".yaml")
         if not path.is_file():
-            available = ", ".join(available_scenes()) or f"none found in {scenes_dir()}"
-            raise SceneError(f"unknown scene {text!r} (available: {available}; or give a scene .yaml file)")
+            available = ", ".join(available_scenes()) or "none found in %s" % scenes_dir()
+            raise SceneError("unknown scene %r (available: %s; or give a scene .yaml file)" % (text, available))
     try:
         with open(str(path)) as stream:
             data = yaml.safe_load(stream)
     except OSError as error:
-        raise SceneError(f"cannot read scene {path}: {error.strerror or error}")
+        raise SceneError("cannot read scene %s: %s" % (path, error.strerror or error))
     except yaml.YAMLError as error:
         message = str(error).replace("\n", " ")
-        raise SceneError(f"scene {path} is not valid YAML: {message}")
-    source = f"scene {path}"
+        raise SceneError("scene %s is not valid YAML: %s" % (path, message))
+    source = "scene %s" % path
     if isinstance(data, dict) and "name" not in data:
         data = dict(data, name=path.stem)
     return Scene.from_dict(data, source=source)

@@ -285,11 +285,11 @@ class SampleStamper:
 def sweep_command(params):
     """The command line that sets the given sweep parameters (a dict of the firmware's keys), or None."""
     keys = ("min_deg", "max_deg", "speed_dps", "accel_dps2", "rate_hz", "center_us", "us_per_deg")
-    parts = [f"{k}={_decimal(params[k])}" for k in keys if params.get(k) is not None]
+    parts = ["%s=%s" % (k, _decimal(params[k])) for k in keys if params.get(k) is not None]
     return " ".join(parts) if parts else None
 
 
 def _decimal(value):
     # The firmware takes plain decimals only (no exponent).
-    text = f"{float(value):.4f}".rstrip("0").rstrip(".")
+    text = ("%.4f" % float(value)).rstrip("0").rstrip(".")
     return text if text not in ("", "-0") else "0"

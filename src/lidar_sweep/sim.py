@@ -95,7 +95,7 @@ class Ld19Model:
         self.beams_sigma = finite_number("beams_sigma", beams_sigma, 0.0)
         self.beams_correlation = finite_number("beams_correlation", beams_correlation, 0.0, 0.999)
         if not 3 <= int(beams_min) <= int(beams_max):
-            raise ValueError(f"beams_min/beams_max must satisfy 3 <= min <= max, not {beams_min!r}, {beams_max!r}")
+            raise ValueError("beams_min/beams_max must satisfy 3 <= min <= max, not %r, %r" % (beams_min, beams_max))
         self.beams_min, self.beams_max = int(beams_min), int(beams_max)
         self.range_noise = finite_number("range_noise", range_noise, 0.0, 1.0)
         self.range_resolution = finite_number("range_resolution", range_resolution, 0.0, 0.1)
@@ -186,12 +186,12 @@ class ServoModel:
     def __init__(self, limits=(-90.0, 90.0), speed=30.0, profile="triangle", dwell=0.0, phase=0.0, lag=0.05,
                  shaft_jitter=0.05, rate=50.0, stamp_jitter=0.0, t_ref=DEFAULT_T0):
         if not isinstance(limits, (list, tuple)) or len(limits) != 2:
-            raise ValueError(f"limits must be [min, max] in degrees, not {limits!r}")
+            raise ValueError("limits must be [min, max] in degrees, not %r" % (limits,))
         low, high = (finite_number("limits", v, -180.0, 180.0) for v in limits)
         if not high > low:
-            raise ValueError(f"limits must have min < max, not {low:g} {high:g}")
+            raise ValueError("limits must have min < max, not %g %g" % (low, high))
         if profile not in PROFILES:
-            raise ValueError(f"profile must be one of {'|'.join(PROFILES)}, not {profile!r}")
+            raise ValueError("profile must be one of %s, not %r" % ("|".join(PROFILES), profile))
         self.limits = (low, high)
         self.speed = finite_number("speed", speed, 0.0, 10000.0, low_open=True)
         self.profile = profile
@@ -269,7 +269,7 @@ class RigSimulator:
         self.ld19 = Ld19Model() if ld19 is None else ld19
         self.servo = ServoModel() if servo is None else servo
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, not {seed!r}")
+            raise ValueError("seed must be a non-negative integer, not %r" % (seed,))
         self.seed = seed
 
     # Generators: one per concern and one per revolution, seeded from (seed, stream[, revolution]). So asking
@@ -290,7 +290,7 @@ class RigSimulator:
         """
         duration = finite_number("duration", duration, 0.0, 1e6)
         if layout not in ("driver", "sensor"):
-            raise ValueError(f"layout must be driver or sensor, not {layout!r}")
+            raise ValueError("layout must be driver or sensor, not %r" % (layout,))
         boundaries, counts = self.ld19.revolution_bounds(self._rng(self._CLOCK), float(t0), duration,
                                                          beams_rng=self._rng(self._BEAMS))
         jitter_sigma = math.radians(self.servo.shaft_jitter)

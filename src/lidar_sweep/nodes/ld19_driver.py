@@ -42,14 +42,14 @@ def read_params(get=rospy.get_param):
     }
     if p["direction"] not in ("ccw", "sensor", "cw"):
         raise ConfigError("~direction must be 'ccw' (REP-103 order) or 'sensor' (the sensor's clockwise order), "
-                          f"not {p['direction']!r}")
+                          "not %r" % (p["direction"],))
     windows = get("~crop_windows", [])
     try:
         p["crop_windows"] = [(float(w[0]), float(w[1])) for w in windows]
         if any(len(w) != 2 for w in windows):
             raise ValueError
     except (TypeError, ValueError, IndexError, KeyError):
-        raise ConfigError(f"~crop_windows must be a list of [from_deg, to_deg] pairs, not {windows!r}")
+        raise ConfigError("~crop_windows must be a list of [from_deg, to_deg] pairs, not %r" % (windows,))
     return p
 
 
@@ -68,7 +68,7 @@ class Ld19Node:
         self._diag_last = None
         self._last_complaint = {}
         self.updater = diagnostic_updater.Updater()
-        self.updater.setHardwareID(f"LD19 on {params['port']}")
+        self.updater.setHardwareID("LD19 on %s" % params["port"])
         self.updater.add("LD19 driver", self._diagnose)
 
     # -- device handling ------------------------------------------------------------------------------------
@@ -85,8 +85,8 @@ class Ld19Node:
                 self._read(port)
             except (serial.SerialException, OSError) as exc:
                 self._set_state(DiagnosticStatus.ERROR, "device lost")
-                self._complain("lost", f"LD19 on {self.params['port']} lost ({_reason(exc)}): unplugged? "
-                               "reconnecting", rospy.logerr)
+                self._complain("lost", "LD19 on %s lost (%s): unplugged? reconnecting"
+                               % (self.params["port"], _reason(exc)), rospy.logerr)
             finally:
                 try:
                     port.close()
@@ -106,8 +106,8 @@ class Ld19Node:
             elif "No such file" in reason:
                 hint = " (is the sensor plugged in?)"
             self._set_state(DiagnosticStatus.ERROR, "cannot open port")
-            self._complain("open:" + reason, f"cannot open LD19 port {self.params['port']}: {reason}{hint}; retrying",
-                           rospy.logerr)
+            self._complain("open:" + reason, "cannot open LD19 port %s: %s%s; retrying"
+                           % (self.params["port"], reason, hint), rospy.logerr)
             return None
         self._set_state(DiagnosticStatus.WARN, "port open, waiting for packets")
         rospy.loginfo("opened LD19 port %s at %d baud", self.params["port"], self.params["baud"])
@@ -141,8 +141,8 @@ class Ld19Node:
                 if stalled is not None and self.state != stalled:
                     # Valid packets, yet no revolution: say why instead of "publishing" with nothing published.
                     self._set_state(DiagnosticStatus.ERROR, stalled)
-                    self._complain("stall", f"LD19 on {self.params['port']}: {stalled}; publishing nothing until "
-                                   "revolutions form", rospy.logwarn)
+                    self._complain("stall", "LD19 on %s: %s; publishing nothing until revolutions form"
+                                   % (self.params["port"], stalled), rospy.logwarn)
             elif now - last_packet > self.params["silence_timeout"]:
                 if not silent:
                     silent = True
@@ -151,13 +151,14 @@ class Ld19Node:
                         what = "device silent: no bytes"
                     else:
                         baud = self.params["baud"]
-                        what = f"bytes but no valid packets (not an LD19, or not at {baud} baud?)"
+                        what = "bytes but no valid packets (not an LD19, or not at %s baud?)" % baud
                     self._set_state(DiagnosticStatus.ERROR, what)
                     rospy.logwarn("LD19 on %s: %s for %.1f s; publishing nothing until it recovers",
                                   self.params["port"], what, now - last_packet)
                 if now - last_byte > REOPEN_AFTER_SILENCE:
-                    self._complain("reopen", f"LD19 on {self.params['port']}: still silent, reopening the port "
-                                             "(and every few seconds while it stays silent)", rospy.logwarn)
+                    self._complain("reopen", "LD19 on %s: still silent, reopening the port "
+                                             "(and every few seconds while it stays silent)" % self.params["port"],
+                                   rospy.logwarn)
                     return
             self.updater.update()
 
@@ -166,8 +167,8 @@ class Ld19Node:
             return self.driver.feed(data, now)
         except Exception as exc:  # noqa: BLE001 - whatever the bytes were, the node keeps running
             self.driver.reset()
-            self._complain("feed", f"LD19 on {self.params['port']}: dropped data that broke the decoder "
-                                   f"({type(exc).__name__}: {exc}); please report this", rospy.logerr)
+            self._complain("feed", "LD19 on %s: dropped data that broke the decoder (%s: %s); please report this"
+                                   % (self.params["port"], type(exc).__name__, exc), rospy.logerr)
             return []
 
     def _publish(self, scan, now):
@@ -216,14 +217,14 @@ class Ld19Node:
         recent = self.driver.last_revolution_time is not None and now - self.driver.last_revolution_time < 1.0
         stat.add("Port", self.params["port"])
         # From what happens now: a revolution of long ago says nothing about the rate (0 when none came).
-        stat.add("Rotation rate (Hz)", f"{rev.rate_hz if rev is not None and recent else 0.0:.2f}")
-        stat.add("Publish rate (Hz)", f"{publish_rate:.2f}")
+        stat.add("Rotation rate (Hz)", "%.2f" % (rev.rate_hz if rev is not None and recent else 0.0))
+        stat.add("Publish rate (Hz)", "%.2f" % publish_rate)
         stat.add("Speed in packets (deg/s)", "none" if self.driver.last_speed is None
-                 else f"{self.driver.last_speed:.0f}")
+                 else "%.0f" % self.driver.last_speed)
         stat.add("Stalls (packets but no revolution)", str(self.driver.stalls))
-        stat.add("Packet rate (1/s)", f"{packet_rate:.1f}")
-        stat.add("CRC errors (1/s)", f"{crc_rate:.2f}")
-        stat.add("CRC error share (%)", f"{100.0 * share:.3f}")
+        stat.add("Packet rate (1/s)", "%.1f" % packet_rate)
+        stat.add("CRC errors (1/s)", "%.2f" % crc_rate)
+        stat.add("CRC error share (%)", "%.3f" % (100.0 * share))
         stat.add("Skipped bytes (total)", str(parser.skipped_bytes))
         stat.add("Last revolution points", str(rev.theta.size if rev is not None else 0))
         stat.add("Last scan beams", str(self.last_beams))

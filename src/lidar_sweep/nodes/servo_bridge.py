@@ -39,9 +39,9 @@ def read_params(get=rospy.get_param):
         "reconnect_max": get("~reconnect_max", 5.0),
     }
     if not isinstance(p["port"], str) or not p["port"]:
-        raise ConfigError(f"~port must be a device path, not {p['port']!r}")
+        raise ConfigError("~port must be a device path, not %r" % (p["port"],))
     if not isinstance(p["frame_id"], str):
-        raise ConfigError(f"~frame_id must be a string, not {p['frame_id']!r}")
+        raise ConfigError("~frame_id must be a string, not %r" % (p["frame_id"],))
     for name, low in (("baud", 300), ("latency", 0.0), ("clock_window", 5.0), ("reconnect_max", 0.1)):
         p[name] = finite_number("~" + name, p[name], low, integer=name == "baud")
     sweep = {}
@@ -83,17 +83,17 @@ class ServoBridge:
             try:
                 self.port = serial.Serial(self.p["port"], self.p["baud"], timeout=READ_TIMEOUT)
             except (serial.SerialException, OSError, ValueError) as exc:
-                self.log["error"](f"servo_bridge: cannot open serial port {self.p['port']} at {self.p['baud']} baud "
-                                  f"({exc}); retrying in {backoff:.1f} s")
+                self.log["error"]("servo_bridge: cannot open serial port %s at %s baud (%s); retrying in %.1f s"
+                                  % (self.p["port"], self.p["baud"], exc, backoff))
                 self._sleep(backoff, is_shutdown)
                 backoff = min(backoff * 2, self.p["reconnect_max"])
                 continue
-            self.log["info"](f"servo_bridge: reading {self.p['port']} at {self.p['baud']} baud")
+            self.log["info"]("servo_bridge: reading %s at %s baud" % (self.p["port"], self.p["baud"]))
             try:
                 if self._session(is_shutdown):
                     backoff = 0.2
             except (serial.SerialException, OSError) as exc:
-                self.log["warn"](f"servo_bridge: lost {self.p['port']} ({exc}); reconnecting")
+                self.log["warn"]("servo_bridge: lost %s (%s); reconnecting" % (self.p["port"], exc))
             finally:
                 try:
                     self.port.close()
@@ -119,22 +119,22 @@ class ServoBridge:
                 level = "warn" if stamper.missed or decoder.bad_frames else "info"
                 # drift is d(host - device)/d(device): a device clock running fast makes it negative.
                 fast_ppm = (1.0 / (1.0 + stamper.estimator.drift) - 1.0) * 1e6
-                self.log[level](f"servo_bridge: device clock {fast_ppm:+.0f} ppm against the host; "
-                                f"{stamper.missed} frames missed, {decoder.bad_frames} corrupt")
+                self.log[level]("servo_bridge: device clock %+.0f ppm against the host; %s frames missed, %s corrupt"
+                                % (fast_ppm, stamper.missed, decoder.bad_frames))
             self._send_pending()
             data = self.port.read(max(1, self.port.in_waiting))
             now = time.time()  # rospy's clock (wall time) in a normal system
             if not data:
                 if time.monotonic() - last_frame > SILENCE_TIMEOUT:
-                    self.log["warn"](f"servo_bridge: no frames from {self.p['port']} for {SILENCE_TIMEOUT:.0f} s; "
-                                     "reopening")
+                    self.log["warn"]("servo_bridge: no frames from %s for %.0f s; reopening"
+                                     % (self.p["port"], SILENCE_TIMEOUT))
                     return got_any
                 continue
             for frame in decoder.feed(data, now):
                 last_frame = time.monotonic()
                 got_any = True
                 if isinstance(frame, LogLine):
-                    self.log[frame.level](f"servo firmware: {frame.text}")
+                    self.log[frame.level]("servo firmware: %s" % frame.text)
                     continue
                 restarts = stamper.restarts
                 stamp, angle = stamper.stamp(frame)
@@ -158,7 +158,7 @@ def main():
     try:
         params = read_params()
     except ConfigError as exc:
-        rospy.logfatal(f"servo_bridge: {exc}")
+        rospy.logfatal("servo_bridge: %s" % exc)
         return 2
     pub = rospy.Publisher("servo/angle", ServoAngle, queue_size=50)
     msg = ServoAngle()

@@ -42,7 +42,7 @@ _DELAY_STREAM, _TF_DELAY_STREAM = 1, 2
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         # One clear line on stderr and exit status 2, as every tool of the package does for bad input.
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+        self.exit(2, "%s: error: %s (see --help)\n" % (self.prog, message))
 
 
 def _parser():
@@ -240,22 +240,23 @@ def _summary(setup, counts, passes, stats, output, truth_path):
     low, high = servo.limits
     motion = ""
     if base.moves:
-        speeds = {"circle": f" at {base.drive_speed:g} m/s and {base.yaw_rate:g} deg/s (radius "
-                            f"{base.radius or 0:.3g} m)",
-                  "straight": f" at {base.drive_speed:g} m/s", "spin": f" at {base.yaw_rate:g} deg/s"}
-        pauses = f" ({base.go:g} s moving, {base.stop:g} s stopped)" if base.kind == "stop-and-go" else ""
-        motion = f", the robot driving {base.kind}{pauses}{speeds.get(base.path, '')}"
+        speeds = {"circle": " at %g m/s and %g deg/s (radius %.3g m)"
+                            % (base.drive_speed, base.yaw_rate, base.radius or 0),
+                  "straight": " at %g m/s" % base.drive_speed, "spin": " at %g deg/s" % base.yaw_rate}
+        pauses = " (%g s moving, %g s stopped)" % (base.go, base.stop) if base.kind == "stop-and-go" else ""
+        motion = ", the robot driving %s%s%s" % (base.kind, pauses, speeds.get(base.path, ""))
     if setup.writes_tf:
         odometry = setup.odometry
-        motion += (f"; {counts[TF_TOPIC]} odometry transforms on {TF_TOPIC} at {odometry.rate:g} Hz"
-                   f" ({odometry.latency * 1000:g} ms late), base_link -> {setup.config['frame_id']} on "
-                   f"{TF_STATIC_TOPIC}")
-    return (f"sweep_sim: simulated {options['duration']:g} s of scene {scene.name!r} ({len(scene.solids)} solids) "
-            f"with the {setup.config['mount']} mount, seed {setup.simulator.seed}{motion}: {counts[SCAN_TOPIC]} "
-            f"scans on {SCAN_TOPIC} ({min(beams, default=0)}-{max(beams, default=0)} beams, {no_return:.1f} % "
-            f"without return), {counts[ANGLE_TOPIC]} {angle_type} messages on {ANGLE_TOPIC} at {servo.rate:g} Hz, "
-            f"{passes} complete sweep passes ({servo.profile} {low:g}..{high:g} deg at {servo.speed:g} deg/s, lag "
-            f"{servo.lag:g} s). Wrote {output} and {truth_path}.")
+        motion += ("; %s odometry transforms on %s at %g Hz (%g ms late), base_link -> %s on %s"
+                   % (counts[TF_TOPIC], TF_TOPIC, odometry.rate, odometry.latency * 1000, setup.config["frame_id"],
+                      TF_STATIC_TOPIC))
+    return ("sweep_sim: simulated %g s of scene %r (%d solids) with the %s mount, seed %s%s: %s scans on %s "
+            "(%s-%s beams, %.1f %% without return), %s %s messages on %s at %g Hz, %s complete sweep passes "
+            "(%s %g..%g deg at %g deg/s, lag %g s). Wrote %s and %s."
+            % (options["duration"], scene.name, len(scene.solids), setup.config["mount"], setup.simulator.seed,
+               motion, counts[SCAN_TOPIC], SCAN_TOPIC, min(beams, default=0), max(beams, default=0), no_return,
+               counts[ANGLE_TOPIC], angle_type, ANGLE_TOPIC, servo.rate, passes, servo.profile, low, high,
+               servo.speed, servo.lag, output, truth_path))
 
 
 def _writes_a_bag(argv):
@@ -279,15 +280,15 @@ def main(argv=None):
         output = args.output
         folder = os.path.dirname(os.path.abspath(output))
         if not os.path.isdir(folder):
-            raise _Fail(f"output folder {folder} does not exist")
+            raise _Fail("output folder %s does not exist" % folder)
         if not os.access(folder, os.W_OK):
-            raise _Fail(f"output folder {folder} is not writable")
+            raise _Fail("output folder %s is not writable" % folder)
         if os.path.isdir(output):
-            raise _Fail(f"output {output} is a folder, not a bag file")
+            raise _Fail("output %s is a folder, not a bag file" % output)
         scene_file = [("--scene file", args.scene)] if args.scene and os.path.isfile(args.scene) else []
         check_distinct(scene_file + ([("--config file", args.config)] if args.config else []), [("-o", output)])
     except (_Fail, OutputError) as error:
-        sys.stderr.write(f"sweep_sim: error: {error}\n")
+        sys.stderr.write("sweep_sim: error: %s\n" % error)
         return 2
     truth_path = str(Path(output).with_suffix(".truth.yaml"))
     options = setup.options
@@ -303,18 +304,18 @@ def main(argv=None):
             try:
                 counts, stats = _write_bag(bag_out.temp, setup, delay_rng, tf_delay_rng)
             except OSError as error:      # rosbag's own writes: name the output, not the temporary file
-                raise OutputError(f"{output}: cannot write: {error.strerror or error}") from error
+                raise OutputError("%s: cannot write: %s" % (output, error.strerror or error)) from error
             bag_out.check_size()
             legs = setup.servo.legs(options["t0"], options["t0"] + options["duration"])
             truth = _truth(setup, argv, output, counts, legs)
-            text = (f"# Truth of {os.path.basename(output)}, written by sweep_sim. Angles in degrees, times in "
-                    "seconds, lengths in metres.\n" + yaml.safe_dump(truth, sort_keys=False,
-                                                                    default_flow_style=None, width=110))
+            text = ("# Truth of %s, written by sweep_sim. Angles in degrees, times in seconds, lengths in metres.\n"
+                    % os.path.basename(output) + yaml.safe_dump(truth, sort_keys=False, default_flow_style=None,
+                                                                width=110))
             staged.append(stage_text(truth_path, text))
             for out in staged:
                 out.commit()
     except OutputError as error:
-        sys.stderr.write(f"sweep_sim: error: {error}\n")
+        sys.stderr.write("sweep_sim: error: %s\n" % error)
         return 2
     except KeyboardInterrupt as error:
         sys.stderr.write("sweep_sim: interrupted; nothing was written\n")
