@@ -50,7 +50,7 @@ def device_clock_run(roscore, tmp_path_factory):
         # --hz 1000: the nodes' receive clock is rosbag play's /clock; at its default 100 Hz it moves in 10 ms
         # steps, an error the envelope takes for the device clock's (a robot's wall clock has none).
         player = procs.start("player", ["rosbag", "play", "--clock", "--hz", "1000", "-q", "--wait-for-subscribers",
-                                        "-d", "2", str(bag), "__name:=player"])
+                                        "-d", "2", "-r", "2", str(bag), "__name:=player"])
         assert player.wait(120) == 0, procs.describe()
         for name in nodes:
             wait_for_scans(procs, "/%s/assembler" % name, scans)
