@@ -49,8 +49,10 @@ lint: venv
 	$(VENV)/bin/vermin --target=3.8- --no-tips --violations --eval-annotations src scripts bench
 	$(VENV)/bin/ruff check --target-version py38 src scripts test bench
 
+# -n auto --dist loadfile (pytest-xdist): one worker per core, each with its own roscore (test/conftest.py) and
+# every file on one worker; the live tests mostly wait on real time, so two cores halve the run.
 test: build lint test-noetic
-	$(ROSENV) $(PY) -m pytest -q test
+	$(ROSENV) $(PY) -m pytest -q -n auto --dist loadfile test
 
 # The Noetic floor, run: the ROS-free core's unit tests (test/core_tests.txt) under Python 3.8 with Ubuntu
 # 20.04's NumPy 1.17.4 (test/requirements-noetic.txt, from PyPI) in a venv of their own, .venv38/ (made once).
