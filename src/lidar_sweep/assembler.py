@@ -232,56 +232,76 @@ class SweepAssembler:
     def _project(self, batch):
         config = self.config
         beams, left_out = beam_pipeline.candidate_beams(batch, config)
-        angles, has_angle = beam_pipeline.servo_angles(self._angle_times, self._angle_values, beams.times,
-                                                       self.lag, config["max_angle_gap"])
-        passes = pass_index(self.reversals, beams.times - self.lag)
-        late = has_angle & (passes < self._next_pass)
-        placed = has_angle & ~late
+        lagged = beams.times - self.lag
+        angles, has_angle = timing.interpolate_angles(self._angle_times, self._angle_values, lagged,
+                                                      config["max_angle_gap"])
+        passes = pass_index(self.reversals, lagged)
+        late = has_angle & (passes < self._next_pass) if passes.size and passes.min() < self._next_pass else None
+        placed = has_angle if late is None else has_angle & ~late
         poses = None
         if self.poses is not None:
             # Poses only for the beams that can still make a point: the lookup is the costliest step per beam.
             wanted = np.flatnonzero(placed)
             poses = self.poses.poses(config["frame_id"], beams.times[wanted])
             if not poses.ok.all():
+                placed = placed.copy() if placed is has_angle else placed
                 placed[wanted[~poses.ok]] = False
                 poses = poses.select(poses.ok)
-        use = np.flatnonzero(placed)     # indices into the candidate beams
+        used_count = int(np.count_nonzero(placed))
+        angle_count = used_count if placed is has_angle else int(np.count_nonzero(has_angle))
 
         total = int(batch.ranges.size)
         self.beams.add("total", total)
         for reason, count in left_out.items():
             self.beams.add(reason, count)
-        self.beams.add(beam_pipeline.NO_ANGLE, beams.size - int(has_angle.sum()))
+        self.beams.add(beam_pipeline.NO_ANGLE, beams.size - angle_count)
         if self.poses is not None:
-            self.beams.add(beam_pipeline.NO_TRANSFORM, int(np.count_nonzero(has_angle & ~late & ~placed)))
-        self.beams.add("late", int(late.sum()))
-        self.beams.add("used", use.size)
+            unposed = has_angle & ~placed if late is None else has_angle & ~late & ~placed
+            self.beams.add(beam_pipeline.NO_TRANSFORM, int(np.count_nonzero(unposed)))
+        self.beams.add("late", 0 if late is None else int(np.count_nonzero(late)))
+        self.beams.add("used", used_count)
+        self._count_scans(batch.size, beams.scan, has_angle, angle_count, placed, late)
+        if not used_count:
+            return
 
-        scans = batch.size
-        per_scan = np.bincount(beams.scan[use], minlength=scans)
-        with_candidates = np.bincount(beams.scan, minlength=scans)
-        with_angle = np.bincount(beams.scan[has_angle], minlength=scans)
-        with_both = np.bincount(beams.scan[has_angle & (placed | late)], minlength=scans)
+        if used_count < beams.size:
+            use = np.flatnonzero(placed)     # indices into the candidate beams
+            beams, angles, passes = beams.select(use), angles[use], passes[use]
+        points = beam_pipeline.project(self.mount, beams, angles, poses)
+        intensity = batch.intensities[beams.index]
+        frame = self.fixed_frame or config["frame_id"]
+        if passes.size < 2 or not np.any(passes[1:] < passes[:-1]):
+            # Beams in time order (the usual case): each pass's beams are one run, taken as views.
+            bounds = np.concatenate([[0], np.flatnonzero(passes[1:] != passes[:-1]) + 1, [passes.size]])
+            groups = [slice(start, end) for start, end in zip(bounds[:-1].tolist(), bounds[1:].tolist())]
+        else:
+            order = np.argsort(passes, kind="stable")
+            groups = np.split(order, np.flatnonzero(np.diff(passes[order])) + 1)
+        for group in groups:
+            piece = Cloud(points[group], intensity[group], beams.times[group], frame)
+            self._pieces.setdefault(int(passes[group][0]), []).append(piece)
+            if self.on_piece is not None:
+                self.on_piece(piece)
+
+    def _count_scans(self, scans, scan, has_angle, angle_count, placed, late):
+        """Count the scans of a projected batch by what became of their beams: used, or why not. ``scan``: the
+        scan of each candidate beam; the masks over the candidate beams (``late`` None: no beam was late)."""
+        with_candidates = np.bincount(scan, minlength=scans)
+        # Where every candidate has an angle, or none was late or unposed, the counts are those of the
+        # wider set: no need to count again.
+        with_angle = with_candidates if angle_count == scan.size else np.bincount(scan[has_angle],
+                                                                                minlength=scans)
+        if late is None and placed is has_angle:
+            with_both = per_scan = with_angle
+        else:
+            with_both = with_angle if self.poses is None else np.bincount(
+                scan[has_angle & (placed if late is None else placed | late)], minlength=scans)
+            per_scan = np.bincount(scan[placed], minlength=scans)
         self.scans.add("used", int(np.count_nonzero(per_scan)))
         self.scans.add(NO_VALID_RANGE, int(np.count_nonzero(with_candidates == 0)))
         self.scans.add(NO_ANGLE, int(np.count_nonzero((with_candidates > 0) & (with_angle == 0))))
         self.scans.add(NO_POSE, int(np.count_nonzero((with_angle > 0) & (with_both == 0))))
         self.scans.add(TOO_LATE, int(np.count_nonzero((with_both > 0) & (per_scan == 0))))
-        if not use.size:
-            return
-
-        used = beams.select(use)
-        points = beam_pipeline.project(self.mount, used, angles[use], poses)
-        passes = passes[use]
-        intensity = batch.intensities[used.index]
-        frame = self.fixed_frame or config["frame_id"]
-        order = np.argsort(passes, kind="stable")
-        bounds = np.flatnonzero(np.diff(passes[order])) + 1
-        for group in np.split(order, bounds):
-            piece = Cloud(points[group], intensity[group], used.times[group], frame)
-            self._pieces.setdefault(int(passes[group[0]]), []).append(piece)
-            if self.on_piece is not None:
-                self.on_piece(piece)
 
     def _in_target_frame(self, cloud):
         """The cloud (in the fixed frame) expressed in target_frame as that frame was at the cloud's stamp;
@@ -314,7 +334,7 @@ class SweepAssembler:
             pieces = self._pieces.pop(index, [])
             if not pieces:
                 continue
-            cloud = Cloud.concatenate(pieces)
+            cloud = pieces[0] if len(pieces) == 1 else Cloud.concatenate(pieces)
             if self.poses is not None and self.cloud_frame != self.fixed_frame:
                 moved = self._in_target_frame(cloud)
                 if moved is None:
