@@ -7,7 +7,7 @@ import pytest
 from sensor_msgs import point_cloud2
 
 from lidar_sweep.cloud import POINT_DTYPE, Cloud
-from lidar_sweep.cloud_io import OutputError, read_cloud, render_preview, write_cloud
+from lidar_sweep.cloud_io import CloudStream, OutputError, read_cloud, render_preview, write_cloud
 from lidar_sweep.rosmsg import cloud_to_msg, msg_to_cloud
 
 
@@ -124,3 +124,41 @@ def test_pcl_reads_every_field(tmp_path, suffix, tool, other):
     np.testing.assert_allclose(back.points, cloud.points, atol=1e-5)
     np.testing.assert_allclose(back.intensity, cloud.intensity)
     np.testing.assert_allclose(back.times, cloud.times, atol=1e-6)
+
+
+def streamed(path, parts):
+    """The file CloudStream writes of ``parts`` (Clouds, added in this order), committed at ``path``."""
+    stream = CloudStream(str(path))
+    for part in parts:
+        stream.add(part)
+    stream.stage().commit()
+    return path.read_bytes()
+
+
+# Part sizes whose running count crosses 10, 100, 1000 and 10000: the header grows a digit each time, and the
+# points already written must move up.
+STREAM_PARTS = (1, 8, 1, 95, 900, 3, 9000, 0, 2500)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+@pytest.mark.parametrize("order", ["time order", "shuffled"])
+def test_streamed_file_is_the_whole_cloud_s(tmp_path, monkeypatch, suffix, order):
+    monkeypatch.setattr(CloudStream, "MOVE", 4096)      # the points are moved in several blocks
+    monkeypatch.setattr(CloudStream, "BLOCK", 1000)     # and restamped in several
+    cloud = sample_cloud(sum(STREAM_PARTS), seed=3)
+    bounds = np.cumsum((0,) + STREAM_PARTS)
+    parts = [Cloud(cloud.points[a:b], cloud.intensity[a:b], cloud.times[a:b], cloud.frame_id)
+             for a, b in zip(bounds[:-1], bounds[1:])]
+    if order == "shuffled":
+        # Later parts hold earlier points: the stamp moves after points were written against the first one.
+        parts = [parts[i] for i in (5, 2, 8, 0, 3, 7, 1, 6, 4)]
+    whole = tmp_path / ("whole" + suffix)
+    write_cloud(str(whole), Cloud.concatenate(parts))
+    assert streamed(tmp_path / ("streamed" + suffix), parts) == whole.read_bytes()
+    assert sorted(os.listdir(str(tmp_path))) == ["streamed" + suffix, "whole" + suffix]   # no spool left
+
+
+def test_streamed_empty_cloud_is_the_empty_file(tmp_path):
+    whole = tmp_path / "whole.ply"
+    write_cloud(str(whole), Cloud(np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0)))
+    assert streamed(tmp_path / "streamed.ply", []) == whole.read_bytes()

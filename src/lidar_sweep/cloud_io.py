@@ -11,6 +11,7 @@ layout): the file is written at the disk's speed, and writing needs no Open3D. O
 and only when a preview is rendered or a file read back: the live nodes never load it.
 """
 import contextlib
+import errno
 import math
 import os
 import re
@@ -333,14 +334,19 @@ def stage_cloud(path, cloud):
 
 
 class CloudStream:
-    """A merged cloud written as its parts come, so memory stays that of one part however long the recording:
-    each part's points go to a spool file beside ``path`` (float32 x, y, z, intensity and the float64 time,
-    since the merged cloud's stamp, its earliest point, is known only at the end); ``stage()`` then writes the
-    PLY/PCD block by block from the spool, checks it like stage_cloud and returns the AtomicPath to commit.
-    The spool is a pending temporary file too: removed on every way out."""
+    """A merged cloud written as its parts come, so memory stays that of one part however long the recording.
 
-    SPOOL_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("time", "<f8")])
-    BLOCK = 1 << 18              # points converted at a time when the file is written (12 MiB of buffers)
+    The points go straight into the file (its temporary name) in its own layout (POINT_DTYPE), after room for
+    the header, t counted from the first part's earliest point; ``stage()`` writes the header into that room,
+    checks the file like stage_cloud and returns the AtomicPath to commit. Nothing is copied as long as the
+    header's length does not change (it grows by a digit when the point count does: the points written are
+    then moved up) and no later part has an earlier point (bag_to_cloud's passes come in time order). For a
+    part that does, each point's float64 time is spooled beside the file, and ``stage()`` writes t again
+    from those against the true stamp: the file is the same whatever the order. The spool is a pending
+    temporary file too: removed on every way out."""
+
+    BLOCK = 1 << 18              # points rewritten at a time when the stamp moved (7 MiB of buffers)
+    MOVE = 1 << 24               # bytes moved at a time when the header grows
 
     def __init__(self, path):
         self.path = path
@@ -348,58 +354,105 @@ class CloudStream:
         self.count = 0
         self.stamp = math.inf
         self.frame_id = None
-        self._spool = AtomicPath(path + ".points")
+        self._first_stamp = None     # t in the file counts from this
+        self._body = 0               # where the points start: the room left for the header
+        self._out = AtomicPath(path)
+        self._times = AtomicPath(path + ".times")
         with _naming(self.path):
-            self._stream = open(self._spool.temp, "wb")
+            self._file = open(self._out.temp, "w+b")
+            self._time_stream = open(self._times.temp, "wb")
+
+    def _header(self, count):
+        return cloud_header(self.suffix, count, stamp=self.stamp if count else 0.0,
+                            frame_id=self.frame_id or "sweep_base")
 
     def add(self, cloud):
         if not cloud.size:
             return
-        records = np.empty(cloud.size, dtype=self.SPOOL_DTYPE)
-        records["x"], records["y"], records["z"] = cloud.points[:, 0], cloud.points[:, 1], cloud.points[:, 2]
-        records["intensity"], records["time"] = cloud.intensity, cloud.times
-        with _naming(self.path):
-            self._stream.write(records.view(np.uint8))
-        self.count += cloud.size
-        self.stamp = min(self.stamp, float(cloud.times.min()))
+        earliest = float(cloud.times.min())
+        if self._first_stamp is None:
+            self._first_stamp = earliest
+        records = np.empty(cloud.size, dtype=POINT_DTYPE)
+        columns = records.view(np.float32).reshape(-1, len(FIELDS))
+        columns[:, :3] = cloud.points
+        columns[:, 3] = cloud.intensity
+        columns[:, 4] = cloud.times - self._first_stamp
+        self.stamp = min(self.stamp, earliest)
         self.frame_id = self.frame_id or cloud.frame_id
+        with _naming(self.path):
+            self._move_body(len(self._header(self.count + cloud.size)))
+            _write_at(self._file, records, self._body + self.count * POINT_DTYPE.itemsize)
+            self._time_stream.write(np.ascontiguousarray(cloud.times, dtype="<f8").view(np.uint8))
+        self.count += cloud.size
+
+    def _move_body(self, start):
+        """Move the points written so far to begin at ``start`` (the header's length changed)."""
+        if start == self._body:
+            return
+        length = self.count * POINT_DTYPE.itemsize
+        # Blocks from the end when moving up, from the start when moving down: no byte is overwritten unread.
+        offsets = range(0, length, self.MOVE)
+        for offset in (reversed(offsets) if start > self._body else offsets):
+            block = _read_at(self._file, min(self.MOVE, length - offset), self._body + offset)
+            _write_at(self._file, block, start + offset)
+        self._body = start
 
     def stage(self):
         """The finished file, checked, as an AtomicPath for the caller to commit."""
-        with _naming(self.path):
-            self._stream.close()
-        out = AtomicPath(self.path)
+        out = self._out
         try:
-            stamp = self.stamp if self.count else 0.0
             with _naming(self.path):
-                with open(self._spool.temp, "rb") as spool, open(out.temp, "wb") as stream:
-                    stream.write(cloud_header(self.suffix, self.count, stamp=stamp,
-                                              frame_id=self.frame_id or "sweep_base"))
-                    left = self.count
-                    while left:
-                        block = np.fromfile(spool, dtype=self.SPOOL_DTYPE, count=min(left, self.BLOCK))
-                        if block.size == 0:
-                            raise OSError(5, "the spool of points came back short")
-                        records = np.empty(block.size, dtype=POINT_DTYPE)
-                        for name in ("x", "y", "z", "intensity"):
-                            records[name] = block[name]
-                        records["t"] = block["time"] - stamp
-                        stream.write(records.view(np.uint8))
-                        left -= block.size
-                    stream.flush()
-                    os.fsync(stream.fileno())
+                self._time_stream.close()
+                header = self._header(self.count)
+                self._move_body(len(header))
+                if self.count and self.stamp != self._first_stamp:
+                    self._restamp()
+                _write_at(self._file, header, 0)
+                self._file.flush()
+                os.fsync(self._file.fileno())
+                self._file.close()
             _check_cloud_file(out, self.count)
         except BaseException:
-            out.discard()
+            self.discard()
             raise
-        finally:
-            self._spool.discard()
+        self._times.discard()
         return out
 
+    def _restamp(self):
+        """t of every point counted again from the stamp, from the spooled times (a part came out of order)."""
+        with open(self._times.temp, "rb") as times:
+            for first in range(0, self.count, self.BLOCK):
+                size = min(self.BLOCK, self.count - first)
+                offset = self._body + first * POINT_DTYPE.itemsize
+                data = _read_at(self._file, size * POINT_DTYPE.itemsize, offset)
+                block_times = np.fromfile(times, dtype="<f8", count=size)
+                if len(data) != size * POINT_DTYPE.itemsize or block_times.size != size:
+                    raise OSError(errno.EIO, "the points written came back short")
+                records = np.frombuffer(data, dtype=POINT_DTYPE).copy()
+                records["t"] = block_times - self.stamp
+                _write_at(self._file, records, offset)
+
     def discard(self):
-        if not self._stream.closed:
-            self._stream.close()
-        self._spool.discard()
+        for opened in (self._file, self._time_stream):
+            if not opened.closed:
+                opened.close()
+        self._out.discard()
+        self._times.discard()
+
+
+def _write_at(stream, data, offset):
+    """Write ``data`` (bytes, a NumPy array) into the open file ``stream`` at ``offset``."""
+    if stream.tell() != offset:
+        stream.seek(offset)
+    stream.write(np.ascontiguousarray(data).view(np.uint8) if isinstance(data, np.ndarray) else data)
+
+
+def _read_at(stream, size, offset):
+    stream.seek(offset)
+    data = stream.read(size)
+    if len(data) != size:
+        raise OSError(errno.EIO, "the points written came back short")
+    return data
 
 
 def write_cloud(path, cloud):
