@@ -947,13 +947,14 @@ def _decode_angles(messages, type_name):
         # One frame_id throughout (the usual case): all messages decode as one NumPy record array.
         size = len(messages[0][1])
         frame_length = size - 20
-        if frame_length >= 0 and all(_U32.unpack_from(data, 12)[0] == frame_length for _, data in messages):
+        if frame_length >= 0:
             fields = [("seq", "<u4"), ("secs", "<u4"), ("nsecs", "<u4"), ("length", "<u4")]
             fields += [("frame", "V%d" % frame_length)] if frame_length else []
             rows = np.frombuffer(b"".join(data for _, data in messages), dtype=np.dtype(
                 fields + [("angle", "<f4")]))
-            return (rows["secs"] + 1e-9 * rows["nsecs"].astype(np.float64), rows["angle"].astype(np.float64),
-                    np.array([t for t, _ in messages], dtype=np.float64), 0)
+            if np.all(rows["length"] == frame_length):    # else the messages are read one by one below
+                return (rows["secs"] + 1e-9 * rows["nsecs"].astype(np.float64), rows["angle"].astype(np.float64),
+                        np.array([t for t, _ in messages], dtype=np.float64), 0)
     if stamped:
         for received, data in messages:
             try:

@@ -374,7 +374,8 @@ class CloudStream:
             self._first_stamp = earliest
         records = np.empty(cloud.size, dtype=POINT_DTYPE)
         columns = records.view(np.float32).reshape(-1, len(FIELDS))
-        columns[:, :3] = cloud.points
+        for axis in range(3):      # column by column: faster than one strided copy of the N×3 block
+            columns[:, axis] = cloud.points[:, axis]
         columns[:, 3] = cloud.intensity
         columns[:, 4] = cloud.times - self._first_stamp
         self.stamp = min(self.stamp, earliest)

@@ -117,23 +117,25 @@ class Mount(NamedTuple):
         one_minus_cos = 1.0 - np.cos(theta32).astype(np.float64)
         coefficients = self._projection_matrix()
         columns = np.zeros((3, ranges.size))   # coordinate-major: each row is contiguous
+        # Products and scaled products go into two reused buffers: fewer fresh arrays, the same arithmetic.
+        product, scaled = np.empty(ranges.size), np.empty(ranges.size)
         for row, (factor, angular) in enumerate(_BASIS):
             used = np.abs(coefficients[row]) > 1e-12
             if not used.any():
                 continue
             term = factors.get(factor)
             if angular == "sin":
-                term = sin_theta if term is None else term * sin_theta
+                term = sin_theta if term is None else np.multiply(term, sin_theta, out=product)
             elif angular == "1-cos":
-                term = one_minus_cos if term is None else term * one_minus_cos
-            for column in np.flatnonzero(used):
+                term = one_minus_cos if term is None else np.multiply(term, one_minus_cos, out=product)
+            for column in np.flatnonzero(used).tolist():
                 coefficient = coefficients[row, column]
                 if term is None:
                     columns[column] += coefficient
                 elif coefficient == 1.0:
                     columns[column] += term
                 else:
-                    columns[column] += coefficient * term
+                    columns[column] += np.multiply(coefficient, term, out=scaled)
         return columns.T
 
     def _projection_matrix(self):
