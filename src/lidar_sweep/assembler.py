@@ -235,7 +235,7 @@ class SweepAssembler:
         lagged = beams.times - self.lag
         angles, has_angle = timing.interpolate_angles(self._angle_times, self._angle_values, lagged,
                                                       config["max_angle_gap"])
-        passes = pass_index(self.reversals, lagged)
+        passes = self._pass_indices(beams.scan, lagged, batch.size)
         late = has_angle & (passes < self._next_pass) if passes.size and passes.min() < self._next_pass else None
         placed = has_angle if late is None else has_angle & ~late
         poses = None
@@ -283,20 +283,39 @@ class SweepAssembler:
             if self.on_piece is not None:
                 self.on_piece(piece)
 
+    def _pass_indices(self, scan, lagged, scans):
+        """pass_index of each candidate beam (``scan``: each one's scan, in order; ``lagged``: its time − lag).
+        A scan's beam times run one way, so a scan whose first and last beams fall in one pass has all its
+        beams there: only the few scans a reversal cuts through are looked up beam by beam."""
+        reversals = self.reversals
+        if not reversals or not lagged.size:
+            return pass_index(reversals, lagged)
+        starts = np.searchsorted(scan, np.arange(scans + 1))
+        counts = np.diff(starts)
+        nonempty = np.flatnonzero(counts)
+        first = pass_index(reversals, lagged[starts[nonempty]])
+        last = pass_index(reversals, lagged[starts[nonempty + 1] - 1])
+        passes = np.repeat(first, counts[nonempty])
+        for k in np.flatnonzero(first != last).tolist():
+            beams = slice(starts[nonempty[k]], starts[nonempty[k] + 1])
+            passes[beams] = pass_index(reversals, lagged[beams])
+        return passes
+
     def _count_scans(self, scans, scan, has_angle, angle_count, placed, late):
         """Count the scans of a projected batch by what became of their beams: used, or why not. ``scan``: the
         scan of each candidate beam; the masks over the candidate beams (``late`` None: no beam was late)."""
-        with_candidates = np.bincount(scan, minlength=scans)
+        def per_scan_count(selected):     # np.bincount of sorted scan numbers, from where each scan's begin
+            return np.diff(np.searchsorted(selected, np.arange(scans + 1)))
+        with_candidates = per_scan_count(scan)
         # Where every candidate has an angle, or none was late or unposed, the counts are those of the
         # wider set: no need to count again.
-        with_angle = with_candidates if angle_count == scan.size else np.bincount(scan[has_angle],
-                                                                                minlength=scans)
+        with_angle = with_candidates if angle_count == scan.size else per_scan_count(scan[has_angle])
         if late is None and placed is has_angle:
             with_both = per_scan = with_angle
         else:
-            with_both = with_angle if self.poses is None else np.bincount(
-                scan[has_angle & (placed if late is None else placed | late)], minlength=scans)
-            per_scan = np.bincount(scan[placed], minlength=scans)
+            with_both = with_angle if self.poses is None else per_scan_count(
+                scan[has_angle & (placed if late is None else placed | late)])
+            per_scan = per_scan_count(scan[placed])
         self.scans.add("used", int(np.count_nonzero(per_scan)))
         self.scans.add(NO_VALID_RANGE, int(np.count_nonzero(with_candidates == 0)))
         self.scans.add(NO_ANGLE, int(np.count_nonzero((with_candidates > 0) & (with_angle == 0))))

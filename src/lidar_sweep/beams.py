@@ -19,9 +19,9 @@ NO_TRANSFORM = "no transform"
 
 
 class Beams(NamedTuple):
-    """Candidate beams of a ScanBatch (those with a valid range inside the bearing windows): ``index`` into the
-    batch's concatenated beams, ``scan`` the scan each belongs to, ``times`` t_i (s), ``bearings`` a_i (rad),
-    ``ranges`` (m, float64)."""
+    """Candidate beams of a ScanBatch (those with a valid range inside the bearing windows), in the batch's
+    order (so ``scan`` never decreases): ``index`` into the batch's concatenated beams, ``scan`` the scan each
+    belongs to, ``times`` t_i (s), ``bearings`` a_i (rad), ``ranges`` (m, float64)."""
     index: np.ndarray
     scan: np.ndarray
     times: np.ndarray
