@@ -134,6 +134,8 @@ class Mount(NamedTuple):
                     columns[column] += coefficient
                 elif coefficient == 1.0:
                     columns[column] += term
+                elif coefficient == -1.0:      # a + (−1·b) is a − b exactly
+                    columns[column] -= term
                 else:
                     columns[column] += np.multiply(coefficient, term, out=scaled)
         return columns.T

@@ -145,5 +145,6 @@ def interpolate_angles(sample_times, sample_angles, query_times, max_gap):
             np.searchsorted(ends, query_times, side="right") % 2 == 1)
         ok &= ~inside
     angles = np.interp(query_times, sample_times, sample_angles)
-    angles[~ok] = np.nan
+    if not ok.all():
+        angles[~ok] = np.nan
     return angles, ok
