@@ -164,21 +164,47 @@ def test_time_jump_reset_starts_over(wall):
     assert math.isclose(assembler.angle_at(times[10] + 0.04), values[10])
 
 
-def test_beams_listed_in_reverse_time_order_give_the_same_points(wall):
-    # The same beams listed last-first, with negative angle and time increments and the stamp at beam 0
-    # (as ld19_driver lists a clockwise sensor's beams counter-clockwise): the same points.
+def listed_backwards(batch):
+    """The same beams listed last-first, with negative angle and time increments and the stamp at beam 0 (as
+    ld19_driver lists a clockwise sensor's beams counter-clockwise), for scan_stamp start."""
     from lidar_sweep.timing import ScanBatch, first_beam_times
-    batch, times, values = wall
     starts = np.cumsum(batch.counts) - batch.counts
     order = np.concatenate([np.arange(s + c - 1, s - 1, -1) for s, c in zip(starts, batch.counts)])
     span = (batch.counts - 1)
-    reversed_batch = ScanBatch(first_beam_times(batch, "end") + span * batch.time_increment, batch.counts,
-                               batch.angle_min + span * batch.angle_increment, -batch.angle_increment,
-                               -batch.time_increment, batch.scan_time, batch.ranges[order],
-                               batch.intensities[order])
+    return ScanBatch(first_beam_times(batch, "end") + span * batch.time_increment, batch.counts,
+                     batch.angle_min + span * batch.angle_increment, -batch.angle_increment,
+                     -batch.time_increment, batch.scan_time, batch.ranges[order], batch.intensities[order])
+
+
+def test_beams_listed_in_reverse_time_order_give_the_same_points(wall):
+    batch, times, values = wall
+    reversed_batch = listed_backwards(batch)
     _, forward = assemble(batch, times, values, servo_lag=0.04)
     _, backward = assemble(reversed_batch, times, values, servo_lag=0.04, scan_stamp="start")
     assert [p.index for p in forward] == [p.index for p in backward]
     for a, b in zip(forward, backward):
         order_a, order_b = np.lexsort(a.cloud.points.T), np.lexsort(b.cloud.points.T)
         np.testing.assert_allclose(a.cloud.points[order_a], b.cloud.points[order_b], atol=1e-5)
+
+
+@pytest.mark.parametrize("listing", ["forward", "backwards"])
+def test_every_point_lies_in_the_pass_between_its_reversals(wall, listing):
+    # The pass of a beam is looked up per scan, beam by beam only where a reversal cuts through the scan:
+    # the scans a reversal cuts must split exactly there, whichever way their beams are listed.
+    from lidar_sweep.timing import beam_time_span
+    batch, times, values = wall
+    lag = 0.04
+    if listing == "backwards":
+        batch, stamp = listed_backwards(batch), "start"
+    else:
+        stamp = "end"
+    assembler, passes = assemble(batch, times, values, chunks=6, servo_lag=lag, scan_stamp=stamp)
+    reversals = np.array(assembler.reversals)
+    first, last = beam_time_span(batch, stamp)
+    cut = [r for r in reversals if np.any((first - lag < r) & (r < last - lag))]
+    assert len(cut) >= 3          # reversals inside scans, so the beam-by-beam lookup is exercised
+    edges = np.concatenate([[-np.inf], reversals, [np.inf]])
+    for sweep_pass in passes:
+        lagged = sweep_pass.cloud.times - lag
+        assert np.all(lagged >= edges[sweep_pass.index]) and np.all(lagged < edges[sweep_pass.index + 1])
+    assert sum(p.cloud.size for p in passes) == assembler.beams["used"]
