@@ -220,7 +220,7 @@ def memory(folder, durations):
 
 def main():
     if sys.argv[1:2] == ["--growing-map-child"]:
-        bag_to_cloud.VoxelGrid = GrowingMapVoxelGrid
+        filters.VoxelGrid = GrowingMapVoxelGrid     # bag_to_cloud's Outputs takes it from lidar_sweep.filters
         return bag_to_cloud.main(sys.argv[2:])
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="recordings up to 10 min only")
