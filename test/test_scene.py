@@ -151,7 +151,7 @@ def test_room_scene_has_the_promised_layout():
     ("solids: [{type: box, min: [0, 0, 0]}]", "box needs key max"),
     ("solids: [{type: box, min: [0, 0, 0], max: [1, 1, 1], colour: red}]", "unknown key colour"),
     ("solids: [{type: box, min: [0, 0, 0], max: [1, -1, 1]}]", "must be below max"),
-    ("solids: [{type: cylinder, center: [0, 0], radius: -1, z: [0, 1]}]", "radius must be a positive number"),
+    ("solids: [{type: cylinder, center: [0, 0], radius: -1, z: [0, 1]}]", "radius must be greater than 0"),
     ("solids: [{type: sphere, center: [0, 0], radius: 1}]", "center must be a list of 3 numbers"),
     ("solids: []", "non-empty list"),
     ("name: x", "missing key solids"),

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lidar_sweep.config import ConfigError, finite_number
+
 SOLID_KEYS = {
     "box": ("min", "max"),
     "room": ("min", "max"),
@@ -55,16 +57,17 @@ def _numbers(where, key, value, count):
     if (not isinstance(value, (list, tuple)) or len(value) != count
             or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)):
         raise SceneError("%s: %s must be a list of %s numbers, not %r" % (where, key, count, value))
-    values = [float(v) for v in value]
-    if not all(math.isfinite(v) for v in values):
-        raise SceneError("%s: %s must be finite, not %r" % (where, key, value))
-    return values
+    try:
+        return [finite_number("%s: %s" % (where, key), v) for v in value]
+    except ConfigError as error:
+        raise SceneError(str(error))
 
 
 def _positive(where, key, value):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise SceneError("%s: %s must be a positive number, not %r" % (where, key, value))
-    return float(value)
+    try:
+        return finite_number("%s: %s" % (where, key), value, 0.0, low_open=True)
+    except ConfigError as error:
+        raise SceneError(str(error))
 
 
 def _check_solid(index, solid, source):

@@ -184,15 +184,15 @@ class SimSetup(NamedTuple):
 
 def _number(options, key, low=-math.inf, high=math.inf):
     value = options[key]
+    if isinstance(value, str):        # a private parameter given as a string
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     try:
-        if isinstance(value, bool):
-            raise TypeError
-        number = float(value)
-    except (TypeError, ValueError):
-        raise SimOptionError("%s must be a number, not %r" % (_flag(key), value))
-    if not math.isfinite(number) or not low <= number <= high:
-        raise SimOptionError("%s must be a number in [%g, %g], not %r" % (_flag(key), low, high, value))
-    return number
+        return sweep_config.finite_number(_flag(key), value, low, high)
+    except sweep_config.ConfigError as error:
+        raise SimOptionError(str(error))
 
 
 def _numbers(options, key, count):
