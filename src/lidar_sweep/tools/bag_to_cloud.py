@@ -143,13 +143,15 @@ class Outputs:
 
     def add(self, sweep_pass):
         """Write one pass (its raw points; voxelled here where voxels are asked for); returns the cloud of the
-        pass as written."""
+        pass as written (as fed to the merged voxel grid when that is the only output)."""
         from lidar_sweep.cloud import Cloud
         from lidar_sweep.cloud_io import stage_cloud
         from lidar_sweep.filters import voxel_downsample
         raw = sweep_pass.cloud
-        cloud = raw if self.voxels is None else Cloud(*voxel_downsample(raw.points, self.voxel_size, raw.intensity,
-                                                                        raw.times), raw.frame_id)
+        cloud = raw
+        if self.voxels is not None and (self.args.per_sweep or self.bag is not None):
+            # Only the per-pass outputs are the pass voxelled; the merged grid takes the raw points.
+            cloud = Cloud(*voxel_downsample(raw.points, self.voxel_size, raw.intensity, raw.times), raw.frame_id)
         if self.args.per_sweep:
             path = per_sweep_path(self.args.output, sweep_pass.index)
             self.staged.append(stage_cloud(path, cloud))
