@@ -164,8 +164,8 @@ class SweepAssembler:
 
     def angle_at(self, time):
         """Interpolated servo angle (rad, as reported) at ``time`` − lag, or None where there is none."""
-        angles, ok = timing.interpolate_angles(self._angle_times, self._angle_values,
-                                               np.array([time - self.lag]), self.config["max_angle_gap"])
+        angles, ok = beam_pipeline.servo_angles(self._angle_times, self._angle_values, np.array([time]), self.lag,
+                                                self.config["max_angle_gap"])
         return float(angles[0]) if ok[0] else None
 
     @property
@@ -232,10 +232,9 @@ class SweepAssembler:
     def _project(self, batch):
         config = self.config
         beams, left_out = beam_pipeline.candidate_beams(batch, config)
-        lagged = beams.times - self.lag
-        angles, has_angle = timing.interpolate_angles(self._angle_times, self._angle_values, lagged,
-                                                      config["max_angle_gap"])
-        passes = self._pass_indices(beams.scan, lagged, batch.size)
+        angles, has_angle = beam_pipeline.servo_angles(self._angle_times, self._angle_values, beams.times,
+                                                       self.lag, config["max_angle_gap"])
+        passes = self._pass_indices(beams.scan, beams.times - self.lag, batch.size)
         late = has_angle & (passes < self._next_pass) if passes.size and passes.min() < self._next_pass else None
         placed = has_angle if late is None else has_angle & ~late
         poses = None
