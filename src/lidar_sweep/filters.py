@@ -81,21 +81,25 @@ class VoxelGrid:
         keys, sums = _reduce(self._keys(points), points, np.asarray(intensity, dtype=np.float64),
                              np.asarray(times, dtype=np.float64))
         # Voxels already in a run take the part's sums in their slots; the rest get new slots and a new run.
-        new = np.ones(keys.size, dtype=bool)
+        # Each run is searched only for the keys no earlier run held (the oldest, largest run first: on ground
+        # seen before it holds nearly all of them, and the small runs after it are searched for few keys).
+        new = np.arange(keys.size)           # indices of the part's keys not found yet, in key order
         for run_keys, run_slots, _ in self._runs:
-            # Only the run's keys between the part's first and last can match (none, on new ground).
-            low = int(np.searchsorted(run_keys, keys[0]))
-            high = int(np.searchsorted(run_keys, keys[-1], side="right"))
+            if not new.size:
+                break
+            wanted = keys[new]
+            # Only the run's keys between the wanted first and last can match (none, on new ground).
+            low = int(np.searchsorted(run_keys, wanted[0]))
+            high = int(np.searchsorted(run_keys, wanted[-1], side="right"))
             if low == high:
                 continue
             candidates = run_keys[low:high]
-            at = np.minimum(np.searchsorted(candidates, keys), candidates.size - 1)
-            held = new & (candidates[at] == keys)
+            at = np.minimum(np.searchsorted(candidates, wanted), candidates.size - 1)
+            held = candidates[at] == wanted
             if held.any():
-                self._store.absorb(run_slots[low + at[held]], sums[:, held])
-                new &= ~held
-        count = int(np.count_nonzero(new))
-        if count:
+                self._store.absorb(run_slots[low + at[held]], sums[:, new[held]])
+                new = new[~held]
+        if new.size:
             slots = self._store.append(sums[:, new])
             self._runs.append((keys[new], slots, 0))
         runs = self._runs
@@ -142,8 +146,7 @@ class _Store:
                     continue
                 where, add = slots[mask] - (block << self.SHIFT), sums[:, mask]
             stored = self.blocks[block]
-            for row in range(_EARLIEST):
-                stored[row, where] += add[row]
+            stored[:_EARLIEST, where] += add[:_EARLIEST]
             stored[_EARLIEST, where] = np.minimum(stored[_EARLIEST, where], add[_EARLIEST])
 
     def append(self, sums):
