@@ -202,6 +202,11 @@ class LiveStamps:
         self.mapping = True if mode == "receive" else (False if mode == "header" else None)
         self.reason = ""
 
+    @property
+    def active(self):
+        """Whether stamps may still be mapped (False: header stamps, asked for or decided; nothing to do)."""
+        return self.mapping is not False
+
     def map(self, topic, stamp, received, latest=0.0):
         """The stamp to use for a message stamped ``stamp`` received at ``received``; ``latest``: how far after
         its stamp the message's latest measurement lies (a scan's last beam), so that the envelope sees the

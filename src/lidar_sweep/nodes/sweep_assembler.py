@@ -163,7 +163,8 @@ class SweepAssemblerNode:
         with self.lock:
             now = time.monotonic()
             self.angle_rate.tick(now)
-            stamp = self.stamps.map("servo/angle", stamp, self.rospy.get_time())
+            if self.stamps.active:
+                stamp = self.stamps.map("servo/angle", stamp, self.rospy.get_time())
             self._admit("servo/angle", stamp, (stamp, angle), now)
 
     def on_scan(self, msg):
@@ -172,7 +173,7 @@ class SweepAssemblerNode:
             now = time.monotonic()
             self.scan_rate.tick(now)
             stamp = msg.header.stamp.to_sec()
-            if self.stamps.mode != "header":
+            if self.stamps.active:
                 mapped = self.stamps.map("scan", stamp, self.rospy.get_time(), self._latest_after_stamp(msg))
                 if mapped != stamp:
                     msg.header.stamp, stamp = to_ros_time(mapped), mapped
