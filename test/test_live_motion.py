@@ -230,7 +230,7 @@ def test_tf_none_misspelt_late_stopping_and_reset_live(roscore, sim_time, procs,
                              "--hole", str(hole[0]), str(hole[1]), "--reset", str(reset)],
                 env={"PYTHONPATH": "%s:%s" % (REPO / "test", __import__("os").environ.get("PYTHONPATH", ""))})
     wait_for(subscribed("/clock", "/odometry"), 30, "the odometry publisher", procs=procs)
-    play(procs, bag, rate=2)
+    play(procs, bag, rate=1)     # the TF publisher's own timing, at its 50 Hz on the bag's clock
     finish(procs, recorder, nodes, scans)
 
     clouds = clouds_of(recording, "fixed")

@@ -47,10 +47,12 @@ def device_clock_run(roscore, tmp_path_factory):
         for name in nodes:
             wait_for(subscribed("/scan", "/%s/assembler" % name), 30, name, procs=procs)
             wait_for(subscribed("/servo/angle", "/%s/assembler" % name), 30, name, procs=procs)
+        # At -r 1: the receive clock is the node's; a faster replay doubles every transport delay in bag time
+        # (at -r 2 a busy machine put the live cloud 3 mm RMS off the offline one).
         # --hz 1000: the nodes' receive clock is rosbag play's /clock; at its default 100 Hz it moves in 10 ms
         # steps, an error the envelope takes for the device clock's (a robot's wall clock has none).
         player = procs.start("player", ["rosbag", "play", "--clock", "--hz", "1000", "-q", "--wait-for-subscribers",
-                                        "-d", "2", "-r", "2", str(bag), "__name:=player"])
+                                        "-d", "2", str(bag), "__name:=player"])
         assert player.wait(120) == 0, procs.describe()
         for name in nodes:
             wait_for_scans(procs, "/%s/assembler" % name, scans)
