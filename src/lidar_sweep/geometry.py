@@ -37,6 +37,35 @@ def quaternion_from_matrix(matrix):
     return tuple(float(v) for v in rotation_from_matrix(matrix).as_quat())
 
 
+class LaserTransforms:
+    """The laser frame's pose in the sweep base frame at one servo angle, as plain floats: the live node's TF,
+    once per angle sample. Closed form (the shaft's quaternion about u times R_m's, worked out once): a few µs,
+    where Mount.laser_pose and a matrix-to-quaternion conversion take about 40."""
+
+    def __init__(self, mount):
+        self.axis = tuple(float(v) for v in mount.axis)
+        self.direction, self.zero = int(mount.direction), float(mount.zero)
+        self.offset = tuple(float(v) for v in mount.offset)
+        self.mount_quaternion = quaternion_from_matrix(mount.rotation)
+
+    def at(self, servo_angle):
+        """(origin (x, y, z), rotation (x, y, z, w)) of the laser frame at servo angle φ (radians)."""
+        theta = self.direction * servo_angle + self.zero
+        ux, uy, uz = self.axis
+        half_sin = math.sin(0.5 * theta)
+        ax, ay, az, aw = ux * half_sin, uy * half_sin, uz * half_sin, math.cos(0.5 * theta)
+        bx, by, bz, bw = self.mount_quaternion
+        rotation = (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                    aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
+        # Rodrigues: t·cos θ + (u×t)·sin θ + u(u·t)(1 − cos θ).
+        tx, ty, tz = self.offset
+        c, s = math.cos(theta), math.sin(theta)
+        along = (ux * tx + uy * ty + uz * tz) * (1.0 - c)
+        origin = (tx * c + (uy * tz - uz * ty) * s + ux * along, ty * c + (uz * tx - ux * tz) * s + uy * along,
+                  tz * c + (ux * ty - uy * tx) * s + uz * along)
+        return origin, rotation
+
+
 def rpy_matrix(roll, pitch, yaw):
     """Rotation for fixed-axis roll, pitch, yaw in radians (R = Rz(yaw)·Ry(pitch)·Rx(roll), as in tf)."""
     return (rotation_about_axis((0, 0, 1), yaw) @ rotation_about_axis((0, 1, 0), pitch)

@@ -18,6 +18,9 @@ into the node's namespace) and, for the node only:
   ~obstacle_empty ("nan")        range of a bearing without a point in the band: nan (unknown) or inf (free)
   ~publish_tf (true)             broadcast sweep base -> laser frame from the servo angle
   ~laser_frame ("laser")         child frame of that transform until a scan names its own frame
+  ~tf_period (s, 0.1)            that transform's samples go out together, one TFMessage at most this often
+                                 (0: one per angle sample); one message per sample cost the node more CPU
+                                 than everything else it does at 50 Hz angles
   ~reorder_window (s, 0)         how far scans may arrive out of order (adds as much latency)
   ~process_period (s, 2)         project held scans at least this often (and whenever a pass can complete,
                                  and at ~live_rate for the rolling cloud): projecting many scans at once is
@@ -56,7 +59,7 @@ from lidar_sweep import config as configuration
 from lidar_sweep.beams import NO_TRANSFORM
 from lidar_sweep.clocks import LiveStamps
 from lidar_sweep.cloud import Cloud
-from lidar_sweep.geometry import quaternion_from_matrix
+from lidar_sweep.geometry import LaserTransforms
 from lidar_sweep.live import (
     DEFAULT_PROCESS_PERIOD,
     JumpDetector,
@@ -97,6 +100,7 @@ class NodeParams:
             raise configuration.ConfigError("~obstacle_empty must be nan or inf, not %r" % (self.obstacle_empty,))
         self.publish_tf = bool(get("~publish_tf", True))
         self.laser_frame = str(get("~laser_frame", "laser"))
+        self.tf_period = number("tf_period", 0.1, 0.0)
         self.reorder_window = number("reorder_window", 0.0, 0.0)
         self.hold_time = number("hold_time", 1.0, 0.0)
         self.jump_threshold = number("jump_threshold", 1.0, 0.01)
@@ -124,6 +128,7 @@ class SweepAssemblerNode:
         self.assembler = LiveAssembler(config, on_piece=self.rolling.add if self.rolling else None,
                                        reorder_window=params.reorder_window, hold_time=params.hold_time, **motion)
         self.mount = self.assembler.mount
+        self.laser_transforms = LaserTransforms(self.mount)
         self.obstacle_geometry = ObstacleScanGeometry.full_circle(params.obstacle_bins, config["range_min"],
                                                                   config["range_max"])
         self.jumps = JumpDetector(params.jump_threshold)
@@ -142,6 +147,9 @@ class SweepAssemblerNode:
         self.last_live_publish = -math.inf
         self.last_tf_stamp = -math.inf
         self.tf_sent = 0
+        self.tf_pending = []         # laser transforms not sent yet (~tf_period), oldest first
+        self.tf_pending_since = 0.0  # monotonic time the oldest of them was made ...
+        self.tf_pending_first = 0.0  # ... and its sample's stamp
         self.seq = 0
 
         self.cloud_pub = rospy.Publisher("sweep/cloud", PointCloud2, queue_size=2)
@@ -314,12 +322,26 @@ class SweepAssemblerNode:
 
     def _broadcast_tf(self, stamp, angle):
         """sweep base -> laser at the instant the shaft is at ``angle`` (the sample's time + lag); tf's
-        interpolation between consecutive samples is then the interpolated servo angle."""
-        rotation, origin = self.mount.laser_pose(angle)
-        self.tf.sendTransform(transform_to_msg(stamp + self.config["servo_lag"], self.frame_id, self.laser_frame,
-                                               origin, quaternion_from_matrix(rotation)))
+        interpolation between consecutive samples is then the interpolated servo angle. Sent with the others
+        of the last ~tf_period in one TFMessage."""
+        origin, rotation = self.laser_transforms.at(angle)
+        if not self.tf_pending:
+            self.tf_pending_since, self.tf_pending_first = time.monotonic(), stamp
+        self.tf_pending.append(transform_to_msg(stamp + self.config["servo_lag"], self.frame_id, self.laser_frame,
+                                                origin, rotation))
         self.last_tf_stamp = stamp
-        self.tf_sent += 1
+        self._send_tf()
+
+    def _send_tf(self, now=None):
+        """Send the pending laser transforms once the oldest of them is ~tf_period old (by their stamps, or by
+        the wall clock when no newer sample comes)."""
+        if not self.tf_pending:
+            return
+        waited = now is not None and now - self.tf_pending_since >= self.params.tf_period
+        if waited or self.last_tf_stamp - self.tf_pending_first >= self.params.tf_period:
+            pending, self.tf_pending = self.tf_pending, []
+            self.tf.sendTransform(pending)
+            self.tf_sent += len(pending)
 
     def _time_jump(self, topic, stamp):
         self.time_jumps += 1
@@ -333,6 +355,7 @@ class SweepAssemblerNode:
         self.last_pass_cloud = None
         self.last_live_publish = -math.inf
         self.last_tf_stamp = -math.inf
+        self.tf_pending = []         # the old timeline's: a listener would take them as a jump back
         self.scan_rate.clear()
         self.angle_rate.clear()
         if self.poses is not None:
@@ -509,6 +532,9 @@ class SweepAssemblerNode:
             if now >= next_trim:
                 next_trim = now + TRIM_PERIOD
                 _give_back_memory()
+            if self.tf_pending:
+                with self.lock:         # the servo stopped sending: what is pending goes out anyway
+                    self._send_tf(now)
             if now >= next_time:
                 try:
                     self.updater.force_update()
