@@ -160,3 +160,40 @@ def test_no_pose_across_a_hole_in_the_tf_samples():
     track = PoseTrack(times, xyz, yaw_quaternion(np.zeros(times.size)))
     poses = track.at(np.array([1.0, 2.5, 3.0, 4.0]))
     assert poses.ok.tolist() == [True, False, False, True]
+
+
+def test_live_lookups_over_their_span_give_the_whole_chains_poses():
+    """The live store (``keep`` set) composes the chain over each query's span only; it must give exactly what
+    the chain composed over every sample gives: two moving links at different rates (one with an odometry
+    reset, a hole and repeated stamps), samples added one message at a time and a few out of order, queries
+    anywhere (inside, at the edges, across the reset and the hole, beyond the ends)."""
+    rng = np.random.default_rng(3)
+    odom_times = T0 + np.arange(int(DURATION * RATE) + 1) / RATE
+    odom_times = np.delete(odom_times, np.arange(150, 215))          # a 1.3 s hole
+    odom_times = np.insert(odom_times, 40, odom_times[40])           # a repeated stamp (the later wins)
+    xyz, q = odometry(odom_times)
+    xyz[200:] += (2.0, 0.0, 0.0)                                     # an odometry reset
+    tilt_times = T0 + 0.013 + np.arange(int(DURATION * 33)) / 33.0
+    tilt = 0.3 * np.sin(tilt_times)
+    tilt_q = np.stack([0 * tilt, np.sin(tilt / 2), 0 * tilt, np.cos(tilt / 2)], axis=1)
+    tilt_xyz = np.tile((0.1, 0.0, 0.3), (tilt_times.size, 1))
+    whole, live = TransformStore(), TransformStore(keep=60.0)
+    whole.add("odom", "base_link", odom_times, xyz, q)
+    whole.add("base_link", "sweep_base", tilt_times, tilt_xyz, tilt_q)
+    order = np.arange(odom_times.size)
+    order[100:103] = order[100:103][::-1]                            # out of order
+    for k in order:
+        live.add("odom", "base_link", odom_times[k:k + 1], xyz[k:k + 1], q[k:k + 1])
+    for k in range(tilt_times.size):
+        live.add("base_link", "sweep_base", tilt_times[k:k + 1], tilt_xyz[k:k + 1], tilt_q[k:k + 1])
+    points = rng.uniform(-3, 3, (500, 3))
+    checked = 0
+    for first in list(rng.uniform(T0 - 0.5, T0 + DURATION + 0.5, 40)) + [T0, odom_times[-1], tilt_times[0]]:
+        times = np.sort(first + rng.uniform(0.0, rng.choice([0.0, 0.05, 0.3, 2.0]), 500))
+        expected = whole.lookup("odom", "sweep_base", times)
+        got = live.lookup("odom", "sweep_base", times)
+        np.testing.assert_array_equal(got.ok, expected.ok)
+        np.testing.assert_allclose(got.apply(points)[got.ok], expected.apply(points)[got.ok], atol=1e-9)
+        checked += int(got.ok.sum())
+    assert checked > 10000
+    assert not whole.lookup("odom", "sweep_base", odom_times[199:201].mean() + np.zeros(1)).ok[0]

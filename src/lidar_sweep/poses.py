@@ -271,8 +271,12 @@ class TransformStore:
                 if self.keep is not None and not static:
                     recent = times >= self._newest[link] - self.keep
                     times, translations, rotations = times[recent], translations[recent], rotations[recent]
-                self._samples[link] = [(times, translations, rotations)]     # compacted
-                self._tracks[link] = PoseTrack(times, translations, rotations, static=static)
+                if times.size > 1 and not np.all(times[1:] > times[:-1]):   # live TF comes in order, mostly
+                    order = np.argsort(times, kind="stable")
+                    times, translations, rotations = times[order], translations[order], rotations[order]
+                self._samples[link] = [(times, translations, rotations)]     # compacted, in time order
+                if self.keep is None or static:
+                    self._tracks[link] = PoseTrack(times, translations, rotations, static=static)
         return self._tracks
 
     @property
@@ -287,9 +291,10 @@ class TransformStore:
 
     def describe(self):
         """One line of the tree's links, for messages: ``odom -> base_link (moving, 500 samples), ...``."""
-        tracks = self._build()
-        links = ["%s -> %s (%s)" % (p, c, "static" if tracks[(p, c)].static else
-                                    "moving, %d samples" % tracks[(p, c)].size) for p, c in sorted(tracks)]
+        self._build()
+        links = ["%s -> %s (%s)" % (p, c, "static" if (p, c) in self._static else
+                                    "moving, %d samples" % self._samples[(p, c)][0][0].size)
+                 for p, c in sorted(self._samples)]
         return ", ".join(links) if links else "none"
 
     def _path_to_root(self, frame):
@@ -320,33 +325,60 @@ class TransformStore:
         down_links = [(down[i + 1], down[i]) for i in range(down.index(common))]
         return up_links, down_links
 
-    def _compose(self, links, times):
+    def _compose(self, links, times, tracks):
         """T_ancestor←frame at ``times`` for the links from the ancestor's side down (each link interpolated)."""
         pose = None
         for link in reversed(links):      # root side first: T_anc←a · T_a←b · … · T_y←frame
-            step = self._tracks[link].at(times)
+            step = tracks[link].at(times)
             pose = step if pose is None else pose.compose(step)
         return constant_poses(times.size) if pose is None else pose
 
+    def _chain_track(self, up_links, down_links, tracks):
+        """The chain composed exactly at every sample time of its moving links (``tracks``: a PoseTrack per
+        link), as a PoseTrack."""
+        moving = [tracks[link] for link in up_links + down_links if not tracks[link].static]
+        knots = np.unique(np.concatenate([track.times for track in moving])) if moving else np.zeros(1)
+        poses = self._compose(down_links, knots, tracks).inverse().compose(self._compose(up_links, knots, tracks))
+        ok = poses.ok
+        return PoseTrack(knots[ok], poses.translations[ok], poses.rotations[ok], static=not moving)
+
     def track(self, target, source):
-        """The PoseTrack of ``source`` in ``target`` (p_target = R·p_source + t) over the whole recording."""
+        """The PoseTrack of ``source`` in ``target`` (p_target = R·p_source + t) over the whole store."""
         key = (target.lstrip("/"), source.lstrip("/"))
         if key not in self._chains:
             up_links, down_links = self.chain(target, source)
-            self._build()
-            links = up_links + down_links
-            moving = [self._tracks[link] for link in links if not self._tracks[link].static]
-            knots = (np.unique(np.concatenate([track.times for track in moving])) if moving
-                     else np.zeros(1))
-            poses = self._compose(down_links, knots).inverse().compose(self._compose(up_links, knots))
-            ok = poses.ok
-            self._chains[key] = PoseTrack(knots[ok], poses.translations[ok], poses.rotations[ok],
-                                          static=not moving)
+            tracks = self._build()
+            if self.keep is not None:      # live: the moving links' tracks are made for what is asked
+                tracks = self._span_tracks(up_links + down_links, -math.inf, math.inf)
+            self._chains[key] = self._chain_track(up_links, down_links, tracks)
         return self._chains[key]
 
+    def _span_tracks(self, links, first, last):
+        """A PoseTrack per link of just the samples that a chain over [first, last] needs: per moving link the
+        samples inside and the one on either side. The composed chain's knots around any time in there are the
+        latest of the links' samples before it and the earliest after it, so every link has both."""
+        spans = dict(self._build())
+        for link in links:
+            if link not in spans:
+                times, translations, rotations = self._samples[link][0]
+                before, after = _bracket(times, first, last)
+                spans[link] = PoseTrack(times[before:after], translations[before:after], rotations[before:after])
+        return spans
+
     def lookup(self, target, source, times):
-        """Poses of ``source`` in ``target`` at ``times`` (tf2's lookup_transform(target, source, time))."""
-        return self.track(target, source).at(times)
+        """Poses of ``source`` in ``target`` at ``times`` (tf2's lookup_transform(target, source, time)).
+        Live (``keep`` set), where every TF message changes the store, the chain is composed over the span of
+        ``times`` only: a lookup then costs what it asks for, not what the cache holds."""
+        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        key = (target.lstrip("/"), source.lstrip("/"))
+        if self.keep is None or key in self._chains or not times.size:
+            return self.track(target, source).at(times)
+        up_links, down_links = self.chain(target, source)
+        finite = times[np.isfinite(times)]
+        if not finite.size:
+            return self.track(target, source).at(times)
+        tracks = self._span_tracks(up_links + down_links, float(finite.min()), float(finite.max()))
+        return self._chain_track(up_links, down_links, tracks).at(times)
 
     def coverage(self, target, source):
         """(first, last) time at which there is a pose of ``source`` in ``target``."""
@@ -359,6 +391,14 @@ class TransformStore:
         up_links, down_links = self.chain(target, source)
         moving = [self._newest[link] for link in up_links + down_links if link not in self._static]
         return min(moving) if moving else math.inf
+
+
+def _bracket(times, first, last):
+    """(start, stop): the slice of sorted ``times`` over [first, last] with the sample just before it and the
+    one just after (the last of equal stamps at either end: it is the one that counts)."""
+    before = max(int(np.searchsorted(times, first, "right")) - 1, 0)
+    after = min(int(np.searchsorted(times, last, "left")), times.size - 1)
+    return before, int(np.searchsorted(times, times[after], "right"))
 
 
 class FixedFramePoses:
