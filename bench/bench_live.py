@@ -18,6 +18,7 @@
 Run: make bench (or, in the ROS environment, python3 bench/bench_live.py). Exits 0; prints a table.
 """
 import io
+import math
 import os
 import socket
 import sys
@@ -49,10 +50,13 @@ def simulated_messages(seconds=24.0):
     return scans, list(zip(stamps.tolist(), angles.tolist()))
 
 
-def filled_tf_hook(scans):
-    """The node's pose hook (a LivePoses) holding odom -> base_link (test/test_motion_support: a 0.5 m circle at
-    0.25 m/s) at 50 Hz over the scans' time and base_link -> sweep_base, each as a serialised TFMessage as its
-    /tf and /tf_static subscribers receive them."""
+TF_LATE = 0.02     # s: odometry received this long after its stamp, in process as live
+
+
+def tf_feed(scans):
+    """(hook, messages): the node's pose hook (a LivePoses) holding base_link -> sweep_base (static), and
+    odom -> base_link (test/test_motion_support: a 0.5 m circle at 0.25 m/s) at 50 Hz over the scans' time as
+    (receive time, serialised TFMessage), received TF_LATE after their stamps, to be fed as they arrive."""
     from tf2_msgs.msg import TFMessage
 
     from lidar_sweep.nodes.tf_poses import LivePoses
@@ -72,9 +76,9 @@ def filled_tf_hook(scans):
                      static=True)
     stamps = first + np.arange(int((last - first) * motion.TF_RATE) + 1) / motion.TF_RATE
     xyz, q = motion.base_in_odom(stamps)
-    for t, p, r in zip(stamps, xyz, q):
-        hook.add_message(serialised(motion.transform_msg("odom", "base_link", t, p, r)), static=False)
-    return hook
+    messages = [(t + TF_LATE, serialised(motion.transform_msg("odom", "base_link", t, p, r)))
+                for t, p, r in zip(stamps, xyz, q)]
+    return hook, messages
 
 
 def bench_in_process(scans, angles, fixed_frame=""):
@@ -96,32 +100,51 @@ def bench_in_process(scans, angles, fixed_frame=""):
         msg.serialize(buffer)
         wire.append(buffer.getvalue())
     config = configuration.validate({"servo_lag": LAG, "scan_stamp": "start", "fixed_frame": fixed_frame})
-    hook = None
+    hook, tf_messages = None, []
     if fixed_frame:
-        hook = filled_tf_hook(scans)      # as the node has it
+        hook, tf_messages = tf_feed(scans)      # as the node gets them
         assembler = LiveAssembler(config, poses=hook, pose_wait=0.5)
     else:
         assembler = LiveAssembler(config)
     geometry = ObstacleScanGeometry.full_circle(360, config["range_min"], config["range_max"])
     numpy_scan = numpy_msg(LaserScan)
-    per_scan, per_angle, per_pass, pass_sizes = [], [], [], []
-    scan_cpu = 0.0        # CPU seconds of the per-scan work: steadier than wall time on a shared machine
-    k = 0
+    per_scan, per_angle, per_tf, per_pass, pass_sizes = [], [], [], [], []
+    cpu = {"scan": 0.0, "all": 0.0}   # CPU seconds: steadier than wall time on a shared machine
+    k = j = 0
     for msg, data in zip(scans, wire):
         arrival = msg.header.stamp.to_sec() + msg.scan_time
-        while k < len(angles) and angles[k][0] + 0.001 <= arrival:
-            started = time.perf_counter()
-            assembler.add_angles(np.array([angles[k][0]]), np.array([angles[k][1]]))
-            passes = assembler.process() if assembler.pending_scans and assembler.pass_end_known else []
-            per_angle.append(time.perf_counter() - started)
-            k += 1
+        passes = []
+        while True:
+            # The angle and TF messages received before this scan, in the order they come.
+            angle_at = angles[k][0] + 0.001 if k < len(angles) else math.inf
+            tf_at = tf_messages[j][0] if j < len(tf_messages) else math.inf
+            if min(angle_at, tf_at) > arrival:
+                break
+            started, cpu_started = time.perf_counter(), time.process_time()
+            if angle_at <= tf_at:
+                assembler.add_angles(np.array([angles[k][0]]), np.array([angles[k][1]]))
+                passes += assembler.process() if assembler.pending_scans and assembler.pass_end_known else []
+                per_angle.append(time.perf_counter() - started)
+                k += 1
+            else:
+                # The node's TF callback: store it, and process if it now covers held scans of a pass that
+                # can complete (sweep_assembler._on_tf).
+                hook.add_message(tf_messages[j][1], static=False)
+                if assembler.pass_end_known:
+                    ends = assembler.held_scan_ends()
+                    if ends.size and np.any(ends <= hook.covered_until("sweep_base")):
+                        passes += assembler.process()
+                per_tf.append(time.perf_counter() - started)
+                j += 1
+            cpu["all"] += time.process_time() - cpu_started
         started, cpu_started = time.perf_counter(), time.process_time()
         scan = numpy_scan()
         scan.deserialize(data)
         assembler.add_scans(batch_from_scan(scan))
         passes += assembler.process() if assembler.should_process(DEFAULT_PROCESS_PERIOD) else []
         per_scan.append(time.perf_counter() - started)
-        scan_cpu += time.process_time() - cpu_started
+        cpu["scan"] += time.process_time() - cpu_started
+        cpu["all"] += time.process_time() - cpu_started
         for sweep_pass in passes:
             started = time.perf_counter()
             cloud_msg = cloud_to_msg(sweep_pass.cloud)
@@ -138,9 +161,9 @@ def bench_in_process(scans, angles, fixed_frame=""):
         scan.deserialize(data)
         projector.projectLaser(scan)
         per_projection.append(time.perf_counter() - started)
-    return {"scan": per_scan, "angle": per_angle, "pass": per_pass, "pass_points": pass_sizes,
+    return {"scan": per_scan, "angle": per_angle, "tf": per_tf, "pass": per_pass, "pass_points": pass_sizes,
             "projectLaser": per_projection, "beams": float(np.mean([len(m.ranges) for m in scans])),
-            "lookups": hook.lookups if hook is not None else 0, "scan_cpu": scan_cpu}
+            "lookups": hook.lookups if hook is not None else 0, "scan_cpu": cpu["scan"], "all_cpu": cpu["all"]}
 
 
 def _free_port():
@@ -230,10 +253,11 @@ def best_of(scans, angles, rounds=5):
     runs = [(bench_in_process(scans, angles), bench_in_process(scans, angles, "odom")) for _ in range(rounds)]
     results = []
     for which in (0, 1):
-        best = dict(min((r[which] for r in runs), key=lambda r: sum(r["scan"]) + sum(r["angle"])))
+        best = dict(min((r[which] for r in runs), key=lambda r: sum(r["scan"]) + sum(r["angle"]) + sum(r["tf"])))
         best["projectLaser"] = min((r[which]["projectLaser"] for r in runs), key=sum)
         results.append(best)
     results[1]["cpu_ratio"] = float(np.median([fixed["scan_cpu"] / plain["scan_cpu"] for plain, fixed in runs]))
+    results[1]["all_cpu_ratio"] = float(np.median([fixed["all_cpu"] / plain["all_cpu"] for plain, fixed in runs]))
     return results
 
 
@@ -286,6 +310,9 @@ def main():
     print("%-62s %8.2f x   (goal <= 1.5 x)" % ("per-scan time with a fixed frame / without (wall, best rounds)",
                                                np.mean(moving["scan"]) / np.mean(results["scan"])))
     print("%-62s %8.2f x" % ("the same in CPU time, median of the interleaved rounds", moving["cpu_ratio"]))
+    print("%-62s %s" % ("sweep_assembler per TF message, fixed frame (ms)", ms(moving["tf"])))
+    print("%-62s %8.2f x   (goal <= 1.5 x)" % ("all callbacks (scans, angles, TF) per scan, fixed / without (CPU)",
+                                               moving["all_cpu_ratio"]))
     print("%-62s %8.2f" % ("pose queries per scan (one per batch of beams)", moving["lookups"] / len(scans)))
     print("%-62s %7.2f %%   (goal <= 5 %% of one core)" % ("sweep_assembler CPU share at 10 Hz, fixed frame (median)",
                                                           100 * fixed["cpu"]))

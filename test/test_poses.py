@@ -180,6 +180,9 @@ def test_live_lookups_over_their_span_give_the_whole_chains_poses():
     whole, live = TransformStore(), TransformStore(keep=60.0)
     whole.add("odom", "base_link", odom_times, xyz, q)
     whole.add("base_link", "sweep_base", tilt_times, tilt_xyz, tilt_q)
+    mast = ((0.0, 0.2, 0.5), (0.0, 0.0, math.sin(0.2), math.cos(0.2)))
+    for store in (whole, live):                                      # a static link off the moving one
+        store.add("base_link", "mast", [0.0], [mast[0]], [mast[1]], static=True)
     order = np.arange(odom_times.size)
     order[100:103] = order[100:103][::-1]                            # out of order
     for k in order:
@@ -190,10 +193,12 @@ def test_live_lookups_over_their_span_give_the_whole_chains_poses():
     checked = 0
     for first in list(rng.uniform(T0 - 0.5, T0 + DURATION + 0.5, 40)) + [T0, odom_times[-1], tilt_times[0]]:
         times = np.sort(first + rng.uniform(0.0, rng.choice([0.0, 0.05, 0.3, 2.0]), 500))
-        expected = whole.lookup("odom", "sweep_base", times)
-        got = live.lookup("odom", "sweep_base", times)
-        np.testing.assert_array_equal(got.ok, expected.ok)
-        np.testing.assert_allclose(got.apply(points)[got.ok], expected.apply(points)[got.ok], atol=1e-9)
-        checked += int(got.ok.sum())
-    assert checked > 10000
+        # Two moving links; one moving link (with and without a static one, up and down the tree).
+        for target, source in (("odom", "sweep_base"), ("odom", "base_link"), ("odom", "mast"), ("mast", "odom")):
+            expected = whole.lookup(target, source, times)
+            got = live.lookup(target, source, times)
+            np.testing.assert_array_equal(got.ok, expected.ok)
+            np.testing.assert_allclose(got.apply(points)[got.ok], expected.apply(points)[got.ok], atol=1e-9)
+            checked += int(got.ok.sum())
+    assert checked > 40000
     assert not whole.lookup("odom", "sweep_base", odom_times[199:201].mean() + np.zeros(1)).ok[0]

@@ -129,7 +129,12 @@ class PoseTrack:
     ``at`` is the per-beam hot path: each segment's slerp angle is worked out once here, so a query costs a
     search, two sines and a few products per beam."""
 
-    def __init__(self, times, translations, rotations, static=False):
+    def __init__(self, times, translations, rotations, static=False, checked=False):
+        """``checked``: the samples are known finite, unit and in strictly increasing time order (a composed
+        chain's): the checks are skipped."""
+        if checked:
+            self._prepare(times, translations, rotations, static)
+            return
         times = np.asarray(times, dtype=np.float64).reshape(-1)
         translations = np.asarray(translations, dtype=np.float64).reshape(-1, 3)
         rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 4)
@@ -144,11 +149,15 @@ class PoseTrack:
             times, translations, rotations = times[last], translations[last], rotations[last]
         if static and times.size:
             times, translations, rotations = times[-1:], translations[-1:], rotations[-1:]
+        self._prepare(times, translations, rotations, static)
+
+    def _prepare(self, times, translations, rotations, static):
         # One hemisphere from sample to sample, so slerp takes the short way.
         if rotations.shape[0] > 1:
             flips = np.sum(rotations[1:] * rotations[:-1], axis=1) < 0
-            sign = np.cumprod(np.concatenate([[1.0], np.where(flips, -1.0, 1.0)]))
-            rotations = rotations * sign[:, None]
+            if flips.any():
+                sign = np.cumprod(np.concatenate([[1.0], np.where(flips, -1.0, 1.0)]))
+                rotations = rotations * sign[:, None]
         self.static = bool(static)
         self.times, self.translations, self.rotations = times, translations, rotations
         # Per segment: the slerp angle and 1/sin of it, and the segments no robot can cover (a jump), inside
@@ -241,6 +250,7 @@ class TransformStore:
         self._newest = {}       # link -> newest sample time
         self._tracks = None
         self._chains = {}
+        self._links = {}        # (target, source) -> chain(): the tree's shape changes far less than its samples
 
     def add(self, parent, child, times, translations, rotations, static=False):
         """Samples of the transform parent → child (p_parent = R·p_child + t), quaternions x, y, z, w."""
@@ -249,13 +259,14 @@ class TransformStore:
         times = np.asarray(times, dtype=np.float64).reshape(-1)
         if not times.size:
             return
+        if self._parent.get(child) != parent or link not in self._samples or (static and link not in self._static):
+            self._parent[child] = parent
+            self._links = {}
         self._samples.setdefault(link, []).append(
             (times, np.asarray(translations, dtype=np.float64).reshape(-1, 3),
              np.asarray(rotations, dtype=np.float64).reshape(-1, 4)))
         if static:
             self._static.add(link)
-        if self._parent.get(child) != parent:
-            self._parent[child] = parent
         self._newest[link] = max(self._newest.get(link, -math.inf), float(times.max()))
         self._tracks = None
         self._chains = {}
@@ -307,6 +318,12 @@ class TransformStore:
         """The links from ``source`` up to the common ancestor and from ``target`` up to it: (up, down) lists
         of (parent, child). Raises PoseError naming what is missing."""
         target, source = target.lstrip("/"), source.lstrip("/")
+        key = (target, source)
+        if key not in self._links:
+            self._links[key] = self._find_chain(target, source)
+        return self._links[key]
+
+    def _find_chain(self, target, source):
         frames = self.frames()
         if self.empty:
             raise PoseError("no transform from %s to %s: the recording has no TF (/tf, /tf_static)"
@@ -335,12 +352,19 @@ class TransformStore:
 
     def _chain_track(self, up_links, down_links, tracks):
         """The chain composed exactly at every sample time of its moving links (``tracks``: a PoseTrack per
-        link), as a PoseTrack."""
+        link, or the _Samples of its one moving link), as a PoseTrack."""
         moving = [tracks[link] for link in up_links + down_links if not tracks[link].static]
-        knots = np.unique(np.concatenate([track.times for track in moving])) if moving else np.zeros(1)
-        poses = self._compose(down_links, knots, tracks).inverse().compose(self._compose(up_links, knots, tracks))
+        raw = any(isinstance(track, _Samples) for track in moving)    # checked by the PoseTrack made of them
+        if raw:
+            knots = moving[0].times
+        else:
+            knots = np.unique(np.concatenate([track.times for track in moving])) if moving else np.zeros(1)
+        poses = self._compose(up_links, knots, tracks)
+        if down_links:
+            poses = self._compose(down_links, knots, tracks).inverse().compose(poses)
         ok = poses.ok
-        return PoseTrack(knots[ok], poses.translations[ok], poses.rotations[ok], static=not moving)
+        return PoseTrack(knots[ok], poses.translations[ok], poses.rotations[ok], static=not moving,
+                         checked=not raw)
 
     def track(self, target, source):
         """The PoseTrack of ``source`` in ``target`` (p_target = R·p_source + t) over the whole store."""
@@ -358,11 +382,14 @@ class TransformStore:
         samples inside and the one on either side. The composed chain's knots around any time in there are the
         latest of the links' samples before it and the earliest after it, so every link has both."""
         spans = dict(self._build())
-        for link in links:
-            if link not in spans:
-                times, translations, rotations = self._samples[link][0]
-                before, after = _bracket(times, first, last)
-                spans[link] = PoseTrack(times[before:after], translations[before:after], rotations[before:after])
+        moving = [link for link in links if link not in spans]
+        for link in moving:
+            times, translations, rotations = self._samples[link][0]
+            before, after = _bracket(times, first, last)
+            window = (times[before:after], translations[before:after], rotations[before:after])
+            # One moving link (the usual odom -> base_link): the chain's knots are its own samples, which
+            # need no interpolating; the composed track checks them.
+            spans[link] = _Samples(*window) if len(moving) == 1 else PoseTrack(*window)
         return spans
 
     def lookup(self, target, source, times):
@@ -391,6 +418,18 @@ class TransformStore:
         up_links, down_links = self.chain(target, source)
         moving = [self._newest[link] for link in up_links + down_links if link not in self._static]
         return min(moving) if moving else math.inf
+
+
+class _Samples(NamedTuple):
+    """A moving link's samples as they came, standing in for its PoseTrack where they are the only knots of
+    a chain: ``at`` is asked only at their own times."""
+    times: np.ndarray
+    translations: np.ndarray
+    rotations: np.ndarray
+    static = False
+
+    def at(self, times):
+        return Poses(self.rotations, self.translations, np.ones(self.times.size, dtype=bool))
 
 
 def _bracket(times, first, last):

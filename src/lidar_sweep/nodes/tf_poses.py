@@ -30,21 +30,52 @@ def _no_poses(count):
 
 class LivePoses(FixedFramePoses):
     """FixedFramePoses on a store that fills as TF comes: a chain not there (yet) is no pose, not an error.
-    ``lookups`` counts the pose queries (one per batch of beams), ``last_error`` names what was missing."""
+    ``lookups`` counts the pose queries (one per batch of beams), ``last_error`` names what was missing.
+
+    Messages are kept as they come and decoded together when the store is next used (a pose, a coverage or
+    a count asked for, or PENDING_MESSAGES of them waiting): one decode and one store update for the many
+    messages between two batches of beams, where one of each per message cost more than the beams' poses."""
+
+    PENDING_MESSAGES = 200
 
     def __init__(self, store, fixed_frame):
+        self._pending = []           # (serialised TFMessage, static) not decoded yet, in the order received
+        self._transforms = 0         # transforms received and stored
+        self._undecodable = 0
+        self._last_error = None
         super().__init__(store, fixed_frame)
         self.lookups = 0
-        self.last_error = None
-        self.transforms = 0          # transforms received and stored
-        self.undecodable = 0
+
+    @property
+    def store(self):
+        self._decode_pending()
+        return self._store
+
+    @store.setter
+    def store(self, store):
+        self._store = store
+
+    @property
+    def transforms(self):
+        self._decode_pending()
+        return self._transforms
+
+    @property
+    def undecodable(self):
+        self._decode_pending()
+        return self._undecodable
+
+    @property
+    def last_error(self):
+        self._decode_pending()
+        return self._last_error
 
     def covered_until(self, frame):
         """Newest time with a pose of ``frame`` (+inf for a chain of static links, -inf without a chain)."""
         try:
             return self.store.newest(self.fixed_frame, frame)
         except PoseError as error:
-            self.last_error = str(error)
+            self._last_error = str(error)
             return -math.inf
 
     def poses(self, frame, times):
@@ -53,23 +84,41 @@ class LivePoses(FixedFramePoses):
         try:
             return self.store.lookup(self.fixed_frame, frame, times)
         except PoseError as error:
-            self.last_error = str(error)
+            self._last_error = str(error)
             return _no_poses(times.size)
 
     def add_message(self, data, static):
-        """One serialised tf2_msgs/TFMessage into the store."""
-        try:
-            links = decode_transforms([(0.0, data)])
-        except BagError as error:
-            self.undecodable += 1
-            self.last_error = "an undecodable TF message (%s)" % error
+        """One serialised tf2_msgs/TFMessage for the store."""
+        self._pending.append((data, static))
+        if len(self._pending) >= self.PENDING_MESSAGES:
+            self._decode_pending()
+
+    def _decode_pending(self):
+        if not self._pending:
             return
-        for (parent, child), (times, translations, rotations) in links.items():
-            self.store.add(parent, child, times, translations, rotations, static=static)
-            self.transforms += times.size
+        pending, self._pending = self._pending, []
+        for static in (True, False):
+            messages = [(0.0, data) for data, is_static in pending if is_static == static]
+            if not messages:
+                continue
+            try:
+                decoded = [decode_transforms(messages)]
+            except BagError:        # one bad message: the others still count
+                decoded = []
+                for message in messages:
+                    try:
+                        decoded.append(decode_transforms([message]))
+                    except BagError as error:
+                        self._undecodable += 1
+                        self._last_error = "an undecodable TF message (%s)" % error
+            for links in decoded:
+                for (parent, child), (times, translations, rotations) in links.items():
+                    self._store.add(parent, child, times, translations, rotations, static=static)
+                    self._transforms += times.size
 
     def clear(self):
-        self.store.clear()
+        self._pending = []
+        self._store.clear()
 
 
 def _refuse_own_publisher(topic):
