@@ -134,3 +134,63 @@ def test_decode_scans_drops_bad_scans_with_reasons():
     np.testing.assert_array_equal(chunk.batch.intensities, [0.0, 0.0, 3.0])
     assert chunk.dropped == {"no beams": 1, "ranges and intensities of different lengths": 1,
                              "malformed message": 1}
+
+
+def test_transforms_decoded_as_rows_are_those_decoded_one_by_one(monkeypatch):
+    """decode_transforms takes runs of one-transform messages of one length and the same frames as rows of one
+    array: on a mix (two odometry publishers interleaved, a frame name of the same length, messages of two
+    transforms, repeated stamps) it gives what genpy reads, and what the message-by-message decoder gives,
+    in the messages' order."""
+    import io
+
+    import rospy
+    from geometry_msgs.msg import TransformStamped
+    from tf2_msgs.msg import TFMessage
+
+    from lidar_sweep import bagread
+
+    rng = np.random.default_rng(7)
+
+    def transform(parent, child, stamp):
+        msg = TransformStamped()
+        msg.header.frame_id, msg.child_frame_id = parent, child
+        msg.header.stamp = rospy.Time.from_sec(stamp)
+        msg.header.seq = int(rng.integers(0, 1000))
+        t, r = msg.transform.translation, msg.transform.rotation
+        t.x, t.y, t.z, r.x, r.y, r.z, r.w = (float(v) for v in rng.normal(size=7))
+        return msg
+
+    messages = []
+    for k in range(60):
+        stamp = 100.0 + 0.02 * (k // 2)          # every stamp twice: the later sample must stay later
+        links = [("odom", "base_link")] if k % 3 else [("odom", "base_lonk")]      # same length, other child
+        if k % 7 == 0:
+            links.append(("base_link", "wheel"))  # two transforms in one message
+        if k % 5 == 0:
+            links = [("map", "odom")]
+        buffer = io.BytesIO()
+        TFMessage([transform(p, c, stamp) for p, c in links]).serialize(buffer)
+        messages.append((200.0 + k, buffer.getvalue()))
+    uniform = []
+    decode_uniform = bagread._decode_uniform
+    monkeypatch.setattr(bagread, "_decode_uniform", lambda *args: uniform.append(decode_uniform(*args)) or uniform[-1])
+    rows = bagread.decode_transforms(messages, receive_times=True)
+    assert uniform == [True, True, True]      # odom -> base_link, odom -> base_lonk, map -> odom
+    monkeypatch.setattr(bagread, "UNIFORM_TRANSFORMS", 10 ** 9)
+    one_by_one = bagread.decode_transforms(messages, receive_times=True)
+    expected = {}
+    for received, data in messages:
+        for tf in TFMessage().deserialize(data).transforms:
+            t, r = tf.transform.translation, tf.transform.rotation
+            expected.setdefault((tf.header.frame_id, tf.child_frame_id), []).append(
+                (tf.header.stamp.to_sec(), t.x, t.y, t.z, r.x, r.y, r.z, r.w, received))
+    assert sorted(rows) == sorted(one_by_one) == sorted(expected)
+    for link, samples in expected.items():
+        samples = np.array(samples)
+        for decoded in (rows[link], one_by_one[link]):
+            times, translations, rotations, receive = decoded
+            np.testing.assert_allclose(times, samples[:, 0], rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(np.hstack([translations, rotations]), samples[:, 1:8])
+            np.testing.assert_array_equal(receive, samples[:, 8])
+        for a, b in zip(rows[link], one_by_one[link]):
+            np.testing.assert_array_equal(a, b)

@@ -907,13 +907,48 @@ def decode_scans(messages):
 _TRANSFORM = struct.Struct("<7d")      # translation x, y, z; rotation x, y, z, w
 
 
+# Messages of one transform each, of one length and with the same frames (one publisher's odometry), are
+# decoded as rows of one array from this many on: per message, the loop costs more than the poses made of them.
+UNIFORM_TRANSFORMS = 8
+
+
 def decode_transforms(messages, receive_times=False):
     """{(parent, child): (times, translations N×3, quaternions N×4)} of (receive time, TFMessage bytes)
-    pairs, stamped by each transform's header; with ``receive_times``, each value also carries the receive
-    time of each sample's message (for mapping TF stamps onto the receive clock). Raises BagError on a
-    message that does not decode."""
-    samples = {}
-    for received, data in messages:
+    pairs, stamped by each transform's header, each link's samples in the order of the messages; with
+    ``receive_times``, each value also carries the receive time of each sample's message (for mapping TF
+    stamps onto the receive clock). Raises BagError on a message that does not decode."""
+    messages = list(messages)
+    by_layout = {}   # length and the bytes that are not the seq, the stamp or the values: one publisher's
+    for ordinal, (_, data) in enumerate(messages):
+        size = len(data)
+        by_layout.setdefault((size, bytes(data[:4]), bytes(data[16:size - _TRANSFORM.size])), []).append(ordinal)
+    samples = {}   # link -> [ordinals, times, values (N×7), receive times]: lists, or arrays of uniform rows
+    for ordinals in by_layout.values():
+        if len(ordinals) < UNIFORM_TRANSFORMS or not _decode_uniform(messages, ordinals, samples):
+            _decode_each(messages, ordinals, samples)
+    out = {}
+    for link, (ordinals, times, values, receive) in samples.items():
+        ordinals = np.concatenate([np.atleast_1d(np.asarray(o, dtype=np.int64)) for o in ordinals])
+        times = np.concatenate([np.atleast_1d(np.asarray(t, dtype=np.float64)) for t in times])
+        values = np.concatenate([np.asarray(v, dtype=np.float64).reshape(-1, 7) for v in values])
+        receive = np.concatenate([np.atleast_1d(np.asarray(r, dtype=np.float64)) for r in receive])
+        if ordinals.size > 1 and not np.all(ordinals[1:] >= ordinals[:-1]):
+            order = np.argsort(ordinals, kind="stable")
+            times, values, receive = times[order], values[order], receive[order]
+        out[link] = (times, values[:, :3], values[:, 3:])
+        if receive_times:
+            out[link] += (receive,)
+    return out
+
+
+def _entry(samples, link):
+    return samples.setdefault(link, ([], [], [], []))
+
+
+def _decode_each(messages, ordinals, samples):
+    """decode_transforms' general case: every transform of every message, one by one."""
+    for ordinal in ordinals:
+        received, data = messages[ordinal]
         try:
             (count,) = _U32.unpack_from(data, 0)
             offset = 4
@@ -927,20 +962,43 @@ def decode_transforms(messages, receive_times=False):
                 offset += 4 + length
                 values = _TRANSFORM.unpack_from(data, offset)
                 offset += _TRANSFORM.size
-                entry = samples.setdefault((parent.lstrip("/"), child.lstrip("/")), ([], [], []))
-                entry[0].append(secs + 1e-9 * nsecs)
-                entry[1].append(values)
-                if receive_times:
-                    entry[2].append(received)
+                entry = _entry(samples, (parent.lstrip("/"), child.lstrip("/")))
+                entry[0].append(ordinal)
+                entry[1].append(secs + 1e-9 * nsecs)
+                entry[2].append(values)
+                entry[3].append(received)
         except (struct.error, UnicodeDecodeError) as error:
             raise BagError("a TF message does not decode (%s)" % error)
-    out = {}
-    for link, (times, values, receive) in samples.items():
-        values = np.array(values, dtype=np.float64).reshape(-1, 7)
-        out[link] = (np.array(times), values[:, :3], values[:, 3:])
-        if receive_times:
-            out[link] += (np.array(receive, dtype=np.float64),)
-    return out
+
+
+def _decode_uniform(messages, ordinals, samples):
+    """Messages of one layout that each hold one transform between the same two frames, as rows of one
+    array: True when they are (and their samples are in ``samples``), False to decode them one by one."""
+    first = messages[ordinals[0]][1]
+    try:
+        (count,) = _U32.unpack_from(first, 0)
+        _, _, _, length = _HEADER_START.unpack_from(first, 4)
+        (child_length,) = _U32.unpack_from(first, 20 + length)
+        parent = str(first[20:20 + length], "utf-8")
+        child = str(first[24 + length:24 + length + child_length], "utf-8")
+    except (struct.error, UnicodeDecodeError):
+        return False
+    size = len(first)
+    if count != 1 or 24 + length + child_length + _TRANSFORM.size != size:
+        return False
+    rows = np.frombuffer(b"".join(bytes(messages[o][1]) for o in ordinals), dtype=np.uint8).reshape(-1, size)
+    # Everything but the seq, the stamp and the seven values must be the first message's bytes.
+    fixed = np.r_[0:4, 16:size - _TRANSFORM.size]
+    if not (rows[:, fixed] == rows[0, fixed]).all():
+        return False
+    stamps = np.ascontiguousarray(rows[:, 8:16]).view("<u4")
+    values = np.ascontiguousarray(rows[:, size - _TRANSFORM.size:]).view("<f8")
+    entry = _entry(samples, (parent.lstrip("/"), child.lstrip("/")))
+    entry[0].append(np.asarray(ordinals, dtype=np.int64))
+    entry[1].append(stamps[:, 0] + 1e-9 * stamps[:, 1])
+    entry[2].append(values)
+    entry[3].append(np.array([messages[o][0] for o in ordinals], dtype=np.float64))
+    return True
 
 
 def transform_chunks(path, topics=TF_TOPICS, receive_times=False):

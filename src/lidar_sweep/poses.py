@@ -57,14 +57,23 @@ def rotate(q, v):
     v = np.asarray(v, dtype=np.float64)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
-    cx = 2.0 * (y * vz - z * vy)
-    cy = 2.0 * (z * vx - x * vz)
-    cz = 2.0 * (x * vy - y * vx)
-    shape = np.broadcast(x, vx).shape
-    out = np.empty((3,) + shape)
-    out[0] = vx + w * cx + (y * cz - z * cy)
-    out[1] = vy + w * cy + (z * cx - x * cz)
-    out[2] = vz + w * cz + (x * cy - y * cx)
+    # In place where it can be: on a batch of beams the temporaries cost as much as the arithmetic.
+    cx = y * vz
+    cx -= z * vy
+    cx *= 2.0
+    cy = z * vx
+    cy -= x * vz
+    cy *= 2.0
+    cz = x * vy
+    cz -= y * vx
+    cz *= 2.0
+    out = np.empty((3,) + cx.shape)
+    for row, c, base, u1, c2, u2, c1 in ((out[0, ...], cx, vx, y, cz, z, cy), (out[1, ...], cy, vy, z, cx, x, cz),
+                                          (out[2, ...], cz, vz, x, cy, y, cx)):
+        np.multiply(w, c, out=row)
+        row += base
+        row += u1 * c2
+        row -= u2 * c1
     return np.moveaxis(out, 0, -1)
 
 
@@ -138,13 +147,15 @@ class PoseTrack:
         times = np.asarray(times, dtype=np.float64).reshape(-1)
         translations = np.asarray(translations, dtype=np.float64).reshape(-1, 3)
         rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 4)
-        finite = np.isfinite(times) & np.isfinite(translations).all(1) & np.isfinite(rotations).all(1)
-        norms = np.linalg.norm(rotations, axis=1)
-        finite &= norms > 1e-9
-        times, translations, rotations = times[finite], translations[finite], rotations[finite] / norms[finite, None]
-        order = np.argsort(times, kind="stable")
-        times, translations, rotations = times[order], translations[order], rotations[order]
-        if times.size > 1:   # the last of equal stamps wins, as in tf2
+        norms = np.sqrt(np.einsum("ij,ij->i", rotations, rotations))   # not finite where a component is not
+        good = np.isfinite(times) & np.isfinite(translations).all(1) & np.isfinite(norms) & (norms > 1e-9)
+        if not good.all():
+            times, translations, rotations, norms = times[good], translations[good], rotations[good], norms[good]
+        rotations = rotations / norms[:, None]
+        if times.size > 1 and not np.all(times[1:] > times[:-1]):
+            order = np.argsort(times, kind="stable")
+            times, translations, rotations = times[order], translations[order], rotations[order]
+            # the last of equal stamps wins, as in tf2
             last = np.concatenate([np.diff(times) > 0, [True]])
             times, translations, rotations = times[last], translations[last], rotations[last]
         if static and times.size:
@@ -162,15 +173,20 @@ class PoseTrack:
         self.times, self.translations, self.rotations = times, translations, rotations
         # Per segment: the slerp angle and 1/sin of it, and the segments no robot can cover (a jump), inside
         # which there is no pose. Kept as 1-D columns: gathering from 1-D arrays is the cheapest per beam.
-        self._columns = [np.ascontiguousarray(rotations[:, k]) for k in range(4)]
-        self._positions_xyz = [np.ascontiguousarray(translations[:, k]) for k in range(3)]
+        self._columns = np.ascontiguousarray(rotations.T)
+        self._positions_xyz = np.ascontiguousarray(translations.T)
         if times.size > 1:
             dt = np.diff(times)
             dot = np.minimum(np.sum(rotations[1:] * rotations[:-1], axis=1), 1.0)
             # A tiny angle stands in for 0: sin(sθ)/sin θ is then s to machine precision.
             self._theta = np.maximum(np.arccos(dot), 1e-9)
-            self._inverse_sin = 1.0 / np.sin(self._theta)
-            distance = np.linalg.norm(np.diff(translations, axis=0), axis=1)
+            # Slerp as q0·cos(sθ) + r·sin(sθ), r the unit quaternion orthogonal to q0 towards q1: per beam two
+            # gathers, a cosine and a sine per component pair, where w0·q0 + w1·q1 needs both ends and 1/sin θ.
+            towards = (rotations[1:] - np.cos(self._theta)[:, None] * rotations[:-1]) / np.sin(self._theta)[:, None]
+            self._towards = np.ascontiguousarray(towards.T)
+            steps = np.diff(translations, axis=0)
+            self._steps_xyz = np.ascontiguousarray(steps.T)
+            distance = np.linalg.norm(steps, axis=1)
             self.jumps = ((distance > MAX_LINEAR_SPEED * dt) | (2.0 * self._theta > MAX_ANGULAR_SPEED * dt)
                           | (dt > MAX_TF_GAP))
             self._positions = np.arange(times.size, dtype=np.float64)
@@ -210,18 +226,19 @@ class PoseTrack:
         if self.jumps.any():
             # Inside a jump there is no pose; at a sample itself (either end of the segment) there is.
             ok &= ~(self.jumps[lower] & (s > 0.0) & (s < 1.0))
-        theta, inverse_sin = self._theta[lower], self._inverse_sin[lower]
-        w0 = np.sin((1.0 - s) * theta) * inverse_sin
-        w1 = np.sin(s * theta) * inverse_sin
-        upper = lower + 1
+        phase = self._theta[lower]
+        phase *= s
+        cos_phase, sin_phase = np.cos(phase), np.sin(phase)
         # Coordinate-major storage (N×4 and N×3 views of 4×N and 3×N): the per-beam arithmetic reads columns.
-        rotations = np.empty((4, n)).T
-        for k, column in enumerate(self._columns):
-            rotations[:, k] = w0 * column[lower] + w1 * column[upper]
-        translations = np.empty((3, n)).T
-        for k, column in enumerate(self._positions_xyz):
-            start = column[lower]
-            translations[:, k] = start + s * (column[upper] - start)
+        rotations = np.empty((4, n))
+        for row, start, towards in zip(rotations, self._columns, self._towards):
+            np.multiply(start[lower], cos_phase, out=row)
+            row += towards[lower] * sin_phase
+        translations = np.empty((3, n))
+        for row, start, step in zip(translations, self._positions_xyz, self._steps_xyz):
+            np.multiply(step[lower], s, out=row)
+            row += start[lower]
+        rotations, translations = rotations.T, translations.T
         if not ok.all():
             rotations[~ok], translations[~ok] = IDENTITY, 0.0
         return Poses(rotations, translations, ok)
@@ -343,12 +360,22 @@ class TransformStore:
         return up_links, down_links
 
     def _compose(self, links, times, tracks):
-        """T_ancestor←frame at ``times`` for the links from the ancestor's side down (each link interpolated)."""
+        """T_ancestor←frame at ``times`` for the links from the ancestor's side down (each link interpolated;
+        a static link's one pose broadcast)."""
         pose = None
         for link in reversed(links):      # root side first: T_anc←a · T_a←b · … · T_y←frame
-            step = tracks[link].at(times)
+            track = tracks[link]
+            if track.static and track.size:
+                step = Poses(track.rotations, track.translations, np.ones(1, dtype=bool))
+            else:
+                step = track.at(times)
             pose = step if pose is None else pose.compose(step)
-        return constant_poses(times.size) if pose is None else pose
+        if pose is None:
+            return constant_poses(times.size)
+        if pose.ok.size != times.size:    # static links only
+            pose = Poses(np.tile(pose.rotations, (times.size, 1)), np.tile(pose.translations, (times.size, 1)),
+                         np.ones(times.size, dtype=bool))
+        return pose
 
     def _chain_track(self, up_links, down_links, tracks):
         """The chain composed exactly at every sample time of its moving links (``tracks``: a PoseTrack per
