@@ -54,11 +54,11 @@ def live_run(roscore, tmp_path_factory):
         except subprocess.TimeoutExpired:
             raise AssertionError("the simulator did not end\n" + procs.describe())
         assert sim.returncode == 0, procs.describe()
-        published = re.search(r"published (\d+) scans", procs.log(sim))
+        published = re.search(r"published (\d+) scans, (\d+) servo angles", procs.log(sim))
         assert published, procs.describe()
         wait_for_scans(procs, node, int(published.group(1)))
         procs.stop(recorder)
-        yield {"recording": recording, "node": node, "procs": procs, "tmp": tmp}
+        yield {"recording": recording, "node": node, "procs": procs, "tmp": tmp, "angles": int(published.group(2))}
     finally:
         procs.close()
 
@@ -177,6 +177,38 @@ def test_tf_carries_the_laser_frame_at_the_interpolated_servo_angle(live_run):
             errors.append(abs(phi - float(servo.command(stamp - LAG))))
     assert len(errors) > 0.8 * 50 * DURATION
     assert max(errors) < math.radians(0.01)
+
+
+def test_the_laser_tf_goes_out_together_and_none_is_lost(live_run):
+    """~tf_period (0.1 s): every angle sample's transform, about five to a TFMessage."""
+    per_message = []
+    for _, msg in read_recording(live_run["recording"], "/tf"):
+        laser = [t for t in msg.transforms if t.child_frame_id == "laser"]
+        if laser:
+            per_message.append(len(laser))
+    assert sum(per_message) == live_run["angles"]
+    assert len(per_message) <= 11 * DURATION and np.mean(per_message) >= 4.0, per_message
+
+
+def test_a_lone_angle_samples_transform_goes_out_without_a_newer_one(roscore, tmp_path):
+    """One angle sample and nothing after it (the servo stopped sending): its transform still goes out, by the
+    wall clock once it has waited ~tf_period."""
+    procs = Processes(tmp_path)
+    try:
+        ns, recording = "/lone", tmp_path / "tf.bag"
+        procs.start("assembler", assembler_argv("assembler", ns, servo_lag=LAG))
+        recorder = procs.start("record", record_argv(recording, ["/tf"], "recorder_lone"))
+        wait_for(subscribed("%s/servo/angle" % ns, "%s/assembler" % ns), 30, "the assembler", procs=procs)
+        wait_for(subscribed("/tf", "/recorder_lone"), 30, "the recorder", procs=procs)
+        publisher = procs.start("angle", ["rostopic", "pub", "-1", "-s", "%s/servo/angle" % ns,
+                                          "lidar_sweep/ServoAngle", "{header: {stamp: now}, angle: 0.25}"])
+        publisher.wait(30)
+        procs.stop(recorder)
+        laser = [t for _, msg in read_recording(recording, "/tf") for t in msg.transforms
+                 if t.child_frame_id == "laser"]
+        assert len(laser) == 1, procs.describe()
+    finally:
+        procs.close()
 
 
 def test_the_rolling_cloud_holds_the_last_seconds(live_run):
