@@ -99,6 +99,28 @@ def slerp(q0, q1, s):
 
 
 # --- one moving transform ----------------------------------------------------------------------------------
+def _valid_samples(times, translations, rotations):
+    """The samples with finite values and a rotation that is one (normalised): arrays N, N×3, N×4."""
+    times = np.asarray(times, dtype=np.float64).reshape(-1)
+    translations = np.asarray(translations, dtype=np.float64).reshape(-1, 3)
+    rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 4)
+    norms = np.sqrt(np.einsum("ij,ij->i", rotations, rotations))   # not finite where a component is not
+    good = np.isfinite(times) & np.isfinite(translations).all(1) & np.isfinite(norms) & (norms > 1e-9)
+    if not good.all():
+        times, translations, rotations, norms = times[good], translations[good], rotations[good], norms[good]
+    return times, translations, rotations / norms[:, None]
+
+
+def _in_time_order(times, translations, rotations):
+    """The samples sorted by time (stably), the last of equal stamps kept, as in tf2."""
+    if times.size > 1 and not np.all(times[1:] > times[:-1]):
+        order = np.argsort(times, kind="stable")
+        times, translations, rotations = times[order], translations[order], rotations[order]
+        last = np.concatenate([np.diff(times) > 0, [True]])
+        times, translations, rotations = times[last], translations[last], rotations[last]
+    return times, translations, rotations
+
+
 class Poses(NamedTuple):
     """Poses at query times: ``rotations`` N×4 quaternions, ``translations`` N×3, ``ok`` where there is one
     (elsewhere the rotation is the identity and the translation 0)."""
@@ -144,20 +166,7 @@ class PoseTrack:
         if checked:
             self._prepare(times, translations, rotations, static)
             return
-        times = np.asarray(times, dtype=np.float64).reshape(-1)
-        translations = np.asarray(translations, dtype=np.float64).reshape(-1, 3)
-        rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 4)
-        norms = np.sqrt(np.einsum("ij,ij->i", rotations, rotations))   # not finite where a component is not
-        good = np.isfinite(times) & np.isfinite(translations).all(1) & np.isfinite(norms) & (norms > 1e-9)
-        if not good.all():
-            times, translations, rotations, norms = times[good], translations[good], rotations[good], norms[good]
-        rotations = rotations / norms[:, None]
-        if times.size > 1 and not np.all(times[1:] > times[:-1]):
-            order = np.argsort(times, kind="stable")
-            times, translations, rotations = times[order], translations[order], rotations[order]
-            # the last of equal stamps wins, as in tf2
-            last = np.concatenate([np.diff(times) > 0, [True]])
-            times, translations, rotations = times[last], translations[last], rotations[last]
+        times, translations, rotations = _in_time_order(*_valid_samples(times, translations, rotations))
         if static and times.size:
             times, translations, rotations = times[-1:], translations[-1:], rotations[-1:]
         self._prepare(times, translations, rotations, static)
@@ -273,15 +282,13 @@ class TransformStore:
         """Samples of the transform parent → child (p_parent = R·p_child + t), quaternions x, y, z, w."""
         parent, child = parent.lstrip("/"), child.lstrip("/")
         link = (parent, child)
-        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        times, translations, rotations = _valid_samples(times, translations, rotations)   # once, as they come
         if not times.size:
             return
         if self._parent.get(child) != parent or link not in self._samples or (static and link not in self._static):
             self._parent[child] = parent
             self._links = {}
-        self._samples.setdefault(link, []).append(
-            (times, np.asarray(translations, dtype=np.float64).reshape(-1, 3),
-             np.asarray(rotations, dtype=np.float64).reshape(-1, 4)))
+        self._samples.setdefault(link, []).append((times, translations, rotations))
         if static:
             self._static.add(link)
         self._newest[link] = max(self._newest.get(link, -math.inf), float(times.max()))
@@ -299,10 +306,8 @@ class TransformStore:
                 if self.keep is not None and not static:
                     recent = times >= self._newest[link] - self.keep
                     times, translations, rotations = times[recent], translations[recent], rotations[recent]
-                if times.size > 1 and not np.all(times[1:] > times[:-1]):   # live TF comes in order, mostly
-                    order = np.argsort(times, kind="stable")
-                    times, translations, rotations = times[order], translations[order], rotations[order]
-                self._samples[link] = [(times, translations, rotations)]     # compacted, in time order
+                times, translations, rotations = _in_time_order(times, translations, rotations)
+                self._samples[link] = [(times, translations, rotations)]     # compacted: valid, in time order
                 if self.keep is None or static:
                     self._tracks[link] = PoseTrack(times, translations, rotations, static=static)
         return self._tracks
@@ -381,8 +386,7 @@ class TransformStore:
         """The chain composed exactly at every sample time of its moving links (``tracks``: a PoseTrack per
         link, or the _Samples of its one moving link), as a PoseTrack."""
         moving = [tracks[link] for link in up_links + down_links if not tracks[link].static]
-        raw = any(isinstance(track, _Samples) for track in moving)    # checked by the PoseTrack made of them
-        if raw:
+        if moving and isinstance(moving[0], _Samples):
             knots = moving[0].times
         else:
             knots = np.unique(np.concatenate([track.times for track in moving])) if moving else np.zeros(1)
@@ -390,8 +394,7 @@ class TransformStore:
         if down_links:
             poses = self._compose(down_links, knots, tracks).inverse().compose(poses)
         ok = poses.ok
-        return PoseTrack(knots[ok], poses.translations[ok], poses.rotations[ok], static=not moving,
-                         checked=not raw)
+        return PoseTrack(knots[ok], poses.translations[ok], poses.rotations[ok], static=not moving, checked=True)
 
     def track(self, target, source):
         """The PoseTrack of ``source`` in ``target`` (p_target = R·p_source + t) over the whole store."""
@@ -414,8 +417,8 @@ class TransformStore:
             times, translations, rotations = self._samples[link][0]
             before, after = _bracket(times, first, last)
             window = (times[before:after], translations[before:after], rotations[before:after])
-            # One moving link (the usual odom -> base_link): the chain's knots are its own samples, which
-            # need no interpolating; the composed track checks them.
+            # One moving link (the usual odom -> base_link): the chain's knots are its own samples (valid and in
+            # time order since they were stored), which need no interpolating.
             spans[link] = _Samples(*window) if len(moving) == 1 else PoseTrack(*window)
         return spans
 
@@ -448,8 +451,8 @@ class TransformStore:
 
 
 class _Samples(NamedTuple):
-    """A moving link's samples as they came, standing in for its PoseTrack where they are the only knots of
-    a chain: ``at`` is asked only at their own times."""
+    """A moving link's stored samples, standing in for its PoseTrack where they are the only knots of a chain:
+    ``at`` is asked only at their own times."""
     times: np.ndarray
     translations: np.ndarray
     rotations: np.ndarray
