@@ -26,6 +26,9 @@ MAX_ANGULAR_SPEED = 4.0 * math.pi   # rad/s
 MAX_TF_GAP = 1.0             # s
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
+# Beams a pose step works on at once: its temporaries then stay in the CPU's cache (a whole recording's beams
+# at once take half as long again per beam).
+BLOCK = 8192
 
 
 class PoseError(ValueError):
@@ -133,8 +136,15 @@ class Poses(NamedTuple):
 
     def apply(self, points):
         """Points (N×3, one per pose) moved by their poses."""
-        moved = rotate(self.rotations, points)
-        moved += self.translations
+        if self.ok.size <= BLOCK:
+            moved = rotate(self.rotations, points)
+            moved += self.translations
+            return moved
+        moved = np.empty((3, self.ok.size)).T
+        for start in range(0, self.ok.size, BLOCK):
+            block = slice(start, start + BLOCK)
+            moved[block] = rotate(self.rotations[block], points[block])
+            moved[block] += self.translations[block]
         return moved
 
     def inverse(self):
@@ -227,7 +237,20 @@ class PoseTrack:
         if self.size == 1:
             ok = np.ones(n, dtype=bool) if self.static else times == self.times[0]
             return Poses(np.tile(self.rotations[0], (n, 1)), np.tile(self.translations[0], (n, 1)), ok)
-        ok = (times >= self.times[0]) & (times <= self.times[-1])
+        # Coordinate-major storage (N×4 and N×3 views of 4×N and 3×N): the per-beam arithmetic reads columns.
+        rotations, translations, ok = np.empty((4, n)), np.empty((3, n)), np.empty(n, dtype=bool)
+        for start in range(0, n, BLOCK):
+            block = slice(start, start + BLOCK)
+            self._interpolate(times[block], rotations[:, block], translations[:, block], ok[block])
+        rotations, translations = rotations.T, translations.T
+        if not ok.all():
+            rotations[~ok], translations[~ok] = IDENTITY, 0.0
+        return Poses(rotations, translations, ok)
+
+    def _interpolate(self, times, rotations, translations, ok):
+        """at() for one block of times, into its rows of the outputs (4×n, 3×n, n)."""
+        np.greater_equal(times, self.times[0], out=ok)
+        ok &= times <= self.times[-1]
         # The fractional sample index of each time (np.interp's C loop), split into segment and fraction.
         position = np.interp(times, self.times, self._positions)
         lower = np.minimum(position.astype(np.int64), self.size - 2)
@@ -238,19 +261,12 @@ class PoseTrack:
         phase = self._theta[lower]
         phase *= s
         cos_phase, sin_phase = np.cos(phase), np.sin(phase)
-        # Coordinate-major storage (N×4 and N×3 views of 4×N and 3×N): the per-beam arithmetic reads columns.
-        rotations = np.empty((4, n))
         for row, start, towards in zip(rotations, self._columns, self._towards):
             np.multiply(start[lower], cos_phase, out=row)
             row += towards[lower] * sin_phase
-        translations = np.empty((3, n))
         for row, start, step in zip(translations, self._positions_xyz, self._steps_xyz):
             np.multiply(step[lower], s, out=row)
             row += start[lower]
-        rotations, translations = rotations.T, translations.T
-        if not ok.all():
-            rotations[~ok], translations[~ok] = IDENTITY, 0.0
-        return Poses(rotations, translations, ok)
 
 
 # --- a recording's TF tree -----------------------------------------------------------------------------------
