@@ -202,3 +202,25 @@ def test_live_lookups_over_their_span_give_the_whole_chains_poses():
             checked += int(got.ok.sum())
     assert checked > 40000
     assert not whole.lookup("odom", "sweep_base", odom_times[199:201].mean() + np.zeros(1)).ok[0]
+
+
+def test_many_beams_are_posed_block_by_block_as_few_are(recorded):
+    """More beams than a block (poses.BLOCK): the same poses, flags and moved points as asked a few at a time,
+    across the ends of the samples (where there is no pose)."""
+    from lidar_sweep import poses as poses_module
+
+    store, _ = recorded
+    track = store.track("odom", "sweep_base")
+    n = 3 * poses_module.BLOCK + 17
+    times = np.sort(np.random.default_rng(5).uniform(T0 - 0.5, T0 + DURATION + 0.5, n))
+    points = np.random.default_rng(6).normal(size=(n, 3))
+    whole = track.at(times)
+    moved = whole.apply(points)
+    for start in range(0, n, 1000):
+        part = track.at(times[start:start + 1000])
+        np.testing.assert_array_equal(part.ok, whole.ok[start:start + 1000])
+        np.testing.assert_allclose(part.rotations, whole.rotations[start:start + 1000], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(part.translations, whole.translations[start:start + 1000], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(part.apply(points[start:start + 1000]), moved[start:start + 1000], rtol=0,
+                                   atol=1e-12)
+    assert 0 < whole.ok.sum() < n
