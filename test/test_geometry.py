@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from lidar_sweep import config as configuration
-from lidar_sweep.geometry import LaserTransforms, Mount, mount_from_config, rpy_matrix
+from lidar_sweep.geometry import Mount, mount_from_config, rpy_matrix
 
 R = np.array([2.0, 3.0, 1.5, 4.0])
 A = np.radians([0.0, 30.0, -60.0, 135.0])
@@ -97,23 +97,3 @@ def test_mount_from_config_uses_degrees():
 def test_bad_mounts_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         Mount.preset(**kwargs)
-
-
-@pytest.mark.parametrize("mount", ["perpendicular", "parallel"])
-@pytest.mark.parametrize("direction, zero", [(1, 0.0), (-1, 0.4)])
-def test_laser_transforms_give_the_laser_pose_in_closed_form(mount, direction, zero):
-    """The live node's per-sample TF (LaserTransforms.at) is Mount.laser_pose: the quaternion's own matrix
-    (x, y, z, w written out) and the origin, on a mount with every parameter away from its default."""
-    m = Mount.preset(mount, axis=(0.1, -0.2, 1.0) if mount == "perpendicular" else None, direction=direction,
-                     zero=zero, rpy=(0.1, -0.2, 0.3), offset=(0.03, -0.02, 0.05))
-    transforms = LaserTransforms(m)
-    for phi in np.linspace(-3.0, 3.0, 13):
-        rotation, origin = m.laser_pose(phi)
-        t, (x, y, z, w) = transforms.at(phi)
-        assert x * x + y * y + z * z + w * w == pytest.approx(1.0, abs=1e-12)
-        from_quaternion = np.array([
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-        np.testing.assert_allclose(from_quaternion, rotation, atol=1e-12)
-        np.testing.assert_allclose(t, origin, atol=1e-12)

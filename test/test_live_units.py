@@ -8,7 +8,7 @@ import pytest
 from lidar_sweep import config as configuration
 from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.cloud import Cloud
-from lidar_sweep.geometry import Mount, quaternion_from_matrix, rotation_about_axis
+from lidar_sweep.geometry import LaserTransforms, Mount, quaternion_from_matrix, rotation_about_axis
 from lidar_sweep.live import STAMP_FAR_FROM_CLOCK, STAMP_ZERO, JumpDetector, LiveAssembler, RollingWindow
 from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
 
@@ -186,6 +186,26 @@ def test_tf_quaternion_matches_the_laser_pose(mount):
         angle = 2 * math.acos(max(-1.0, min(1.0, w)))
         axis = np.array([x, y, z]) / (math.sin(angle / 2) or 1.0)
         np.testing.assert_allclose(rotation_about_axis(axis, angle), rotation, atol=1e-9)
+
+
+@pytest.mark.parametrize("mount", ["perpendicular", "parallel"])
+@pytest.mark.parametrize("direction, zero", [(1, 0.0), (-1, 0.4)])
+def test_laser_transforms_give_the_laser_pose_in_closed_form(mount, direction, zero):
+    """The live node's per-sample TF (LaserTransforms.at) is Mount.laser_pose: the quaternion's own matrix
+    (x, y, z, w written out) and the origin, on a mount with every parameter away from its default."""
+    m = Mount.preset(mount, axis=(0.1, -0.2, 1.0) if mount == "perpendicular" else None, direction=direction,
+                     zero=zero, rpy=(0.1, -0.2, 0.3), offset=(0.03, -0.02, 0.05))
+    transforms = LaserTransforms(m)
+    for phi in np.linspace(-3.0, 3.0, 13):
+        rotation, origin = m.laser_pose(phi)
+        t, (x, y, z, w) = transforms.at(phi)
+        assert x * x + y * y + z * z + w * w == pytest.approx(1.0, abs=1e-12)
+        from_quaternion = np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        np.testing.assert_allclose(from_quaternion, rotation, atol=1e-12)
+        np.testing.assert_allclose(t, origin, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", ["perpendicular", "parallel"])
