@@ -207,3 +207,54 @@ def test_voxel_grid_fed_voxelled_passes_matches_the_reference():
         reference.add(points, intensity, times)
     for got, expected in zip(grid.result(), reference.result()):
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+
+
+def _crowded_points(rng, count, half_width, size):
+    """``count`` points in a cube of ``half_width``, most voxels of ``size`` holding several (in any order)."""
+    centres = rng.uniform(-half_width, half_width, (count // 4, 3))
+    points = np.repeat(centres, 4, axis=0) + rng.uniform(-0.3 * size, 0.3 * size, (len(centres) * 4, 3))
+    return points[rng.permutation(len(points))]
+
+
+def test_voxel_grid_one_part_is_the_reference_bit_for_bit_however_wide():
+    """A part is ordered by its voxels' numbers in its own bounding box, by one, two or three 16-bit radix
+    passes, or by the keys themselves where the box holds more than 2^48 voxels: each way gives the reference's
+    voxels in key order with the same sums in the same order, so the same bits."""
+    from lidar_sweep import filters
+    rng = np.random.default_rng(31)
+    widths = {}
+    for size, half_width in ((0.1, 0.02), (0.1, 1.0), (0.05, 8.0), (0.01, 300.0), (0.01, 9000.0)):
+        points = _crowded_points(rng, 4000, half_width, size)
+        if half_width < size:
+            points = np.abs(points) % (0.9 * size) + 0.001       # all in one voxel
+        intensity = rng.uniform(0, 255, len(points)).astype(np.float32)
+        times = rng.uniform(0, 10, len(points))
+        local, bits = filters._local_keys(filters._cells(points, size))
+        widths[None if local is None else bits if bits <= 16 else 32 if bits <= 32 else 48] = True
+        grid, reference = VoxelGrid(size), _ReferenceVoxelGrid(size)
+        grid.add(points, intensity, times)
+        reference.add(points, intensity, times)
+        assert grid.occupied < len(points)
+        for got, expected in zip(grid.result(), reference.result()):
+            np.testing.assert_array_equal(got, expected)
+    assert widths.keys() >= {0, 32, 48, None} and any(0 < key <= 16 for key in widths if key is not None)
+
+
+def test_voxel_grid_earliest_time_whatever_the_order_of_the_times():
+    """A voxel's earliest time is its first point's where times rise in the order fed, its least where they
+    fall inside a few voxels (taken one by one) or many (reduceat): each the reference's, exactly."""
+    rng = np.random.default_rng(32)
+    points = _crowded_points(rng, 8000, 1.0, 0.05)
+    rising = np.sort(rng.uniform(0, 10, len(points)))
+    few_falls = rising.copy()
+    few_falls[rng.choice(len(points), 5, replace=False)] -= 5.0
+    ties = np.round(rising, 1)                          # equal times side by side: not a fall
+    for times in (rising, few_falls, ties, rng.uniform(0, 10, len(points))):
+        grid, reference = VoxelGrid(0.05), _ReferenceVoxelGrid(0.05)
+        for part in np.array_split(np.arange(len(points)), 3):
+            grid.add(points[part], np.zeros(part.size), times[part])
+            reference.add(points[part], np.zeros(part.size), times[part])
+        np.testing.assert_array_equal(grid.result()[2], reference.result()[2])
+        once = _ReferenceVoxelGrid(0.05)
+        once.add(points, np.zeros(len(points)), times)
+        np.testing.assert_array_equal(voxel_downsample(points, 0.05, None, times)[2], once.result()[2])

@@ -55,7 +55,6 @@ class VoxelGrid:
     every part costs the whole map each time.
     """
 
-    _BITS = 21                       # per axis in the packed key: ±2^20 voxels (±10 km at 1 cm)
     _FANOUT = 8
 
     def __init__(self, size):
@@ -65,20 +64,11 @@ class VoxelGrid:
         self._runs = []              # (keys, slots, level), oldest (highest level) first
         self._store = _Store()
 
-    def _keys(self, points):
-        cells = np.floor(points / self.size).astype(np.int64)
-        half = 1 << (self._BITS - 1)
-        if cells.min() < -half or cells.max() >= half:
-            raise ValueError("points more than %.0f m from the origin do not fit voxels of %g m"
-                             % (half * self.size, self.size))
-        cells += half
-        return (cells[:, 0] << (2 * self._BITS)) | (cells[:, 1] << self._BITS) | cells[:, 2]
-
     def add(self, points, intensity, times):
         points = np.asarray(points, dtype=np.float64)
         if not len(points):
             return
-        keys, sums = _reduce(self._keys(points), points, np.asarray(intensity, dtype=np.float64),
+        keys, sums = _reduce(self.size, points, np.asarray(intensity, dtype=np.float64),
                              np.asarray(times, dtype=np.float64))
         # Voxels already in a run take the part's sums in their slots; the rest get new slots and a new run.
         # Each run is searched only for the keys no earlier run held (the oldest, largest run first: on ground
@@ -97,10 +87,11 @@ class VoxelGrid:
             at = np.minimum(np.searchsorted(candidates, wanted), candidates.size - 1)
             held = candidates[at] == wanted
             if held.any():
-                self._store.absorb(run_slots[low + at[held]], sums[:, new[held]])
+                # take: a gather of whole columns, several times faster than fancy indexing sums[:, index]
+                self._store.absorb(run_slots[low + at[held]], sums.take(new[held], axis=1))
                 new = new[~held]
         if new.size:
-            slots = self._store.append(sums[:, new])
+            slots = self._store.append(sums if new.size == keys.size else sums.take(new, axis=1))
             self._runs.append((keys[new], slots, 0))
         runs = self._runs
         while len(runs) >= self._FANOUT and len({run[2] for run in runs[-self._FANOUT:]}) == 1:
@@ -146,8 +137,12 @@ class _Store:
                     continue
                 where, add = slots[mask] - (block << self.SHIFT), sums[:, mask]
             stored = self.blocks[block]
-            stored[:_EARLIEST, where] += add[:_EARLIEST]
-            stored[_EARLIEST, where] = np.minimum(stored[_EARLIEST, where], add[_EARLIEST])
+            # Row by row: 1-D gathers and scatters, faster than one 2-D fancy update of the rows together.
+            for row in range(_EARLIEST):
+                column = stored[row]
+                column[where] += add[row]
+            earliest = stored[_EARLIEST]
+            earliest[where] = np.minimum(earliest[where], add[_EARLIEST])
 
     def append(self, sums):
         """Store the columns ``sums`` in new slots; returns the slots."""
@@ -187,31 +182,110 @@ class _Store:
         return centroids, intensity, earliest
 
 
-def _reduce(keys, points, intensity, times):
-    """(sorted distinct keys, their sums as store columns) of one part. Sums by bincount, which adds each
-    voxel's points in the order fed, and the earliest time by reduceat. (A stable sort: not for the sums,
-    for speed, as a pass's keys come in runs that timsort finds.)"""
-    if keys.size < 2 or (keys[1:] > keys[:-1]).all():
+_BITS = 21                           # per axis in a voxel's key: ±2^20 voxels (±10 km at 1 cm)
+_DIGIT = 16                          # bits per radix pass of _voxel_order
+_FEW_FALLS = 64                      # voxels of a part whose times fall, taken one by one (else reduceat)
+
+
+def _cells(points, size):
+    """Each point's voxel as integer coordinates: three int64 arrays (x, y, z), one entry a point, each worked
+    out on its own column (no N×3 temporaries); ValueError where a point lies beyond the keys' reach (or is
+    not finite)."""
+    half = 1 << (_BITS - 1)
+    cells = []
+    for axis in range(3):
+        cell = np.floor(points[:, axis] / size)
+        if not (cell.min() >= -half and cell.max() < half):
+            raise ValueError("points more than %.0f m from the origin do not fit voxels of %g m"
+                             % (half * size, size))
+        cells.append(cell.astype(np.int64))
+    return cells
+
+
+def _pack(x, y, z):
+    """Each voxel's key (int64) from its cells: packed so that keys sort as the cells do, x first, then y, z."""
+    half = 1 << (_BITS - 1)
+    keys = x << (2 * _BITS)
+    keys += y << _BITS
+    keys += z
+    keys += (half << (2 * _BITS)) + (half << _BITS) + half
+    return keys
+
+
+def _local_keys(cells):
+    """(keys, bits): each point's voxel numbered densely inside the part's bounding box (x first, then y, z,
+    as _pack orders them), and the bits those numbers need; (None, 0) where they need more than 48."""
+    low = [int(cell.min()) for cell in cells]
+    extent = [int(cell.max()) - start + 1 for cell, start in zip(cells, low)]
+    bits = (extent[0] * extent[1] * extent[2] - 1).bit_length()
+    if bits > 3 * _DIGIT:
+        return None, 0
+    keys = cells[0] - low[0]
+    keys *= extent[1]
+    keys += cells[1]
+    keys -= low[1]
+    keys *= extent[2]
+    keys += cells[2]
+    keys -= low[2]
+    return keys, bits
+
+
+def _voxel_order(keys, bits):
+    """The stable order that sorts ``keys`` (non-negative, < 2^bits): a least-significant-digit radix sort, one
+    stable argsort of a 16-bit digit per pass, which NumPy does by counting (linear), where an argsort of the
+    int64 keys is a comparison sort, several times slower on a pass's points."""
+    order = None
+    for shift in range(0, max(bits, 1), _DIGIT):
+        digit = ((keys if order is None else keys[order]) >> shift).astype(np.uint16)   # wraps: the low 16 bits
+        step = np.argsort(digit, kind="stable")
+        order = step if order is None else order[step]
+    return order
+
+
+def _reduce(size, points, intensity, times):
+    """(sorted distinct keys, their sums as store columns) of one part's points in voxels of edge ``size``.
+    Sums by bincount, which adds each voxel's points in the order fed (reduceat, several times slower on a
+    pass of mostly single-point voxels, only where times do not rise in the order fed). The
+    points are ordered by their voxel numbers inside the part's bounding box (_local_keys), which sort as the
+    keys do, with a radix sort (_voxel_order): the same stable order as an argsort of the keys, faster."""
+    cells = _cells(points, size)
+    local, bits = _local_keys(cells)
+    spread = local is None
+    if spread:                       # a part spanning more than 2^48 voxels: sorted by its keys themselves
+        local = _pack(*cells)
+    if local.size < 2 or (local[1:] > local[:-1]).all():
         # One point a voxel, in key order (a pass already voxelled, as the assembler hands them on): as is.
-        sums = np.empty((_ROWS, keys.size))
+        sums = np.empty((_ROWS, local.size))
         sums[_SUMS], sums[_INTENSITY], sums[_COUNT], sums[_EARLIEST] = points.T, intensity, 1.0, times
-        return keys, sums
-    order = np.argsort(keys, kind="stable")
-    keys = keys[order]
-    first = np.empty(keys.size, dtype=bool)
+        return (local if spread else _pack(*cells)), sums
+    order = np.argsort(local, kind="stable") if spread else _voxel_order(local, bits)
+    ordered = local[order]
+    first = np.empty(ordered.size, dtype=bool)
     first[0] = True
-    np.not_equal(keys[1:], keys[:-1], out=first[1:])
+    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
     starts = np.flatnonzero(first)
-    voxel = np.empty(keys.size, dtype=np.intp)            # each point's voxel, in the order fed
-    voxel[order] = np.cumsum(first) - 1
+    group = np.cumsum(first) - 1                          # each point's voxel, in voxel order
+    voxel = np.empty(ordered.size, dtype=np.intp)         # ... and in the order fed
+    voxel[order] = group
     count = starts.size
     sums = np.empty((_ROWS, count))
     for row in range(3):
         sums[row] = np.bincount(voxel, points[:, row], count)
     sums[_INTENSITY] = np.bincount(voxel, intensity, count)
-    sums[_COUNT] = np.diff(np.append(starts, keys.size))
-    sums[_EARLIEST] = np.minimum.reduceat(times[order], starts)
-    return keys[starts], sums
+    sums[_COUNT] = np.diff(np.append(starts, ordered.size))
+    # A voxel's first time is its earliest where its times rise in the order fed (a recording's beams nearly
+    # always do); the few voxels where they fall take their least, and many such voxels a reduceat of all.
+    ordered_times = times[order]
+    sums[_EARLIEST] = ordered_times[starts]
+    falls = np.flatnonzero(~first[1:] & (ordered_times[1:] < ordered_times[:-1]))
+    if falls.size > _FEW_FALLS:
+        sums[_EARLIEST] = np.minimum.reduceat(ordered_times, starts)
+    elif falls.size:
+        ends = np.append(starts[1:], ordered.size)
+        for voxel_index in np.unique(group[falls + 1]).tolist():
+            sums[_EARLIEST, voxel_index] = ordered_times[starts[voxel_index]:ends[voxel_index]].min()
+    voxels = order[starts]           # each voxel's first point
+    return _pack(*(cell[voxels] for cell in cells)), sums
 
 
 def _merge(runs):
@@ -228,7 +302,7 @@ def voxel_downsample(points, voxel_size, intensity=None, times=None):
     if voxel_size <= 0 or len(points) == 0:
         return points, intensity, times
     # One part: VoxelGrid's reduction alone, its sums turned into the cloud with no store in between.
-    _, sums = _reduce(VoxelGrid(voxel_size)._keys(points), points,
+    _, sums = _reduce(float(voxel_size), points,
                       np.zeros(len(points)) if intensity is None else np.asarray(intensity, dtype=np.float64),
                       np.zeros(len(points)) if times is None else np.asarray(times, dtype=np.float64))
     count = sums[_COUNT]
