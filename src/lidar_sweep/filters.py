@@ -55,7 +55,10 @@ class VoxelGrid:
     every part costs the whole map each time.
     """
 
-    _FANOUT = 8
+    # 16 runs a merge, not 8: each voxel is moved by fewer merges (a merge of 8 runs costs nearly what one of
+    # 16 does); a pass over ground seen before searches more runs, but those are small. On a growing map
+    # (10000 scans, 2.6 M voxels, one process) the merges fell from about 30 to 9 µs a scan.
+    _FANOUT = 16
 
     def __init__(self, size):
         if size <= 0:
