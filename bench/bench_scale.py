@@ -1,11 +1,12 @@
 """Scale bench (make bench): bag_to_cloud's marginal cost per scan beside rosbag's raw iteration of the same
-bags, --voxel on a map that keeps growing, a second thread for the reader, and peak memory against recording
-length up to one hour for the merged cloud, --per-sweep and --voxel.
+bags, --voxel on a map that keeps growing, a second thread for the reader, where the cost per scan goes (by
+stage), and peak memory against recording length up to one hour for the merged cloud, --per-sweep and --voxel.
 
 The recordings are simulated once into bench_out/ (about 30 MB per 10 min) and reused. Every figure is printed
-from this run; nothing is asserted. Usage: bench/bench_scale.py [--quick] [--out DIR]
+from this run; nothing is asserted. Usage: bench/bench_scale.py [--quick] [--marginal-only] [--out DIR]
 """
 import argparse
+import math
 import os
 import queue
 import shutil
@@ -168,6 +169,99 @@ def marginal(folder, short, long):
     shutil.rmtree(out)
 
 
+class StageClock:
+    """CPU time (process_time) spent inside some functions of bag_to_cloud's pipeline, patched in this process:
+    where the marginal cost per scan goes. The stages timed do not nest (bag_to_cloud.convert calls them one
+    after the other), so their times add up; the rest is the whole run's less theirs."""
+
+    def __init__(self):
+        self.spent = {}
+        self.patched = []
+
+    def _add(self, stage, seconds):
+        self.spent[stage] = self.spent.get(stage, 0.0) + seconds
+
+    def wrap(self, owner, name, stage):
+        original = getattr(owner, name)
+
+        def timed(*args, **kwargs):
+            started = time.process_time()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                self._add(stage, time.process_time() - started)
+        setattr(owner, name, timed)
+        self.patched.append((owner, name, original))
+
+    def wrap_generator(self, owner, name, stage):
+        """A generator method, timed over each of its steps (its items' making), not while the caller works."""
+        original = getattr(owner, name)
+        clock = self
+
+        def timed(*args, **kwargs):
+            items = original(*args, **kwargs)
+            while True:
+                started = time.process_time()
+                try:
+                    item = next(items)
+                except StopIteration:
+                    clock._add(stage, time.process_time() - started)
+                    return
+                clock._add(stage, time.process_time() - started)
+                yield item
+        setattr(owner, name, timed)
+        self.patched.append((owner, name, original))
+
+    def restore(self):
+        for owner, name, original in reversed(self.patched):
+            setattr(owner, name, original)
+        self.patched = []
+
+
+def stages(folder, short, long):
+    """Marginal CPU µs per scan (long − short recording, best of 3) of each stage of bag_to_cloud, merged PLY
+    and --voxel (room)."""
+    from lidar_sweep import assembler, cloud_io
+    (short_path, config_path, short_scans), (long_path, _, long_scans) = (recording(folder, short),
+                                                                           recording(folder, long))
+    out = os.path.join(folder, "scale_out")
+    os.makedirs(out, exist_ok=True)
+    print("\nWhere the marginal cost per scan goes (CPU µs per scan, %d vs %d scans, best of 3; this process)"
+          % (short_scans, long_scans))
+    names = ("read + decode (SweepRecording.chunks)", "angles in (add_angles)", "projection (process)",
+             "write: merged stream (CloudStream.add)", "voxels: VoxelGrid.add", "finish (result, file, fsync, rename)",
+             "rest (whole run less the above)")
+    for label, extra, output in (("merged PLY", [], "m.ply"), ("--voxel %s (room)" % VOXEL, ["--voxel", VOXEL],
+                                                                 "v.ply")):
+        best = {}
+        for _ in range(3):
+            for path in (short_path, long_path):
+                clock = StageClock()
+                clock.wrap_generator(bagread.SweepRecording, "chunks", names[0])
+                clock.wrap(assembler.SweepAssembler, "add_angles", names[1])
+                clock.wrap(assembler.SweepAssembler, "process", names[2])
+                clock.wrap(cloud_io.CloudStream, "add", names[3])
+                clock.wrap(filters.VoxelGrid, "add", names[4])
+                clock.wrap(bag_to_cloud.Outputs, "finish", names[5])
+                started = time.process_time()
+                try:
+                    convert(path, config_path, os.path.join(out, output), *extra)
+                finally:
+                    clock.restore()
+                total = time.process_time() - started
+                clock.spent[names[6]] = total - sum(clock.spent.values())
+                for stage in names:
+                    key = (stage, path)
+                    best[key] = min(best.get(key, math.inf), clock.spent.get(stage, 0.0))
+        print("  %s:" % label)
+        for stage in names:
+            marginal_us = (best[stage, long_path] - best[stage, short_path]) / (long_scans - short_scans) * 1e6
+            print("    %-42s %6.1f" % (stage, marginal_us))
+        print("    %-42s %6.1f" % ("sum", sum((best[stage, long_path] - best[stage, short_path])
+                                              for stage in names) / (long_scans - short_scans) * 1e6))
+    shutil.rmtree(out)
+
+
 def peak_rss_of(command):
     """Run a command; (its peak resident memory in MiB, wall time). A fresh wrapper process waits for it,
     so the kernel's peak for the wrapper's children is this command's alone."""
@@ -224,11 +318,16 @@ def main():
         return bag_to_cloud.main(sys.argv[2:])
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="recordings up to 10 min only")
+    parser.add_argument("--marginal-only", action="store_true",
+                        help="only the marginal cost per scan and its stages (no memory against length)")
     parser.add_argument("--out", default=os.path.join(ROOT, "bench_out"),
                         help="folder for the recordings, kept for the next run (default bench_out/)")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
     marginal(args.out, 200, 1000)
+    stages(args.out, 200, 1000)
+    if args.marginal_only:
+        return 0
     memory(args.out, (60, 600) if args.quick else (60, 600, 1800, 3600))
     return 0
 

@@ -191,18 +191,21 @@ _FEW_FALLS = 64                      # voxels of a part whose times fall, taken 
 
 
 def _cells(points, size):
-    """Each point's voxel as integer coordinates: three int64 arrays (x, y, z), one entry a point, each worked
-    out on its own column (no N×3 temporaries); ValueError where a point lies beyond the keys' reach (or is
-    not finite)."""
+    """(cells, low, high): each point's voxel as integer coordinates, three int64 arrays (x, y, z) each worked
+    out on its own column (no N×3 temporaries), and their least and greatest per axis (ints); ValueError
+    where a point lies beyond the keys' reach (or is not finite)."""
     half = 1 << (_BITS - 1)
-    cells = []
+    cells, low, high = [], [], []
     for axis in range(3):
         cell = np.floor(points[:, axis] / size)
-        if not (cell.min() >= -half and cell.max() < half):
+        least, greatest = float(cell.min()), float(cell.max())
+        if not (least >= -half and greatest < half):
             raise ValueError("points more than %.0f m from the origin do not fit voxels of %g m"
                              % (half * size, size))
         cells.append(cell.astype(np.int64))
-    return cells
+        low.append(int(least))
+        high.append(int(greatest))
+    return cells, low, high
 
 
 def _pack(x, y, z):
@@ -215,11 +218,11 @@ def _pack(x, y, z):
     return keys
 
 
-def _local_keys(cells):
-    """(keys, bits): each point's voxel numbered densely inside the part's bounding box (x first, then y, z,
-    as _pack orders them), and the bits those numbers need; (None, 0) where they need more than 48."""
-    low = [int(cell.min()) for cell in cells]
-    extent = [int(cell.max()) - start + 1 for cell, start in zip(cells, low)]
+def _local_keys(cells, low, high):
+    """(keys, bits): each point's voxel numbered densely inside the part's bounding box (``low`` to ``high``
+    cells per axis; x first, then y, z, as _pack orders them), and the bits those numbers need; (None, 0)
+    where they need more than 48."""
+    extent = [greatest - least + 1 for least, greatest in zip(low, high)]
     bits = (extent[0] * extent[1] * extent[2] - 1).bit_length()
     if bits > 3 * _DIGIT:
         return None, 0
@@ -251,8 +254,8 @@ def _reduce(size, points, intensity, times):
     pass of mostly single-point voxels, only where times do not rise in the order fed). The
     points are ordered by their voxel numbers inside the part's bounding box (_local_keys), which sort as the
     keys do, with a radix sort (_voxel_order): the same stable order as an argsort of the keys, faster."""
-    cells = _cells(points, size)
-    local, bits = _local_keys(cells)
+    cells, low, high = _cells(points, size)
+    local, bits = _local_keys(cells, low, high)
     spread = local is None
     if spread:                       # a part spanning more than 2^48 voxels: sorted by its keys themselves
         local = _pack(*cells)
