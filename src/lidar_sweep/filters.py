@@ -250,10 +250,11 @@ def _voxel_order(keys, bits):
 
 def _reduce(size, points, intensity, times):
     """(sorted distinct keys, their sums as store columns) of one part's points in voxels of edge ``size``.
-    Sums by bincount, which adds each voxel's points in the order fed (reduceat, several times slower on a
-    pass of mostly single-point voxels, only where times do not rise in the order fed). The
-    points are ordered by their voxel numbers inside the part's bounding box (_local_keys), which sort as the
-    keys do, with a radix sort (_voxel_order): the same stable order as an argsort of the keys, faster."""
+    The points are ordered by their voxel numbers inside the part's bounding box (_local_keys), which sort as
+    the keys do, with a radix sort (_voxel_order): the same stable order as an argsort of the keys, faster.
+    Sums by bincount, which adds each voxel's points in the order fed; the earliest time is each voxel's
+    first where its times rise in the order fed, else their least (by reduceat where many voxels need it: it
+    is several times slower on a pass of mostly single-point voxels)."""
     cells, low, high = _cells(points, size)
     local, bits = _local_keys(cells, low, high)
     spread = local is None
