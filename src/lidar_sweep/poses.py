@@ -167,8 +167,8 @@ class PoseTrack:
     earlier), interpolated between samples and never beyond them, across a jump or across a hole longer than
     MAX_TF_GAP. ``static``: one pose that holds at every time (a /tf_static link).
 
-    ``at`` is the per-beam hot path: each segment's slerp angle is worked out once here, so a query costs a
-    search, two sines and a few products per beam."""
+    ``at`` is the per-beam hot path: each segment's slerp angle and direction are worked out once here, so a
+    query costs a search, a cosine, a sine and a few products per beam, in blocks of BLOCK beams."""
 
     def __init__(self, times, translations, rotations, static=False, checked=False):
         """``checked``: the samples are known finite, unit and in strictly increasing time order (a composed
@@ -190,8 +190,9 @@ class PoseTrack:
                 rotations = rotations * sign[:, None]
         self.static = bool(static)
         self.times, self.translations, self.rotations = times, translations, rotations
-        # Per segment: the slerp angle and 1/sin of it, and the segments no robot can cover (a jump), inside
-        # which there is no pose. Kept as 1-D columns: gathering from 1-D arrays is the cheapest per beam.
+        # Per segment: the slerp angle, the unit quaternion towards the next sample, the position step, and the
+        # segments no robot can cover (a jump), inside which there is no pose. Each component is kept as a
+        # contiguous row (coordinate-major): gathering from 1-D arrays is the cheapest per beam.
         self._columns = np.ascontiguousarray(rotations.T)
         self._positions_xyz = np.ascontiguousarray(translations.T)
         if times.size > 1:
