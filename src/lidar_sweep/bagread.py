@@ -922,16 +922,17 @@ def decode_transforms(messages, receive_times=False):
     for ordinal, (_, data) in enumerate(messages):
         size = len(data)
         by_layout.setdefault((size, bytes(data[:4]), bytes(data[16:size - _TRANSFORM.size])), []).append(ordinal)
-    samples = {}   # link -> [ordinals, times, values (N×7), receive times]: lists, or arrays of uniform rows
+    # link -> ([ordinal, time, values (7), receive time] lists of the one-by-one decoded, [arrays of the rows])
+    samples = {}
     for ordinals in by_layout.values():
         if len(ordinals) < UNIFORM_TRANSFORMS or not _decode_uniform(messages, ordinals, samples):
             _decode_each(messages, ordinals, samples)
     out = {}
-    for link, (ordinals, times, values, receive) in samples.items():
-        ordinals = np.concatenate([np.atleast_1d(np.asarray(o, dtype=np.int64)) for o in ordinals])
-        times = np.concatenate([np.atleast_1d(np.asarray(t, dtype=np.float64)) for t in times])
-        values = np.concatenate([np.asarray(v, dtype=np.float64).reshape(-1, 7) for v in values])
-        receive = np.concatenate([np.atleast_1d(np.asarray(r, dtype=np.float64)) for r in receive])
+    for link, (each, rows) in samples.items():
+        parts = rows + ([(np.array(each[0], dtype=np.int64), np.array(each[1], dtype=np.float64),
+                          np.array(each[2], dtype=np.float64).reshape(-1, 7), np.array(each[3], dtype=np.float64))]
+                        if each[0] else [])
+        ordinals, times, values, receive = (np.concatenate([part[k] for part in parts]) for k in range(4))
         if ordinals.size > 1 and not np.all(ordinals[1:] >= ordinals[:-1]):
             order = np.argsort(ordinals, kind="stable")
             times, values, receive = times[order], values[order], receive[order]
@@ -942,7 +943,9 @@ def decode_transforms(messages, receive_times=False):
 
 
 def _entry(samples, link):
-    return samples.setdefault(link, ([], [], [], []))
+    """A link's samples so far: (lists of the one-by-one decoded's ordinals, times, values and receive times,
+    a list of the same four as arrays, one per run of rows)."""
+    return samples.setdefault(link, (([], [], [], []), []))
 
 
 def _decode_each(messages, ordinals, samples):
@@ -962,11 +965,11 @@ def _decode_each(messages, ordinals, samples):
                 offset += 4 + length
                 values = _TRANSFORM.unpack_from(data, offset)
                 offset += _TRANSFORM.size
-                entry = _entry(samples, (parent.lstrip("/"), child.lstrip("/")))
-                entry[0].append(ordinal)
-                entry[1].append(secs + 1e-9 * nsecs)
-                entry[2].append(values)
-                entry[3].append(received)
+                each = _entry(samples, (parent.lstrip("/"), child.lstrip("/")))[0]
+                each[0].append(ordinal)
+                each[1].append(secs + 1e-9 * nsecs)
+                each[2].append(values)
+                each[3].append(received)
         except (struct.error, UnicodeDecodeError) as error:
             raise BagError("a TF message does not decode (%s)" % error)
 
@@ -993,11 +996,9 @@ def _decode_uniform(messages, ordinals, samples):
         return False
     stamps = np.ascontiguousarray(rows[:, 8:16]).view("<u4")
     values = np.ascontiguousarray(rows[:, size - _TRANSFORM.size:]).view("<f8")
-    entry = _entry(samples, (parent.lstrip("/"), child.lstrip("/")))
-    entry[0].append(np.asarray(ordinals, dtype=np.int64))
-    entry[1].append(stamps[:, 0] + 1e-9 * stamps[:, 1])
-    entry[2].append(values)
-    entry[3].append(np.array([messages[o][0] for o in ordinals], dtype=np.float64))
+    _entry(samples, (parent.lstrip("/"), child.lstrip("/")))[1].append(
+        (np.asarray(ordinals, dtype=np.int64), stamps[:, 0] + 1e-9 * stamps[:, 1], values,
+         np.array([messages[o][0] for o in ordinals], dtype=np.float64)))
     return True
 
 
