@@ -10,7 +10,9 @@
    /proc) and the latency from each pass's last beam to its cloud being published (the node's own measure)
    and received by a subscriber (rosbag record's receive time).
 3. The same with ~fixed_frame odom (the robot driving a circle): the per-scan time in process beside the one
-   without (the node's pose hook filled with the same serialised TF messages), the node's CPU share at 10 Hz,
+   without (the node's pose hook fed serialised TF messages between the scans and angles as they arrive, 20 ms
+   late, and processing when TF covers held scans, as the node's TF callback does), both for the scan
+   callbacks alone and for all the callbacks a scan brings (scan, angles, TF), the node's CPU share at 10 Hz,
    and the latency from TF covering a pass's last beam (the first /tf message stamped at or after it, as
    received) to the pass's cloud received. Plain and fixed-frame runs alternate, three rounds each, and the
    medians are printed with every round's figure: this machine's CPU shares drift by more than the difference.
