@@ -175,7 +175,8 @@ def test_transforms_decoded_as_rows_are_those_decoded_one_by_one(monkeypatch):
     decode_uniform = bagread._decode_uniform
     monkeypatch.setattr(bagread, "_decode_uniform", lambda *args: uniform.append(decode_uniform(*args)) or uniform[-1])
     rows = bagread.decode_transforms(messages, receive_times=True)
-    assert uniform == [True, True, True]      # odom -> base_link, odom -> base_lonk, map -> odom
+    # odom -> base_link and odom -> base_lonk (one length: tried together, then each), map -> odom
+    assert uniform.count(True) == 3 and uniform.count(False) == 1, uniform
     monkeypatch.setattr(bagread, "UNIFORM_TRANSFORMS", 10 ** 9)
     one_by_one = bagread.decode_transforms(messages, receive_times=True)
     expected = {}

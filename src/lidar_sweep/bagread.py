@@ -918,15 +918,26 @@ def decode_transforms(messages, receive_times=False):
     ``receive_times``, each value also carries the receive time of each sample's message (for mapping TF
     stamps onto the receive clock). Raises BagError on a message that does not decode."""
     messages = list(messages)
-    by_layout = {}   # length and the bytes that are not the seq, the stamp or the values: one publisher's
+    by_length = {}
     for ordinal, (_, data) in enumerate(messages):
-        size = len(data)
-        by_layout.setdefault((size, bytes(data[:4]), bytes(data[16:size - _TRANSFORM.size])), []).append(ordinal)
+        by_length.setdefault(len(data), []).append(ordinal)
     # link -> ([ordinal, time, values (7), receive time] lists of the one-by-one decoded, [arrays of the rows])
     samples = {}
-    for ordinals in by_layout.values():
-        if len(ordinals) < UNIFORM_TRANSFORMS or not _decode_uniform(messages, ordinals, samples):
+    for ordinals in by_length.values():
+        if len(ordinals) < UNIFORM_TRANSFORMS:
             _decode_each(messages, ordinals, samples)
+            continue
+        if _decode_uniform(messages, ordinals, samples):
+            continue
+        # Messages of one length but not one layout: by the bytes that are not the seq, the stamp or the
+        # values (one publisher's), each layout as rows where there are enough of it.
+        by_layout = {}
+        for ordinal in ordinals:
+            data = messages[ordinal][1]
+            by_layout.setdefault((bytes(data[:4]), bytes(data[16:len(data) - _TRANSFORM.size])), []).append(ordinal)
+        for layout in by_layout.values():
+            if len(layout) < UNIFORM_TRANSFORMS or not _decode_uniform(messages, layout, samples):
+                _decode_each(messages, layout, samples)
     out = {}
     for link, (each, rows) in samples.items():
         parts = rows + ([(np.array(each[0], dtype=np.int64), np.array(each[1], dtype=np.float64),
