@@ -181,7 +181,7 @@ def test_live_assembler_reports_each_projected_piece(wall):  # noqa: F811
 def test_tf_quaternion_matches_the_laser_pose(mount):
     m = Mount.preset(mount, rpy=(0.1, -0.2, 0.3))
     for phi in np.linspace(-3.0, 3.0, 13):
-        rotation, _ = m.laser_pose(phi)
+        rotation = m.shaft_rotation(phi) @ m.rotation     # DESIGN.md: R(u, d·φ + φ0)·R_m
         x, y, z, w = quaternion_from_matrix(rotation)
         angle = 2 * math.acos(max(-1.0, min(1.0, w)))
         axis = np.array([x, y, z]) / (math.sin(angle / 2) or 1.0)
@@ -191,13 +191,15 @@ def test_tf_quaternion_matches_the_laser_pose(mount):
 @pytest.mark.parametrize("mount", ["perpendicular", "parallel"])
 @pytest.mark.parametrize("direction, zero", [(1, 0.0), (-1, 0.4)])
 def test_laser_transforms_give_the_laser_pose_in_closed_form(mount, direction, zero):
-    """The live node's per-sample TF (LaserTransforms.at) is Mount.laser_pose: the quaternion's own matrix
-    (x, y, z, w written out) and the origin, on a mount with every parameter away from its default."""
+    """The live node's per-sample TF (LaserTransforms.at) is the laser frame of DESIGN.md's geometry: the
+    quaternion's own matrix (x, y, z, w written out) and the origin, on a mount with every parameter away from
+    its default."""
     m = Mount.preset(mount, axis=(0.1, -0.2, 1.0) if mount == "perpendicular" else None, direction=direction,
                      zero=zero, rpy=(0.1, -0.2, 0.3), offset=(0.03, -0.02, 0.05))
     transforms = LaserTransforms(m)
     for phi in np.linspace(-3.0, 3.0, 13):
-        rotation, origin = m.laser_pose(phi)
+        shaft = m.shaft_rotation(phi)                    # DESIGN.md: R(u, d·φ + φ0)·(R_m·p + t_m)
+        rotation, origin = shaft @ m.rotation, shaft @ m.offset
         t, (x, y, z, w) = transforms.at(phi)
         assert x * x + y * y + z * z + w * w == pytest.approx(1.0, abs=1e-12)
         from_quaternion = np.array([

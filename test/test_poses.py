@@ -224,3 +224,20 @@ def test_many_beams_are_posed_block_by_block_as_few_are(recorded):
         np.testing.assert_allclose(part.apply(points[start:start + 1000]), moved[start:start + 1000], rtol=0,
                                    atol=1e-12)
     assert 0 < whole.ok.sum() < n
+
+
+def test_a_live_store_keeps_its_coverage_through_non_finite_and_zero_samples():
+    """TF with a NaN stamp, an infinite position or a zero quaternion among good samples (a broken odometry
+    publisher): those samples are left out as they come, so the newest covered time stays the newest good
+    stamp (a NaN there once made every scan wait for TF and then lose its beams) and poses there are found."""
+    store = TransformStore(keep=60.0)
+    times = T0 + np.arange(50) / RATE
+    xyz, q = odometry(times)
+    store.add("odom", "sweep_base", times, xyz, q)
+    store.add("odom", "sweep_base", [math.nan], [(0.0, 0.0, 0.0)], [(0.0, 0.0, 0.0, 1.0)])
+    store.add("odom", "sweep_base", [times[-1] + 1.0], [(math.inf, 0.0, 0.0)], [(0.0, 0.0, 0.0, 1.0)])
+    store.add("odom", "sweep_base", [times[-1] + 2.0], [(0.0, 0.0, 0.0)], [(0.0, 0.0, 0.0, 0.0)])
+    assert store.newest("odom", "sweep_base") == times[-1]
+    poses = store.lookup("odom", "sweep_base", times[[10, -1]])
+    assert poses.ok.all() and np.isfinite(poses.translations).all()
+    np.testing.assert_allclose(poses.translations, xyz[[10, -1]], atol=1e-12)

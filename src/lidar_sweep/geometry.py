@@ -40,7 +40,7 @@ def quaternion_from_matrix(matrix):
 class LaserTransforms:
     """The laser frame's pose in the sweep base frame at one servo angle, as plain floats: the live node's TF,
     once per angle sample. Closed form (the shaft's quaternion about u times R_m's, worked out once): a few µs,
-    where Mount.laser_pose and a matrix-to-quaternion conversion take about 40."""
+    where the shaft's rotation matrix and a matrix-to-quaternion conversion take about 40."""
 
     def __init__(self, mount):
         self.axis = tuple(float(v) for v in mount.axis)
@@ -110,11 +110,6 @@ class Mount(NamedTuple):
     def shaft_rotation(self, servo_angle):
         """Rotation matrix of the sweep at one servo angle φ (radians)."""
         return rotation_about_axis(self.axis, self.direction * servo_angle + self.zero)
-
-    def laser_pose(self, servo_angle):
-        """(R, t): the laser frame's orientation and origin in the sweep base frame at servo angle φ."""
-        shaft = self.shaft_rotation(servo_angle)
-        return shaft @ self.rotation, shaft @ self.offset
 
     def rays(self, bearings, servo_angles):
         """Origins and unit directions (N×3 each) of beams at ``bearings`` swept to ``servo_angles``."""

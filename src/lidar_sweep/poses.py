@@ -80,27 +80,6 @@ def rotate(q, v):
     return np.moveaxis(out, 0, -1)
 
 
-def normalise(q):
-    q = np.asarray(q, dtype=np.float64)
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def slerp(q0, q1, s):
-    """Spherical linear interpolation between unit quaternions q0 and q1 (N×4) at fractions s (N,), along the
-    shorter arc."""
-    dot = np.sum(q0 * q1, axis=1)
-    q1 = np.where((dot < 0)[:, None], -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.minimum(dot, 1.0))
-    sin_theta = np.sin(theta)
-    # Close quaternions: the linear blend, renormalised, is slerp to far below a micro-radian.
-    close = sin_theta < 1e-6
-    safe = np.where(close, 1.0, sin_theta)
-    w0 = np.where(close, 1.0 - s, np.sin((1.0 - s) * theta) / safe)
-    w1 = np.where(close, s, np.sin(s * theta) / safe)
-    return normalise(w0[:, None] * q0 + w1[:, None] * q1)
-
-
 # --- one moving transform ----------------------------------------------------------------------------------
 def _valid_samples(times, translations, rotations):
     """The samples with finite values and a rotation that is one (normalised): arrays N, N×3, N×4."""
