@@ -38,6 +38,14 @@ def read(path):
     return chunks
 
 
+def transforms(path):
+    recording = bagread.SweepRecording(path)
+    try:
+        return recording.transforms()
+    finally:
+        recording.close()
+
+
 def assemble(chunks, config, poses=None):
     assembler = SweepAssembler(config, streaming=False, poses=poses)
     for chunk in chunks:
@@ -103,7 +111,7 @@ def main():
                 config = rig_config(truth)
                 moving = rig_config(truth, fixed_frame="odom")
                 chunks = read(path)
-                store = bagread.read_transforms(path)
+                store = transforms(path)
                 plain, plain_seconds, scans = assemble(chunks, config)
                 compensated, fixed_seconds, _ = assemble(chunks, moving, FixedFramePoses(store, "odom"))
                 row = [errors(scene, per_pass_at_stamp(plain, store)),

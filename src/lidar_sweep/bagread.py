@@ -1035,17 +1035,6 @@ def transform_chunks(path, topics=TF_TOPICS, receive_times=False):
                 yield conn in static, links
 
 
-def read_transforms(path, topics=TF_TOPICS):
-    """A poses.TransformStore of every transform on ``topics`` of the bag at ``path`` (/tf moving, /tf_static
-    static). A recording without them gives an empty store. Raises BagError."""
-    from lidar_sweep.poses import TransformStore
-    store = TransformStore()
-    for static, links in transform_chunks(path, topics):
-        for (parent, child), (times, translations, rotations) in links.items():
-            store.add(parent, child, times, translations, rotations, static=static)
-    return store
-
-
 def decode_angles(messages, type_name):
     """Decode (receive time, bytes) pairs of an angle type into (times, raw values) float64 arrays: the
     header stamp for ServoAngle, the receive time for the unstamped std_msgs types. Undecodable ones are

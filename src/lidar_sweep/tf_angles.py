@@ -57,25 +57,6 @@ def read_tf_messages(reader, decoder):
     return out
 
 
-def read_store(reader, decoder_of):
-    """A poses.TransformStore of the recording's /tf (moving) and /tf_static: a rosbag v2 file through
-    bagread.read_transforms, a rosbag2 recording decoded from its own definitions (``decoder_of()``)."""
-    from lidar_sweep import bagread
-    from lidar_sweep.poses import TransformStore
-    if reader.format == "ros1":
-        return bagread.read_transforms(reader.path)
-    store = TransformStore()
-    transforms = read_tf_messages(reader, decoder_of())
-    for kind in ("static", "dynamic"):
-        links = {}
-        for parent, child, stamp, translation, quaternion, _ in transforms[kind]:
-            links.setdefault((parent, child), []).append((stamp, translation, quaternion))
-        for (parent, child), samples in links.items():
-            store.add(parent, child, [s[0] for s in samples], [s[1] for s in samples], [s[2] for s in samples],
-                      static=(kind == "static"))
-    return store
-
-
 def read_samples(reader, decoder_of):
     """{(parent, child, static): LinkSamples} of the recording's /tf (static False) and /tf_static (True), with
     the receive time of every sample: a rosbag v2 file through bagread's decoder, a rosbag2 recording from its
@@ -112,6 +93,11 @@ def store_of(samples, time_maps=None):
             times = time_maps[(parent, child)](times)
         store.add(parent, child, times, link.translations, link.rotations, static=static)
     return store
+
+
+def read_store(reader, decoder_of):
+    """A poses.TransformStore of the recording's /tf (moving) and /tf_static, either recording format."""
+    return store_of(read_samples(reader, decoder_of))
 
 
 def moving_links(samples, frames):
