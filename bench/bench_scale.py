@@ -1,6 +1,7 @@
 """Scale bench (make bench): bag_to_cloud's marginal cost per scan beside rosbag's raw iteration of the same
-bags, --voxel on a map that keeps growing, a second thread for the reader, where the cost per scan goes (by
-stage), and peak memory against recording length up to one hour for the merged cloud, --per-sweep and --voxel.
+bags, --voxel on a map that keeps growing, the reader in a child process (--jobs 2, the default) against one
+process and against a second thread, where the cost per scan goes (by stage), and peak memory against
+recording length up to one hour for the merged cloud, --per-sweep and --voxel.
 
 The recordings are simulated once into bench_out/ (about 30 MB per 10 min) and reused. Every figure is printed
 from this run; nothing is asserted. Usage: bench/bench_scale.py [--quick] [--marginal-only] [--out DIR]
@@ -73,6 +74,13 @@ def raw_read(path):
             pass
 
 
+def cpu_time():
+    """CPU seconds of this process and of its children that have ended (bag_to_cloud's reader process, joined
+    before it returns): process_time alone would leave the child's reading out."""
+    times = os.times()
+    return times.user + times.system + times.children_user + times.children_system
+
+
 def convert(path, config_path, out, *extra):
     status = bag_to_cloud.main([path, "-o", out, "--config", config_path, "--quiet"] + list(extra))
     if status:
@@ -131,27 +139,31 @@ def marginal(folder, short, long):
     import open3d  # noqa: F401  (loaded once, as a warm process would have it)
     ways = [
         ("rosbag Python API, read_messages(raw=True), iterating only", lambda p: raw_read(p)),
-        ("bag_to_cloud: merged PLY", lambda p: convert(p, config_path, os.path.join(out, "m.ply"))),
-        ("bag_to_cloud: merged PLY, reader in a second thread",
-         lambda p: prefetching_convert(p, config_path, os.path.join(out, "m.ply"))),
+        ("bag_to_cloud: merged PLY (--jobs 2: reader in a child process)",
+         lambda p: convert(p, config_path, os.path.join(out, "m.ply"), "--jobs", "2")),
+        ("bag_to_cloud: merged PLY, --jobs 1 (one process)",
+         lambda p: convert(p, config_path, os.path.join(out, "m.ply"), "--jobs", "1")),
+        ("bag_to_cloud: merged PLY, --jobs 1, reader in a second thread",
+         lambda p: prefetching_convert(p, config_path, os.path.join(out, "m.ply"), "--jobs", "1")),
         ("bag_to_cloud: --voxel %s (room: the map stops growing)" % VOXEL,
          lambda p: convert(p, config_path, os.path.join(out, "v.ply"), "--voxel", VOXEL)),
         ("bag_to_cloud: --voxel %s, map growing (a pass 25 m on)" % VOXEL,
          lambda p: growing_map_convert(p, config_path, os.path.join(out, "g.ply"), "--voxel", VOXEL)),
     ]
     print("\nMarginal cost per scan: recordings of %d and %d scans (%.0f and %.0f s), in this process, best of 3 "
-          "rounds, this run; wall time, and CPU time (all threads: the machine is shared)" % (
+          "rounds, this run; wall time, and CPU time (all threads and the reader's child process: the machine "
+          "is shared)" % (
               short_scans, long_scans, short, long))
-    print("  %-58s %7s %7s %15s %7s | %14s %7s" % ("", "short s", "long s", "wall marginal", "vs raw",
+    print("  %-64s %7s %7s %15s %7s | %14s %7s" % ("", "short s", "long s", "wall marginal", "vs raw",
                                                  "CPU marginal", "vs raw"))
     # Rounds of every way in turn, the best of each kept: the machine's other load falls on all alike.
     best = {}
     for _ in range(3):
         for name, function in ways:
             for path in (short_path, long_path):
-                started, cpu = time.perf_counter(), time.process_time()
+                started, cpu = time.perf_counter(), cpu_time()
                 function(path)
-                for clock, elapsed in (("wall", time.perf_counter() - started), ("cpu", time.process_time() - cpu)):
+                for clock, elapsed in (("wall", time.perf_counter() - started), ("cpu", cpu_time() - cpu)):
                     best[name, path, clock] = min(elapsed, best.get((name, path, clock), elapsed))
     rates = {}
     for name, _ in ways:
@@ -159,11 +171,11 @@ def marginal(folder, short, long):
             rates[name, clock] = (long_scans - short_scans) / max(
                 best[name, long_path, clock] - best[name, short_path, clock], 1e-9)
         raw = ways[0][0]
-        print("  %-58s %7.2f %7.2f %7.0f scans/s %6.2fx | %6.0f scans/s %6.2fx" % (
+        print("  %-64s %7.2f %7.2f %7.0f scans/s %6.2fx | %6.0f scans/s %6.2fx" % (
             name, best[name, short_path, "wall"], best[name, long_path, "wall"], rates[name, "wall"],
             rates[name, "wall"] / rates[raw, "wall"], rates[name, "cpu"], rates[name, "cpu"] / rates[raw, "cpu"]))
     merged = ways[1][0]
-    for name, _ in ways[3:]:
+    for name, _ in ways[4:]:
         print("  %-58s %.2fx (wall) %.2fx (CPU) the merged PLY's cost per scan" % (
             name[14:], rates[merged, "wall"] / rates[name, "wall"], rates[merged, "cpu"] / rates[name, "cpu"]))
     shutil.rmtree(out)
@@ -226,7 +238,8 @@ def stages(folder, short, long):
                                                                            recording(folder, long))
     out = os.path.join(folder, "scale_out")
     os.makedirs(out, exist_ok=True)
-    print("\nWhere the marginal cost per scan goes (CPU µs per scan, %d vs %d scans, best of 3; this process)"
+    print("\nWhere the marginal cost per scan goes (CPU µs per scan, %d vs %d scans, best of 3; --jobs 1: every "
+          "stage in this process)"
           % (short_scans, long_scans))
     names = ("read + decode (SweepRecording.chunks)", "angles in (add_angles)", "projection (process)",
              "write: merged stream (CloudStream.add)", "voxels: VoxelGrid.add", "finish (result, file, fsync, rename)",
@@ -245,7 +258,7 @@ def stages(folder, short, long):
                 clock.wrap(bag_to_cloud.Outputs, "finish", names[5])
                 started = time.process_time()
                 try:
-                    convert(path, config_path, os.path.join(out, output), *extra)
+                    convert(path, config_path, os.path.join(out, output), "--jobs", "1", *extra)
                 finally:
                     clock.restore()
                 total = time.process_time() - started
@@ -262,15 +275,37 @@ def stages(folder, short, long):
     shutil.rmtree(out)
 
 
-def peak_rss_of(command):
-    """Run a command; (its peak resident memory in MiB, wall time). A fresh wrapper process waits for it,
-    so the kernel's peak for the wrapper's children is this command's alone."""
-    wrapper = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
-               "subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL); "
-               "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, time.perf_counter() - t)")
-    output = subprocess.run([sys.executable, "-c", wrapper] + command, check=True, stdout=subprocess.PIPE,
-                            universal_newlines=True).stdout.split()
-    return int(output[0]) / 1024.0, float(output[1])
+def proportional_kib(pid):
+    """The process's PSS (kiB): its private pages and its share of those it shares, so that the PSS of a
+    forked reader and of its parent add up to what the two take (their RSS would count shared pages twice)."""
+    try:
+        with open("/proc/%d/smaps_rollup" % pid) as stream:
+            return next(int(line.split()[1]) for line in stream if line.startswith("Pss:"))
+    except (OSError, StopIteration):      # ended in between
+        return 0
+
+
+def process_tree(pid):
+    try:
+        with open("/proc/%d/task/%d/children" % (pid, pid)) as stream:
+            children = [int(child) for child in stream.read().split()]
+    except OSError:
+        return [pid]
+    return [pid] + [p for child in children for p in process_tree(child)]
+
+
+def peak_memory_of(command):
+    """Run a command; (its peak memory in MiB: the sum of the PSS of it and its children, sampled every 20 ms,
+    wall time)."""
+    started = time.perf_counter()
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    peak = 0
+    while process.poll() is None:
+        peak = max(peak, sum(proportional_kib(pid) for pid in process_tree(process.pid)))
+        time.sleep(0.02)
+    if process.returncode:
+        raise SystemExit("%s failed (exit status %d)" % (" ".join(command), process.returncode))
+    return peak / 1024.0, time.perf_counter() - started
 
 
 def file_points(path):
@@ -285,8 +320,8 @@ def file_points(path):
 
 
 def memory(folder, durations):
-    print("\nPeak memory (child's ru_maxrss, MiB) and wall time of the bag_to_cloud command against recording "
-          "length; points in the output")
+    print("\nPeak memory (MiB: PSS of the bag_to_cloud command and its reader process, summed, sampled every 20 "
+          "ms) and wall time against recording length; points in the output")
     print("  %7s %7s %8s | %-22s | %-22s | %-25s | %-25s" % (
         "seconds", "scans", "bag MB", "merged PLY", "--per-sweep PLY", "--voxel %s (room)" % VOXEL,
         "--voxel %s (growing map)" % VOXEL))
@@ -300,13 +335,13 @@ def memory(folder, durations):
                 "--quiet"]
         for command, output in ((base, "m.ply"), (base + ["--per-sweep"], "s.ply"),
                                 (base + ["--voxel", VOXEL], "v.ply"), (grow + ["--voxel", VOXEL], "g.ply")):
-            rss, wall = peak_rss_of(command + ["-o", os.path.join(out, output)])
+            memory_mib, wall = peak_memory_of(command + ["-o", os.path.join(out, output)])
             if output == "s.ply":
                 files = [f for f in os.listdir(out) if f.startswith("s_")]
                 points = "%d files" % len(files)
             else:
                 points = "%d pts" % file_points(os.path.join(out, output))
-            cells.append("%5.0f %5.1fs %10s" % (rss, wall, points))
+            cells.append("%5.0f %5.1fs %10s" % (memory_mib, wall, points))
         shutil.rmtree(out)
         print("  %7d %7d %8.1f | %s" % (seconds, scans, os.path.getsize(path) / 1e6, " | ".join(cells)),
               flush=True)

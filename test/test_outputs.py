@@ -364,6 +364,9 @@ def test_signal_mid_run_leaves_nothing(long_bag, tmp_path, signal_number, status
     assert process.returncode == status, (stdout, stderr)
     assert stderr.strip() == "bag_to_cloud: interrupted; nothing was written", stderr
     assert os.listdir(str(tmp_path)) == []
+    # Nor a process: the reader's child (--jobs 2, the default on two cores) ends with the tool.
+    with pytest.raises(ProcessLookupError):
+        os.killpg(process.pid, 0)
 
 
 def test_interrupt_while_open3d_initialises_is_an_interrupt(wall_bag, tmp_path):

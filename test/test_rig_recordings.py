@@ -9,6 +9,8 @@ import yaml
 from rigbags import TRUTH_CONFIG, strip_definitions, write_rig_recording
 
 from lidar_sweep import config as configuration
+from lidar_sweep import reader_process
+from lidar_sweep.bagread import BagReader
 from lidar_sweep.cloud_io import read_cloud
 from lidar_sweep.scene import load_scene, surface_error
 from lidar_sweep.tools import bag_to_cloud
@@ -356,3 +358,47 @@ def test_implausible_scans_in_rosbag2_are_dropped_by_reason(tmp_path, capsys):
     chunk = bagread.decode_scans_cdr([(1.0, bad)] + messages[1:], None)
     assert chunk.batch.size == len(messages) - 1
     assert chunk.dropped == {plausibility.BAD_ANGLE_INCREMENT: 1}
+
+
+def test_two_jobs_make_the_same_cloud_and_summary(tmp_path, capsys, monkeypatch):
+    # --jobs 2 (the default on two cores) reads and decodes a rosbag v2 file of several chunks in a child
+    # process: the cloud and every line of the summary, the counts made while reading among them, must be
+    # those of one process.
+    path = recording_path(tmp_path, "ros1")
+    flags = write_rig_recording(path, "ros1", "servo", duration=30.0, zero_time_increment=True)
+    with BagReader(path) as reader:
+        assert len(reader.chunks) >= 2
+    children = []
+    iterate = reader_process.iterate
+
+    def counted(*args, **kwargs):
+        children.append(args)
+        return iterate(*args, **kwargs)
+    monkeypatch.setattr(reader_process, "iterate", counted)
+    results = {}
+    for jobs in ("1", "2"):
+        status, out, err, cloud = convert(tmp_path, path, flags + ["--jobs", jobs], capsys)
+        assert status == 0, err
+        assert len(children) == int(jobs) - 1
+        results[jobs] = ([line for line in out.splitlines() if not line.startswith("  took")],
+                         cloud.read_bytes())
+        if jobs == "1":
+            cloud.unlink()   # else the second run's summary says that it replaced the first one's file
+    assert results["2"] == results["1"]
+    assert "time_increment 0 in 299 scans: beams timed from scan_time" in out
+    assert rms_of(cloud) < FLOOR_RMS
+
+
+def test_corrupt_chunk_read_in_the_child_process(tmp_path, capsys):
+    path = recording_path(tmp_path, "ros1")
+    flags = write_rig_recording(path, "ros1", "servo", duration=30.0)
+    data = bytearray(open(path, "rb").read())
+    with BagReader(path) as reader:
+        position = sorted(reader.chunks)[1][0]
+    data[position + 4000:position + 4400] = b"\xff" * 400        # record lengths that overrun the chunk
+    with open(path, "wb") as stream:
+        stream.write(bytes(data))
+    status, out, err, cloud = convert(tmp_path, path, flags + ["--jobs", "2"], capsys)
+    assert status == 2
+    assert err.startswith("bag_to_cloud: error: %s: corrupt chunk at byte %d" % (path, position)), err
+    assert not cloud.exists() and os.listdir(str(tmp_path)) == ["rec.bag", "truth.yaml"]

@@ -632,10 +632,25 @@ class SweepRecording:
             return self.angle_topic
         return "/tf %s -> %s (TF angle)" % role[1]
 
-    def chunks(self):
-        """SweepChunk of each chunk (see BagReader.chunk_messages for the order)."""
+    def chunks(self, in_child_process=False):
+        """SweepChunk of each chunk (see BagReader.chunk_messages for the order). ``in_child_process``: read and
+        decode them in a child process on another core (reader_process) while the caller works on the ones
+        before; done for a rosbag v2 file of more than one chunk (rosbags' readers, SQLite among them, are not
+        to be used across a fork), else they are read here."""
         if self.clock_note is None:
             self.settle_clocks()
+        if not (in_child_process and isinstance(self.reader, BagReader) and self.size > 1):
+            yield from self._chunks()
+            return
+        from lidar_sweep import reader_process
+        counts = yield from reader_process.iterate(self._chunks, self._reading_counts)
+        self.unjointed, self.increments_filled, self.increments_from = counts
+
+    def _reading_counts(self):
+        """What a reading of the chunks counts, for the summary (handed back from the child process)."""
+        return self.unjointed, self.increments_filled, self.increments_from
+
+    def _chunks(self):
         self.unjointed = 0          # counted by this reading, not by the clock pass before it
         ids = sorted(set(self.scan_ids + self.angle_ids))
         tf_samples = self._tf_angles() if self.angle_from_tf else None

@@ -59,10 +59,18 @@ def build_parser():
     parser.add_argument("--bag-out", metavar="OUT.bag", help="also write the clouds as PointCloud2 on "
                         "/sweep/cloud to this bag")
     parser.add_argument("--preview", metavar="OUT.png", help="also render a picture of the merged cloud")
+    parser.add_argument("--jobs", type=int, choices=(1, 2), default=default_jobs(),
+                        help="processes: 2 reads and decodes a rosbag v2 file in a process of its own while "
+                             "this one projects and writes (default: 2 where there are two cores or more, "
+                             "else 1)")
     parser.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
                         help="progress bar on stderr (auto: when stderr is a terminal)")
     parser.add_argument("--quiet", action="store_true", help="print no summary")
     return parser
+
+
+def default_jobs():
+    return 2 if (os.cpu_count() or 1) >= 2 else 1
 
 
 def load_configuration(args):
@@ -282,7 +290,7 @@ def convert(args, config, progress):
         try:
             outputs.open()
             progress.start(recording.size)
-            for chunk in recording.chunks():
+            for chunk in recording.chunks(in_child_process=args.jobs > 1):
                 assembler.add_angles(chunk.angle_times, chunk.angles)
                 angle_count += chunk.angle_times.size
                 angle_times.append(chunk.angle_times)
@@ -459,6 +467,7 @@ def run(args):
     from lidar_sweep import config as configuration
     from lidar_sweep.cloud_io import OutputError
     from lidar_sweep.progress import Progress
+    from lidar_sweep.reader_process import ReaderProcessError
     try:
         config = load_configuration(args)
         if not os.path.exists(args.bag):
@@ -466,7 +475,7 @@ def run(args):
         check_outputs(args)
         progress = Progress(enabled={"always": True, "never": False}.get(args.progress, sys.stderr.isatty()))
         lines = convert(args, config, progress)
-    except (InputError, configuration.ConfigError, bagread.BagError, OutputError) as error:
+    except (InputError, configuration.ConfigError, bagread.BagError, OutputError, ReaderProcessError) as error:
         print("bag_to_cloud: error: %s" % error, file=sys.stderr)
         return EXIT_BAD_INPUT
     except OSError as error:    # a safety net: every expected one is turned into one of the errors above
