@@ -97,3 +97,20 @@ def test_a_child_that_dies_is_an_error_not_a_hang():
             pass
     assert time.monotonic() - started < 10
     assert gone(child)
+
+
+def test_without_a_child_process_the_work_is_done_here(monkeypatch):
+    import errno
+    import multiprocessing.context
+
+    def refused(self):
+        raise OSError(errno.EAGAIN, "Resource temporarily unavailable")
+    monkeypatch.setattr(multiprocessing.context.ForkProcess, "start", refused)
+    state = []
+    received = []
+
+    def consume():
+        received.append((yield from reader_process.iterate(lambda: numbered(3, state), lambda: list(state))))
+
+    assert [(i, pid) for i, pid, _ in consume()] == [(0, os.getpid()), (1, os.getpid()), (2, os.getpid())]
+    assert received == [[0, 1, 2]] and state == [0, 1, 2]

@@ -41,7 +41,8 @@ def iterate(generate, finish=None):
     """Yield the items of the generator ``generate()`` run in a forked child process; then return (as the
     generator's return value, for ``yield from``) what ``finish()`` gives in the child after the last item:
     the state the child's reading changed, which this process's copy does not see. An exception in the child
-    is raised here; closing this generator early ends the child."""
+    is raised here; closing this generator early ends the child. Where no child process can be started, the
+    generator runs in this process instead."""
     # Imported here: a short job, read in its own process, does not pay for multiprocessing's import.
     import multiprocessing
     context = multiprocessing.get_context("fork")
@@ -54,7 +55,13 @@ def iterate(generate, finish=None):
     sys.stdout.flush()
     sys.stderr.flush()
     child = context.Process(target=_child, args=(sender, generate, finish), daemon=True)
-    child.start()
+    try:
+        child.start()
+    except OSError:              # no process to be had (a process limit, no memory): the same work, here
+        receiver.close()
+        sender.close()
+        yield from generate()
+        return finish() if finish is not None else None
     sender.close()
     try:
         while True:
