@@ -5,8 +5,8 @@ gains nothing; a forked process reads and decodes the next chunks on the second 
 and writes (bag_to_cloud --jobs 2, issue 12). What the items are does not matter here: anything that pickles.
 """
 import fcntl
+import os
 import signal
-import sys
 
 # Linux's fcntl to size a pipe, and a size that holds a whole decoded chunk (about 0.7 MB for a bag of rosbag
 # record's 768 KB chunks): the child hands a chunk over and goes on reading instead of waiting until this
@@ -24,17 +24,25 @@ def _child(connection, generate, finish):
     # parent's terminate()) ends it at once, not through the parent's own handler that fork copied.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    status = 0
     try:
         for item in generate():
             connection.send(("item", item))
         connection.send(("end", finish() if finish is not None else None))
     except BaseException as error:     # handed to the parent, which raises it where it reads
+        status = 1
         try:
             connection.send(("error", error))
         except Exception:              # the error itself does not pickle: its text does
-            connection.send(("error", ReaderProcessError("%s: %s" % (type(error).__name__, error))))
+            try:
+                connection.send(("error", ReaderProcessError("%s: %s" % (type(error).__name__, error))))
+            except Exception:          # the parent has gone: nobody to tell
+                pass
     finally:
         connection.close()
+        # Out at once: no flush of the output buffers fork copied (the parent's to write, and a lock another
+        # thread of the parent held at the fork would never be released here), no exit handlers.
+        os._exit(status)
 
 
 def iterate(generate, finish=None):
@@ -51,13 +59,12 @@ def iterate(generate, finish=None):
         fcntl.fcntl(sender.fileno(), F_SETPIPE_SZ, PIPE_BYTES)
     except OSError:                    # a smaller pipe only makes the handover wait more
         pass
-    # Buffered output not yet written would be written twice: once by each process.
-    sys.stdout.flush()
-    sys.stderr.flush()
     child = context.Process(target=_child, args=(sender, generate, finish), daemon=True)
     try:
         child.start()
-    except OSError:              # no process to be had (a process limit, no memory): the same work, here
+    except OSError:
+        # No process to be had (a process limit, no memory, or a broken stdout that multiprocessing flushes
+        # before the fork): the same work, here.
         receiver.close()
         sender.close()
         yield from generate()
