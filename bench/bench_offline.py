@@ -137,15 +137,42 @@ def print_accuracy(rows, noise_mm):
           "interpolation at t − lag.")
 
 
-def peak_rss_of(command):
-    """Run a command; (its peak resident memory in MiB, wall time). A fresh wrapper process waits for it,
-    so the kernel's peak for the wrapper's children is this command's alone."""
-    wrapper = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
-               "subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL); "
-               "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, time.perf_counter() - t)")
-    output = subprocess.run([sys.executable, "-c", wrapper] + command, check=True, stdout=subprocess.PIPE,
-                            universal_newlines=True).stdout.split()
-    return int(output[0]) / 1024.0, float(output[1])
+def proportional_kib(pid):
+    """The process's PSS (kiB): its private pages and its share of those it shares, so that the PSS of a
+    forked reader and of its parent add up to what the two take (their RSS would count shared pages twice)."""
+    try:
+        with open("/proc/%d/smaps_rollup" % pid) as stream:
+            return next(int(line.split()[1]) for line in stream if line.startswith("Pss:"))
+    except (OSError, StopIteration):      # ended in between
+        return 0
+
+
+def process_tree(pid):
+    try:
+        with open("/proc/%d/task/%d/children" % (pid, pid)) as stream:
+            children = [int(child) for child in stream.read().split()]
+    except OSError:
+        return [pid]
+    return [pid] + [p for child in children for p in process_tree(child)]
+
+
+def peak_memory_of(command):
+    """Run a command; (its peak memory in MiB, wall time). The memory is the sum of the PSS of the command and
+    its children (bag_to_cloud's reader process with --jobs 2), sampled every 20 ms: their RSS would count the
+    pages they share twice, and ru_maxrss gives only the larger of the two."""
+    started = time.perf_counter()
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    peak = 0
+    while True:
+        peak = max(peak, sum(proportional_kib(pid) for pid in process_tree(process.pid)))
+        try:
+            process.wait(timeout=0.02)    # returns as soon as it ends: the wall time is not rounded up
+            break
+        except subprocess.TimeoutExpired:
+            pass
+    if process.returncode:
+        raise SystemExit("%s failed (exit status %d)" % (" ".join(command), process.returncode))
+    return peak / 1024.0, time.perf_counter() - started
 
 
 def student_style_loop(path, limit):
@@ -193,20 +220,25 @@ def throughput(folder, duration):
 
     out = os.path.join(folder, "long.ply")
     raw = best_of(raw_read)
-    convert = best_of(lambda: bag_to_cloud.main([path, "-o", out, "--config", config_path, "--quiet"]))
+    convert = best_of(lambda: bag_to_cloud.main([path, "-o", out, "--config", config_path, "--quiet",
+                                                 "--jobs", "2"]))
+    convert_one = best_of(lambda: bag_to_cloud.main([path, "-o", out, "--config", config_path, "--quiet",
+                                                     "--jobs", "1"]))
     convert_pcd = best_of(lambda: bag_to_cloud.main([path, "-o", out[:-4] + ".pcd", "--config", config_path,
                                                      "--quiet"]))
     cloud = read_cloud(out)
     write_only = best_of(lambda: write_cloud(os.path.join(folder, "w.ply"), cloud))
     student = student_style_loop(path, limit=min(scans, 400))
     command = ["rosrun", "lidar_sweep", "bag_to_cloud", path, "-o", out, "--config", config_path, "--quiet"]
-    rss, cold = peak_rss_of(command)
+    rss, cold = peak_memory_of(command)
     print("\nThroughput on one simulated recording: %.0f s, %d scans, %d messages, %.1f MB, %d points "
           "(best of 3, this machine, same run)" % (duration, scans, messages, size_mb, cloud.size))
     print("  %-62s %9.0f scans/s  (%.3f s)" % ("rosbag Python API, read_messages(raw=True), iterating only",
                                                scans / raw, raw))
-    print("  %-62s %9.0f scans/s  (%.3f s)" % ("bag_to_cloud in-process: read, project, write PLY",
+    print("  %-62s %9.0f scans/s  (%.3f s)" % ("bag_to_cloud in-process: read, project, write PLY (--jobs 2)",
                                                scans / convert, convert))
+    print("  %-62s %9.0f scans/s  (%.3f s)" % ("  the same in one process (--jobs 1)", scans / convert_one,
+                                               convert_one))
     print("  %-62s %9.0f scans/s  (%.3f s)" % ("  of which the PLY writer alone (cloud_io.write_cloud)",
                                                scans / write_only, write_only))
     print("  %-62s %9.0f scans/s  (%.3f s)" % ("bag_to_cloud in-process: read, project, write PCD",
@@ -214,13 +246,14 @@ def throughput(folder, duration):
     print("  %-62s %9.0f scans/s  (%.3f s)" % ("bag_to_cloud without the PLY writer (difference)",
                                                scans / max(convert - write_only, 1e-9), convert - write_only))
     print("  %-62s %9.0f scans/s" % ("student-style loop: deserialize + per-beam Python", student))
-    print("  %-62s %9.0f scans/s  (%.3f s, peak RSS %.0f MiB)" % (
+    print("  %-62s %9.0f scans/s  (%.3f s, peak %.0f MiB)" % (
         "bag_to_cloud as a command (cold start, imports included)", scans / cold, cold, rss))
     return path, config_path
 
 
 def memory(folder, durations):
-    print("\nPeak memory of the bag_to_cloud command against recording length (perpendicular, 30 deg/s)")
+    print("\nPeak memory of the bag_to_cloud command against recording length (perpendicular, 30 deg/s; PSS of the "
+          "command and its reader process, summed)")
     print("  %8s %8s %10s | %18s %18s" % ("seconds", "scans", "bag MB", "all points: MiB", "0.05 m voxels: MiB"))
     for duration in durations:
         path, truth = simulate(folder, "mem%d" % duration, "--duration", str(duration), "--seed", "5")
@@ -228,9 +261,9 @@ def memory(folder, durations):
         with open(config_path, "w") as stream:
             yaml.safe_dump({k: v for k, v in truth["config"].items() if k in configuration.DEFAULTS}, stream)
         base = ["rosrun", "lidar_sweep", "bag_to_cloud", path, "--config", config_path, "--quiet"]
-        full, _ = peak_rss_of(base + ["-o", os.path.join(folder, "m.ply")])
+        full, _ = peak_memory_of(base + ["-o", os.path.join(folder, "m.ply")])
         points = read_cloud(os.path.join(folder, "m.ply")).size
-        voxel, _ = peak_rss_of(base + ["-o", os.path.join(folder, "v.ply"), "--voxel", "0.05"])
+        voxel, _ = peak_memory_of(base + ["-o", os.path.join(folder, "v.ply"), "--voxel", "0.05"])
         voxels = read_cloud(os.path.join(folder, "v.ply")).size
         print("  %8.0f %8d %10.1f | %8.0f (%7d pts) %8.0f (%6d pts)" % (
             duration, truth["counts"]["scans"], os.path.getsize(path) / 1e6, full, points, voxel, voxels))

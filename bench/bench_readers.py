@@ -175,7 +175,9 @@ def throughput(folder, duration, repeat):
     config_path = os.path.join(folder, "truth.yaml")
     with open(config_path, "w") as stream:
         yaml.safe_dump(config, stream)
-    flags = ["--config", config_path, "--scan-stamp", "end"]
+    # In one process (--jobs 1): the readers are compared doing the same work (rosbag2 recordings are always
+    # read in the tool's own process; a rosbag v2 file by default in a child process of its own).
+    flags = ["--config", config_path, "--scan-stamp", "end", "--jobs", "1"]
     run_bag_to_cloud(path, folder, flags)      # warm-up: imports (Open3D for the writer) out of the timings
     size = os.path.getsize(path) / 1e6
     print("Throughput on one simulated ROS 1 bag: %g s, %.1f MB (scans/s, best of %d)" % (duration, size, repeat))
@@ -191,7 +193,7 @@ def throughput(folder, duration, repeat):
     for kind in ("rosbags", "bagread"):
         with ros1_reader(kind):
             _, job[kind] = best(lambda: run_bag_to_cloud(path, folder, flags), repeat)
-    print("  %-44s %12s %12.0f %12.0f" % ("bag_to_cloud (whole job, ROS 1 reader)", "-", scans / job["rosbags"],
+    print("  %-44s %12s %12.0f %12.0f" % ("bag_to_cloud --jobs 1 (whole job, ROS 1)", "-", scans / job["rosbags"],
                                             scans / job["bagread"]))
     for storage in ("sqlite3", "mcap"):
         target = os.path.join(folder, "long_" + storage)

@@ -11,7 +11,6 @@ import math
 import os
 import queue
 import shutil
-import subprocess
 import sys
 import threading
 import time
@@ -19,6 +18,7 @@ import time
 import numpy as np
 import rosbag
 import yaml
+from bench_offline import peak_memory_of  # the same measure as the offline bench's memory table
 
 from lidar_sweep import bagread, filters
 from lidar_sweep import config as configuration
@@ -273,39 +273,6 @@ def stages(folder, short, long):
         print("    %-42s %6.1f" % ("sum", sum((best[stage, long_path] - best[stage, short_path])
                                               for stage in names) / (long_scans - short_scans) * 1e6))
     shutil.rmtree(out)
-
-
-def proportional_kib(pid):
-    """The process's PSS (kiB): its private pages and its share of those it shares, so that the PSS of a
-    forked reader and of its parent add up to what the two take (their RSS would count shared pages twice)."""
-    try:
-        with open("/proc/%d/smaps_rollup" % pid) as stream:
-            return next(int(line.split()[1]) for line in stream if line.startswith("Pss:"))
-    except (OSError, StopIteration):      # ended in between
-        return 0
-
-
-def process_tree(pid):
-    try:
-        with open("/proc/%d/task/%d/children" % (pid, pid)) as stream:
-            children = [int(child) for child in stream.read().split()]
-    except OSError:
-        return [pid]
-    return [pid] + [p for child in children for p in process_tree(child)]
-
-
-def peak_memory_of(command):
-    """Run a command; (its peak memory in MiB: the sum of the PSS of it and its children, sampled every 20 ms,
-    wall time)."""
-    started = time.perf_counter()
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    peak = 0
-    while process.poll() is None:
-        peak = max(peak, sum(proportional_kib(pid) for pid in process_tree(process.pid)))
-        time.sleep(0.02)
-    if process.returncode:
-        raise SystemExit("%s failed (exit status %d)" % (" ".join(command), process.returncode))
-    return peak / 1024.0, time.perf_counter() - started
 
 
 def file_points(path):
