@@ -145,10 +145,10 @@ def marginal(folder, short, long):
          lambda p: convert(p, config_path, os.path.join(out, "m.ply"), "--jobs", "1")),
         ("bag_to_cloud: merged PLY, --jobs 1, reader in a second thread",
          lambda p: prefetching_convert(p, config_path, os.path.join(out, "m.ply"), "--jobs", "1")),
-        ("bag_to_cloud: --voxel %s (room: the map stops growing)" % VOXEL,
-         lambda p: convert(p, config_path, os.path.join(out, "v.ply"), "--voxel", VOXEL)),
-        ("bag_to_cloud: --voxel %s, map growing (a pass 25 m on)" % VOXEL,
-         lambda p: growing_map_convert(p, config_path, os.path.join(out, "g.ply"), "--voxel", VOXEL)),
+        ("bag_to_cloud: --voxel %s --jobs 2 (room: the map stops growing)" % VOXEL,
+         lambda p: convert(p, config_path, os.path.join(out, "v.ply"), "--voxel", VOXEL, "--jobs", "2")),
+        ("bag_to_cloud: --voxel %s --jobs 2, map growing (a pass 25 m on)" % VOXEL,
+         lambda p: growing_map_convert(p, config_path, os.path.join(out, "g.ply"), "--voxel", VOXEL, "--jobs", "2")),
     ]
     print("\nMarginal cost per scan: recordings of %d and %d scans (%.0f and %.0f s), in this process, best of 3 "
           "rounds, this run; wall time, and CPU time (all threads and the reader's child process: the machine "
@@ -176,7 +176,7 @@ def marginal(folder, short, long):
             rates[name, "wall"] / rates[raw, "wall"], rates[name, "cpu"], rates[name, "cpu"] / rates[raw, "cpu"]))
     merged = ways[1][0]
     for name, _ in ways[4:]:
-        print("  %-58s %.2fx (wall) %.2fx (CPU) the merged PLY's cost per scan" % (
+        print("  %-64s %.2fx (wall) %.2fx (CPU) the merged PLY's (--jobs 2) cost per scan" % (
             name[14:], rates[merged, "wall"] / rates[name, "wall"], rates[merged, "cpu"] / rates[name, "cpu"]))
     shutil.rmtree(out)
 

@@ -351,7 +351,7 @@ def test_signal_mid_run_leaves_nothing(long_bag, tmp_path, signal_number, status
     # rendering (Open3D's import alone takes seconds) keeps the process in that state long enough to be hit.
     process = subprocess.Popen(["rosrun", "lidar_sweep", "bag_to_cloud", str(long_bag), "-o",
                                 str(tmp_path / "s.ply"), "--per-sweep", "--bag-out", str(tmp_path / "c.bag"),
-                                "--preview", str(tmp_path / "p.png"), "--scan-stamp", "end"],
+                                "--preview", str(tmp_path / "p.png"), "--scan-stamp", "end", "--jobs", "2"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True,
                                start_new_session=True, preexec_fn=default_signals)
     deadline = time.time() + 60
@@ -364,7 +364,7 @@ def test_signal_mid_run_leaves_nothing(long_bag, tmp_path, signal_number, status
     assert process.returncode == status, (stdout, stderr)
     assert stderr.strip() == "bag_to_cloud: interrupted; nothing was written", stderr
     assert os.listdir(str(tmp_path)) == []
-    # Nor a process: the reader's child (--jobs 2, the default on two cores) ends with the tool.
+    # Nor a process: the reader's child process (--jobs 2) ends with the tool.
     with pytest.raises(ProcessLookupError):
         os.killpg(process.pid, 0)
 

@@ -361,9 +361,9 @@ def test_implausible_scans_in_rosbag2_are_dropped_by_reason(tmp_path, capsys):
 
 
 def test_two_jobs_make_the_same_cloud_and_summary(tmp_path, capsys, monkeypatch):
-    # --jobs 2 (the default on two cores) reads and decodes a rosbag v2 file of several chunks in a child
-    # process: the cloud and every line of the summary, the counts made while reading among them, must be
-    # those of one process.
+    # --jobs 2 (the default for long recordings on two cores) reads and decodes a rosbag v2 file of several
+    # chunks in a child process: the cloud and every line of the summary, the counts made while reading among
+    # them, must be those of one process.
     path = recording_path(tmp_path, "ros1")
     flags = write_rig_recording(path, "ros1", "servo", duration=30.0, zero_time_increment=True)
     with BagReader(path) as reader:
@@ -387,6 +387,16 @@ def test_two_jobs_make_the_same_cloud_and_summary(tmp_path, capsys, monkeypatch)
     assert results["2"] == results["1"]
     assert "time_increment 0 in 299 scans: beams timed from scan_time" in out
     assert rms_of(cloud) < FLOOR_RMS
+
+
+@pytest.mark.parametrize("cores, chunks, jobs, in_child", [
+    (2, bag_to_cloud.CHILD_READER_CHUNKS, None, True), (2, bag_to_cloud.CHILD_READER_CHUNKS - 1, None, False),
+    (1, 100, None, False), (1, 2, 2, True), (8, 100, 1, False)])
+def test_without_jobs_a_long_recording_is_read_in_a_child(monkeypatch, cores, chunks, jobs, in_child):
+    class Recording:
+        size = chunks
+    monkeypatch.setattr(os, "cpu_count", lambda: cores)
+    assert bag_to_cloud.reader_in_child(jobs, Recording()) is in_child
 
 
 def test_corrupt_chunk_read_in_the_child_process(tmp_path, capsys):

@@ -24,6 +24,10 @@ EXIT_OK, EXIT_BAD_INPUT = 0, 2
 # scans) a scan waits for angles that may never come (a recording whose angles stop).
 REORDER_WINDOW = 1.0
 HOLD_TIME = 5.0
+# Without --jobs, a rosbag v2 file of this many chunks (of rosbag record's 768 KB) or more is read in a child
+# process: below it (bench_scale, bench_offline: a few minutes of recording) the child's start costs about
+# what it saves.
+CHILD_READER_CHUNKS = 16
 
 
 def build_parser():
@@ -59,18 +63,23 @@ def build_parser():
     parser.add_argument("--bag-out", metavar="OUT.bag", help="also write the clouds as PointCloud2 on "
                         "/sweep/cloud to this bag")
     parser.add_argument("--preview", metavar="OUT.png", help="also render a picture of the merged cloud")
-    parser.add_argument("--jobs", type=int, choices=(1, 2), default=default_jobs(),
+    parser.add_argument("--jobs", type=int, choices=(1, 2),
                         help="processes: 2 reads and decodes a rosbag v2 file in a process of its own while "
-                             "this one projects and writes (default: 2 where there are two cores or more, "
-                             "else 1)")
+                             "this one projects and writes (default: 2 for a recording of %d chunks or more, "
+                             "about %d MB, where there are two cores; else 1)" % (
+                                 CHILD_READER_CHUNKS, CHILD_READER_CHUNKS * 768 // 1024))
     parser.add_argument("--progress", choices=("auto", "always", "never"), default="auto",
                         help="progress bar on stderr (auto: when stderr is a terminal)")
     parser.add_argument("--quiet", action="store_true", help="print no summary")
     return parser
 
 
-def default_jobs():
-    return 2 if (os.cpu_count() or 1) >= 2 else 1
+def reader_in_child(jobs, recording):
+    """Whether the recording is read in a child process: as --jobs says, else for a long recording on a machine
+    of two cores or more (on a short one, starting the process costs about what it saves)."""
+    if jobs is not None:
+        return jobs > 1
+    return (os.cpu_count() or 1) >= 2 and recording.size >= CHILD_READER_CHUNKS
 
 
 def load_configuration(args):
@@ -290,17 +299,19 @@ def convert(args, config, progress):
         try:
             outputs.open()
             progress.start(recording.size)
-            for chunk in recording.chunks(in_child_process=args.jobs > 1):
-                assembler.add_angles(chunk.angle_times, chunk.angles)
-                angle_count += chunk.angle_times.size
-                angle_times.append(chunk.angle_times)
-                skipped_angles += chunk.skipped_angles
-                for reason, count in chunk.scans.dropped.items():
-                    assembler.count_dropped(reason, count)
-                assembler.add_scans(chunk.scans.batch)
-                for sweep_pass in assembler.process():
-                    passes.append(pass_record(sweep_pass, outputs.add(sweep_pass)))
-                progress.update(chunk.chunks_done)
+            # Closed on every way out, so that a reader process ends with the work, not when collected.
+            with contextlib.closing(recording.chunks(reader_in_child(args.jobs, recording))) as chunks:
+                for chunk in chunks:
+                    assembler.add_angles(chunk.angle_times, chunk.angles)
+                    angle_count += chunk.angle_times.size
+                    angle_times.append(chunk.angle_times)
+                    skipped_angles += chunk.skipped_angles
+                    for reason, count in chunk.scans.dropped.items():
+                        assembler.count_dropped(reason, count)
+                    assembler.add_scans(chunk.scans.batch)
+                    for sweep_pass in assembler.process():
+                        passes.append(pass_record(sweep_pass, outputs.add(sweep_pass)))
+                    progress.update(chunk.chunks_done)
             for sweep_pass in assembler.process(final=True):
                 passes.append(pass_record(sweep_pass, outputs.add(sweep_pass)))
             progress.done()
