@@ -8,7 +8,7 @@ import rospy
 import tf2_py
 from geometry_msgs.msg import TransformStamped
 
-from lidar_sweep.poses import PoseError, PoseTrack, TransformStore, rotate
+from lidar_sweep.poses import PoseError, Poses, PoseTrack, TransformStore, rotate
 
 SPEED, YAW_RATE = 0.5, 0.5            # m/s, rad/s: the fastest motion the fixed frame is specified for
 T0, DURATION, RATE = 1000.0, 6.0, 50.0
@@ -63,6 +63,11 @@ def recorded():
     return store, buffer
 
 
+def float64_apply(poses, points):
+    """Points moved by the poses' float64 quaternions and translations (apply itself rotates in float32)."""
+    return Poses(poses.rotations, poses.translations, poses.ok).apply(points)
+
+
 def tf2_pose(buffer, target, source, time):
     tr = buffer.lookup_transform_core(target, source, rospy.Time.from_sec(time)).transform
     return (np.array([tr.translation.x, tr.translation.y, tr.translation.z]),
@@ -76,6 +81,7 @@ def test_chain_lookup_matches_tf2_per_beam(recorded):
     poses = store.lookup("odom", "sweep_base", times)
     assert poses.ok.all()
     point = np.array([2.0, -1.0, 0.5])      # a point 2.3 m from the laser: rotation errors show as distance
+    moved = poses.apply(np.tile(point, (times.size, 1)))       # the per-beam path the assembler takes
     for i, t in enumerate(times):
         translation, rotation = tf2_pose(buffer, "odom", "sweep_base", t)
         # Rotations exactly as tf2's; positions within micrometres (the static lever arm on the turning link).
@@ -83,6 +89,7 @@ def test_chain_lookup_matches_tf2_per_beam(recorded):
         np.testing.assert_allclose(poses.translations[i], translation, atol=1e-5)
         expected = rotate(rotation, point) + translation
         np.testing.assert_allclose(rotate(poses.rotations[i], point) + poses.translations[i], expected, atol=1e-5)
+        np.testing.assert_allclose(moved[i], expected, atol=1e-5)
 
 
 def test_inverse_direction_and_siblings_match_tf2(recorded):
@@ -108,12 +115,15 @@ def test_poses_sampled_per_scan_match_per_beam_lookups_within_half_a_millimetre(
     sampled = track.at(beam_times)
     assert sampled.ok.all()
     point = np.array([3.0, 4.0, 0.0])
-    worst = 0.0
+    moved = sampled.apply(np.tile(point, (beam_times.size, 1)))
+    worst = worst_applied = 0.0
     for i, t in enumerate(beam_times):
         translation, rotation = tf2_pose(buffer, "odom", "sweep_base", t)
         exact = rotate(rotation, point) + translation
         worst = max(worst, float(np.linalg.norm(rotate(sampled.rotations[i], point) + sampled.translations[i] - exact)))
+        worst_applied = max(worst_applied, float(np.linalg.norm(moved[i] - exact)))
     assert worst < 0.0005, worst
+    assert worst_applied < 0.0005, worst_applied
     assert worst > 0.0   # the sampled track is an approximation, not the same lookups
 
 
@@ -198,7 +208,10 @@ def test_live_lookups_over_their_span_give_the_whole_chains_poses():
             expected = whole.lookup(target, source, times)
             got = live.lookup(target, source, times)
             np.testing.assert_array_equal(got.ok, expected.ok)
-            np.testing.assert_allclose(got.apply(points)[got.ok], expected.apply(points)[got.ok], atol=1e-9)
+            # The float64 poses agree to rounding; apply (float32 rotation, per beam) to its own precision.
+            np.testing.assert_allclose(float64_apply(got, points)[got.ok], float64_apply(expected, points)[got.ok],
+                                       atol=1e-9)
+            np.testing.assert_allclose(got.apply(points)[got.ok], expected.apply(points)[got.ok], atol=2e-6)
             checked += int(got.ok.sum())
     assert checked > 40000
     assert not whole.lookup("odom", "sweep_base", odom_times[199:201].mean() + np.zeros(1)).ok[0]
@@ -223,6 +236,9 @@ def test_many_beams_are_posed_block_by_block_as_few_are(recorded):
         np.testing.assert_allclose(part.translations, whole.translations[start:start + 1000], rtol=0, atol=1e-12)
         np.testing.assert_allclose(part.apply(points[start:start + 1000]), moved[start:start + 1000], rtol=0,
                                    atol=1e-12)
+        # float32 rotation in apply: within micrometres of the float64 poses' result.
+        np.testing.assert_allclose(moved[start:start + 1000], float64_apply(part, points[start:start + 1000]),
+                                   rtol=0, atol=2e-6)
     assert 0 < whole.ok.sum() < n
 
 

@@ -17,6 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lidar_sweep import timing
+
 # A step between two TF samples faster than this is a jump (an odometry reset, a relocalisation), not motion:
 # nothing is interpolated across it.
 MAX_LINEAR_SPEED = 10.0      # m/s
@@ -58,26 +60,34 @@ def rotate(q, v):
     coordinate by coordinate, so its columns are contiguous like the projection's."""
     q = np.asarray(q, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
-    # In place where it can be: on a batch of beams the temporaries cost as much as the arithmetic.
+    out = np.empty((3,) + np.broadcast(q[..., 0], v[..., 0]).shape)
+    _rotate_rows(*(q[..., i] for i in range(4)), *(v[..., i] for i in range(3)),
+                 out=(out[0, ...], out[1, ...], out[2, ...]))
+    return np.moveaxis(out, 0, -1)
+
+
+def _rotate_rows(x, y, z, w, vx, vy, vz, out=None):
+    """[x', y', z']: the vectors (vx, vy, vz) rotated by the unit quaternions (x, y, z, w), element by element,
+    as v + w·c + u×c with c = 2·u×v; into the three arrays ``out`` when given. In place where it can be: on a
+    batch of beams the temporaries cost as much as the arithmetic."""
     cx = y * vz
     cx -= z * vy
-    cx *= 2.0
+    cx += cx
     cy = z * vx
     cy -= x * vz
-    cy *= 2.0
+    cy += cy
     cz = x * vy
     cz -= y * vx
-    cz *= 2.0
-    out = np.empty((3,) + cx.shape)
-    for row, c, base, u1, c2, u2, c1 in ((out[0, ...], cx, vx, y, cz, z, cy), (out[1, ...], cy, vy, z, cx, x, cz),
-                                          (out[2, ...], cz, vz, x, cy, y, cx)):
-        np.multiply(w, c, out=row)
+    cz += cz
+    rows = []
+    for index, (base, c, u1, c2, u2, c1) in enumerate(((vx, cx, y, cz, z, cy), (vy, cy, z, cx, x, cz),
+                                                       (vz, cz, x, cy, y, cx))):
+        row = np.multiply(w, c, out=None if out is None else out[index])
         row += base
         row += u1 * c2
         row -= u2 * c1
-    return np.moveaxis(out, 0, -1)
+        rows.append(row)
+    return rows
 
 
 # --- one moving transform ----------------------------------------------------------------------------------
@@ -185,12 +195,16 @@ class PoseTrack:
             self._towards = np.ascontiguousarray(towards.T)
             steps = np.diff(translations, axis=0)
             self._steps_xyz = np.ascontiguousarray(steps.T)
+            # What BeamPoses.apply gathers per beam for the slerp, in float32: angle, start and towards rows.
+            self._rotation_rows32 = np.vstack([self._theta, self._columns[:, :-1], self._towards]).astype(np.float32)
             distance = np.linalg.norm(steps, axis=1)
             self.jumps = ((distance > MAX_LINEAR_SPEED * dt) | (2.0 * self._theta > MAX_ANGULAR_SPEED * dt)
                           | (dt > MAX_TF_GAP))
             self._positions = np.arange(times.size, dtype=np.float64)
         else:
             self.jumps = np.zeros(0, dtype=bool)
+        jumps = np.flatnonzero(self.jumps)
+        self._jump_starts, self._jump_ends = times[jumps], times[jumps + 1]
 
     @property
     def size(self):
@@ -209,7 +223,9 @@ class PoseTrack:
         return float(self.times[-1]) if self.size else -math.inf
 
     def at(self, times):
-        """Poses at ``times`` (N,): ok only within [first, last] sample and not inside a jump."""
+        """Poses at ``times`` (N,): ok only within [first, last] sample and not inside a jump. Only ``ok`` is
+        worked out here; the BeamPoses evaluates the poses block by block as they are used, and moves points by
+        them without forming them first."""
         times = np.asarray(times, dtype=np.float64).reshape(-1)
         n = times.size
         if self.size == 0:
@@ -217,36 +233,100 @@ class PoseTrack:
         if self.size == 1:
             ok = np.ones(n, dtype=bool) if self.static else times == self.times[0]
             return Poses(np.tile(self.rotations[0], (n, 1)), np.tile(self.translations[0], (n, 1)), ok)
-        # Coordinate-major storage (N×4 and N×3 views of 4×N and 3×N): the per-beam arithmetic reads columns.
-        rotations, translations, ok = np.empty((4, n)), np.empty((3, n)), np.empty(n, dtype=bool)
+        ok = times >= self.times[0]
+        ok &= times <= self.times[-1]
+        if self._jump_starts.size:
+            # Inside a jump there is no pose; at a sample itself (either end of the segment) there is.
+            ok &= ~timing.strictly_inside(times, self._jump_starts, self._jump_ends)
+        return BeamPoses(self, times, ok)
+
+    def _locate(self, times):
+        """(segment, fraction into it) of each time, clamped to the samples' span."""
+        # The fractional sample index of each time (np.interp's C loop), split into segment and fraction.
+        fraction = np.interp(times, self.times, self._positions)
+        lower = fraction.astype(np.intp)
+        np.minimum(lower, self.size - 2, out=lower)
+        fraction -= lower
+        return lower, fraction
+
+
+class BeamPoses:
+    """Poses of a PoseTrack at many times, evaluated only as they are used, block by block (BLOCK times at once,
+    so the temporaries stay in the CPU's cache): ``apply`` moves points by them in one pass of slerp and
+    rotation, ``rotations``/``translations`` (for composing) are formed on first use. The interface of Poses;
+    where ``ok`` is false the pose is the identity."""
+
+    def __init__(self, track, times, ok):
+        self.track, self.times, self.ok = track, times, ok
+        self._poses = None
+
+    def select(self, index):
+        return BeamPoses(self.track, self.times[index], self.ok[index])
+
+    def poses(self):
+        """The Poses (float64 quaternions and translations), formed once."""
+        if self._poses is None:
+            n, track = self.ok.size, self.track
+            # Coordinate-major storage (N×4 and N×3 views of 4×N and 3×N): the per-beam arithmetic reads rows.
+            rotations, translations = np.empty((4, n)), np.empty((3, n))
+            for start in range(0, n, BLOCK):
+                block = slice(start, start + BLOCK)
+                lower, fraction = track._locate(self.times[block])
+                phase = track._theta.take(lower)
+                phase *= fraction
+                cos_phase, sin_phase = np.cos(phase), np.sin(phase)
+                for row, first, towards in zip(rotations[:, block], track._columns, track._towards):
+                    np.multiply(first.take(lower), cos_phase, out=row)
+                    row += towards.take(lower) * sin_phase
+                for row, first, step in zip(translations[:, block], track._positions_xyz, track._steps_xyz):
+                    np.multiply(step.take(lower), fraction, out=row)
+                    row += first.take(lower)
+            rotations, translations = rotations.T, translations.T
+            if not self.ok.all():
+                rotations[~self.ok], translations[~self.ok] = IDENTITY, 0.0
+            self._poses = Poses(rotations, translations, self.ok)
+        return self._poses
+
+    @property
+    def rotations(self):
+        return self.poses().rotations
+
+    @property
+    def translations(self):
+        return self.poses().translations
+
+    def inverse(self):
+        return self.poses().inverse()
+
+    def compose(self, other):
+        return self.poses().compose(other)
+
+    def apply(self, points):
+        """Points (N×3, one per pose) moved by their poses: per block the slerp and the rotation in float32 (as
+        the projection's trigonometry: < 3 µm at 40 m, far below the sensor's millimetre, and half the memory
+        traffic), the translation in float64 (odometry coordinates may be large)."""
+        track, n = self.track, self.ok.size
+        moved = np.empty((3, n))
         for start in range(0, n, BLOCK):
             block = slice(start, start + BLOCK)
-            self._interpolate(times[block], rotations[:, block], translations[:, block], ok[block])
-        rotations, translations = rotations.T, translations.T
-        if not ok.all():
-            rotations[~ok], translations[~ok] = IDENTITY, 0.0
-        return Poses(rotations, translations, ok)
-
-    def _interpolate(self, times, rotations, translations, ok):
-        """at() for one block of times, into its rows of the outputs (4×n, 3×n, n)."""
-        np.greater_equal(times, self.times[0], out=ok)
-        ok &= times <= self.times[-1]
-        # The fractional sample index of each time (np.interp's C loop), split into segment and fraction.
-        position = np.interp(times, self.times, self._positions)
-        lower = np.minimum(position.astype(np.int64), self.size - 2)
-        s = position - lower
-        if self.jumps.any():
-            # Inside a jump there is no pose; at a sample itself (either end of the segment) there is.
-            ok &= ~(self.jumps[lower] & (s > 0.0) & (s < 1.0))
-        phase = self._theta[lower]
-        phase *= s
-        cos_phase, sin_phase = np.cos(phase), np.sin(phase)
-        for row, start, towards in zip(rotations, self._columns, self._towards):
-            np.multiply(start[lower], cos_phase, out=row)
-            row += towards[lower] * sin_phase
-        for row, start, step in zip(translations, self._positions_xyz, self._steps_xyz):
-            np.multiply(step[lower], s, out=row)
-            row += start[lower]
+            lower, fraction = track._locate(self.times[block])
+            phase, x, y, z, w, towards_x, towards_y, towards_z, towards_w = (
+                row.take(lower) for row in track._rotation_rows32)
+            phase *= fraction.astype(np.float32)
+            cos_phase, sin_phase = np.cos(phase), np.sin(phase)
+            for component, towards in ((x, towards_x), (y, towards_y), (z, towards_z), (w, towards_w)):
+                component *= cos_phase      # q = q0·cos(sθ) + r·sin(sθ), in place
+                towards *= sin_phase
+                component += towards
+            rotated = _rotate_rows(x, y, z, w, *(points[block, axis].astype(np.float32) for axis in range(3)))
+            for row, part, first, step in zip(moved[:, block], rotated, track._positions_xyz, track._steps_xyz):
+                np.multiply(step.take(lower), fraction, out=row)
+                row += first.take(lower)
+                row += part
+        moved = moved.T
+        if not self.ok.all():
+            moved[~self.ok] = points[~self.ok]
+        return moved
 
 
 # --- a recording's TF tree -----------------------------------------------------------------------------------

@@ -138,13 +138,18 @@ def interpolate_angles(sample_times, sample_angles, query_times, max_gap):
     ok = (query_times >= sample_times[0]) & (query_times <= sample_times[-1])
     wide = np.flatnonzero(np.diff(sample_times) > max_gap)
     if wide.size:
-        # The wide gaps are few: mark the queries strictly inside one by their place among its ends.
-        ends = np.empty(2 * wide.size)
-        ends[0::2], ends[1::2] = sample_times[wide], sample_times[wide + 1]
-        inside = (np.searchsorted(ends, query_times, side="left") % 2 == 1) & (
-            np.searchsorted(ends, query_times, side="right") % 2 == 1)
-        ok &= ~inside
+        ok &= ~strictly_inside(query_times, sample_times[wide], sample_times[wide + 1])
     angles = np.interp(query_times, sample_times, sample_angles)
     if not ok.all():
         angles[~ok] = np.nan
     return angles, ok
+
+
+def strictly_inside(times, starts, ends):
+    """Where each of ``times`` lies strictly inside one of the intervals (starts[k], ends[k]): sorted intervals
+    that do not overlap (they may touch; their shared end is inside neither). A search among the intervals
+    (few: gaps, jumps), not among the times."""
+    last_before = np.searchsorted(starts, times, side="left") - 1     # the last interval starting before
+    inside = last_before >= 0
+    inside &= times < ends[np.maximum(last_before, 0)]
+    return inside
