@@ -8,6 +8,7 @@ from lidar_sweep.timing import (
     first_beam_times,
     interpolate_angles,
     last_beam_times,
+    strictly_inside,
 )
 
 
@@ -52,6 +53,21 @@ def test_interpolation_exact_linear_and_never_extrapolated():
     np.testing.assert_array_equal(ok, [False, True, True, True, True, False, True, True, True, False])
     np.testing.assert_allclose(values[ok], [0.0, 5.0, 10.0, 20.0, 50.0, 55.0, 60.0])
     assert np.isnan(values[~ok]).all()
+
+
+def test_a_sample_between_two_wide_gaps_is_an_angle_and_the_gaps_are_not():
+    ts = np.array([0.0, 3.0, 6.0, 6.5])
+    values, ok = interpolate_angles(ts, ts * 10.0, np.array([1.0, 3.0, 4.0, 6.0, 6.25]), max_gap=1.5)
+    np.testing.assert_array_equal(ok, [False, True, False, True, True])
+    np.testing.assert_allclose(values[ok], [30.0, 60.0, 62.5])
+
+
+def test_strictly_inside_intervals_that_touch():
+    starts, ends = np.array([1.0, 2.0, 5.0]), np.array([2.0, 3.0, 6.0])
+    times = np.array([0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 5.5, 6.0, 7.0, np.nan])
+    np.testing.assert_array_equal(strictly_inside(times, starts, ends),
+                                  [False, False, True, False, True, False, False, False, True, False, False, False])
+    assert not strictly_inside(times, np.zeros(0), np.zeros(0)).any()
 
 
 def test_interpolation_with_no_samples():

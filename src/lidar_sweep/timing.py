@@ -149,6 +149,8 @@ def strictly_inside(times, starts, ends):
     """Where each of ``times`` lies strictly inside one of the intervals (starts[k], ends[k]): sorted intervals
     that do not overlap (they may touch; their shared end is inside neither). A search among the intervals
     (few: gaps, jumps), not among the times."""
+    if not len(starts):
+        return np.zeros(np.shape(times), dtype=bool)
     last_before = np.searchsorted(starts, times, side="left") - 1     # the last interval starting before
     inside = last_before >= 0
     inside &= times < ends[np.maximum(last_before, 0)]
