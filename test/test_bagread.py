@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 import rosbag
 
+from lidar_sweep import bagread
 from lidar_sweep.bagread import BagError, BagReader, decode_angles, decode_scans
 from lidar_sweep.timing import ScanBatch
 
@@ -63,6 +64,84 @@ def test_real_recording_matches_rosbag(real_bag):
     np.testing.assert_array_equal(batch.ranges, np.concatenate([np.asarray(s.ranges, np.float32) for s in scans]))
     np.testing.assert_array_equal(batch.intensities,
                                   np.concatenate([np.asarray(s.intensities, np.float32) for s in scans]))
+
+
+def messages_both_ways(path, topics, monkeypatch):
+    """Each chunk's messages of ``topics`` read through the chunks' index and record by record (the index left
+    out), and how many chunks the indexed reading parsed record by record and how many it read at all."""
+    parsed, read = [0], [0]
+    parse, read_chunk = bagread._chunk_messages, BagReader._read_chunk
+
+    def counting_parse(*args):
+        parsed[0] += 1
+        return parse(*args)
+
+    def counting_read(self, position):
+        read[0] += 1
+        return read_chunk(self, position)
+
+    monkeypatch.setattr(bagread, "_chunk_messages", counting_parse)
+    monkeypatch.setattr(BagReader, "_read_chunk", counting_read)
+    with BagReader(str(path)) as reader:
+        ids = [c.id for c in reader.connections.values() if c.topic in topics]
+        indexed = [messages for messages, _ in reader.chunk_messages(ids)]
+        counts = parsed[0], read[0], len(reader.chunks)
+        reader.chunk_counts = {}
+        by_record = [messages for messages, _ in reader.chunk_messages(ids)]
+    return indexed, by_record, counts
+
+
+@pytest.mark.parametrize("compression", ["none", "bz2"])
+def test_indexed_reading_gives_the_records_messages_and_skips_chunks_without_them(tmp_path, monkeypatch,
+                                                                                  compression):
+    """The chunks' index data locate the wanted messages (rosbag's Python writer: op, conn, time): the same as
+    parsing every record; a chunk of other topics only (a camera's) is not read at all."""
+    import rospy
+    from std_msgs.msg import String
+
+    def camera(bag):
+        for k in range(60):      # about 2 MB of another topic in a row, between the sweep's messages
+            bag.write("/camera", String("x" * 40000), rospy.Time.from_sec(1e9 + 0.01 * k))
+    path = tmp_path / "wall.bag"
+    write_wall_bag(str(path), duration=8.0, compression=compression, extra=camera)
+    indexed, by_record, (parsed, read, chunks) = messages_both_ways(path, ("/scan", "/servo/angle"), monkeypatch)
+    assert indexed == by_record
+    assert sum(len(m) for chunk in indexed for m in chunk.values()) > 400
+    assert parsed == 0
+    assert read < chunks
+
+
+def test_indexed_reading_of_a_rosbag_record_recording(real_bag, monkeypatch):
+    """The real recording was made by rosbag record (C++), whose message records put conn before op: both
+    ways read it alike, and the index is used for every chunk."""
+    indexed, by_record, (parsed, read, chunks) = messages_both_ways(real_bag, ("/scan", "/tf"), monkeypatch)
+    assert indexed == by_record
+    assert sum(len(chunk[c]) for chunk in indexed for c in chunk) > 597
+    assert parsed == 0 and read == chunks
+
+
+def test_an_index_that_disagrees_with_the_records_is_not_trusted(tmp_path, monkeypatch):
+    """Index entries pointing at the wrong bytes: the chunk is parsed record by record and gives its messages
+    as they are."""
+    path = tmp_path / "wall.bag"
+    write_wall_bag(str(path), duration=4.0)
+    data = bytearray(path.read_bytes())
+    with BagReader(str(path)) as reader:
+        scan = reader.connections_on("/scan")[0].id
+        position = reader.chunks[0][0]
+        reader._read_chunk(position)
+        index_at = reader._file.tell()
+    # The first index data record after the chunk: shift its first entry's offset by one byte.
+    header_length = int.from_bytes(data[index_at:index_at + 4], "little")
+    first_entry = index_at + 4 + header_length + 4
+    offset = int.from_bytes(data[first_entry + 8:first_entry + 12], "little")
+    data[first_entry + 8:first_entry + 12] = (offset + 1).to_bytes(4, "little")
+    bad = tmp_path / "shifted.bag"
+    bad.write_bytes(bytes(data))
+    indexed, by_record, (parsed, _, _) = messages_both_ways(bad, ("/scan", "/servo/angle"), monkeypatch)
+    assert indexed == by_record and parsed == 1
+    expected, _, _ = messages_both_ways(path, ("/scan", "/servo/angle"), monkeypatch)
+    assert indexed == expected and len(indexed[0][scan]) > 10
 
 
 def test_not_a_bag(tmp_path):

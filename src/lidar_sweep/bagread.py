@@ -181,6 +181,7 @@ class BagReader:
         tail = self._file.read()
         self.connections = {}
         self.chunks = []    # (position, start time, end time)
+        self.chunk_counts = {}   # position -> {connection: messages in the chunk}, from its chunk info
         for header, data in _records(tail):
             fields = _fields(header)
             op = fields.get("op", b"\0")[0]
@@ -194,6 +195,9 @@ class BagReader:
                 position = struct.unpack("<Q", fields["chunk_pos"])[0]
                 start, end = (_TIME.unpack(fields[k]) for k in ("start_time", "end_time"))
                 self.chunks.append((position, start[0] + 1e-9 * start[1], end[0] + 1e-9 * end[1]))
+                if len(data) % 8 == 0:
+                    pairs = np.frombuffer(data, dtype="<u4").reshape(-1, 2).tolist()
+                    self.chunk_counts[position] = {conn: count for conn, count in pairs}
         if any(c[0] >= index_pos for c in self.chunks):
             raise BagError("corrupt index (a chunk lies past the index)")
 
@@ -225,15 +229,51 @@ class BagReader:
         of the wanted connections, the number of chunks read so far)."""
         wanted = set(connection_ids)
         for done, (position, _, _) in enumerate(sorted(self.chunks, key=lambda c: (c[1], c[0])), 1):
+            counts = self.chunk_counts.get(position)
+            if counts is not None and not any(counts.get(conn) for conn in wanted):
+                # The index says the chunk holds none of them: it is not read at all (a camera's chunks, say).
+                yield {conn: [] for conn in wanted}, done
+                continue
             try:
                 raw = self._read_chunk(position)
-                messages = _chunk_messages(raw, wanted)
+                messages = None
+                if counts is not None:
+                    offsets = self._read_chunk_index(len(counts), wanted)
+                    messages = _indexed_messages(raw, offsets, counts, wanted)
+                if messages is None:
+                    messages = _chunk_messages(raw, wanted)
             except (BagError, struct.error, KeyError, OSError, ValueError, EOFError) as error:
                 raise BagError("%s: corrupt chunk at byte %d (%s)" % (self.path, position, error))
             yield messages, done
 
+    def _read_chunk_index(self, records, wanted):
+        """{connection: offsets of its message records in the chunk} of the wanted connections, from the index
+        data records that follow the chunk just read (``records`` of them, one per connection in it); None
+        where they are not there as the format puts them (the chunk is then parsed record by record)."""
+        offsets = {}
+        for _ in range(records):
+            prefix = self._file.read(4)
+            if len(prefix) < 4:
+                return None
+            header = self._file.read(_U32.unpack(prefix)[0])
+            length = self._file.read(4)
+            if len(length) < 4:
+                return None
+            data = self._file.read(_U32.unpack(length)[0])
+            fields = _fields(header)
+            if fields.get("op", b"\0")[0] != OP_INDEX or fields.get("ver") != _U32.pack(1) or "conn" not in fields:
+                return None
+            (conn,) = _U32.unpack(fields["conn"])
+            if conn in wanted:
+                if len(data) % 12:
+                    return None
+                # Entries of (time secs, nsecs, offset), 12 bytes each: the offset is the third word.
+                offsets[conn] = np.frombuffer(data, dtype="<u4").reshape(-1, 3)[:, 2].astype(np.int64)
+        return offsets
+
     def _read_chunk(self, position):
-        """The decompressed records of the chunk at ``position``."""
+        """The decompressed records of the chunk at ``position`` (the file is left just after it, where its
+        index data records are)."""
         self._file.seek(position)
         prefix = self._file.read(4)
         if len(prefix) < 4:
@@ -253,10 +293,14 @@ class BagReader:
         return bytes(raw)
 
 
-# A message record's header as rosbag writes it: op, conn, time in this order; one unpack reads it all.
+# A message record's header as the recorders write it: op, conn, time (rosbag's Python writer) or conn, op,
+# time (rosbag record, C++: its fields in name order); one unpack reads either whole. The time and the data
+# length are at the same bytes in both.
 _MESSAGE_HEADER = struct.Struct("<I I3sB I5sI I5sII I")
+_MESSAGE_HEADER_CONN_FIRST = struct.Struct("<I I5sI I3sB I5sII I")
 _MESSAGE_HEADER_LENGTH = 38
 _MESSAGE_PREFIX = (b"op=", 2, b"conn=", b"time=")
+_MESSAGE_PREFIX_CONN_FIRST = (b"conn=", b"op=", 2, b"time=")
 
 
 def _chunk_messages(raw, wanted):
@@ -268,13 +312,19 @@ def _chunk_messages(raw, wanted):
     messages = {conn: [] for conn in wanted}
     unpack_u32 = _U32.unpack_from
     unpack_message = _MESSAGE_HEADER.unpack_from
+    unpack_conn_first = _MESSAGE_HEADER_CONN_FIRST.unpack_from
     offset, end = 0, len(raw)
     while offset < end:
         (header_length,) = unpack_u32(raw, offset)
         if header_length == _MESSAGE_HEADER_LENGTH and offset + 46 <= end:
             (_, _, op_name, op, _, conn_name, conn, _, time_name, secs, nsecs,
              data_length) = unpack_message(raw, offset)
-            if (op_name, op, conn_name, time_name) == _MESSAGE_PREFIX:
+            laid_out = (op_name, op, conn_name, time_name) == _MESSAGE_PREFIX
+            if not laid_out:
+                (_, _, conn_name, conn, _, op_name, op, _, time_name, secs, nsecs,
+                 data_length) = unpack_conn_first(raw, offset)
+                laid_out = (conn_name, op_name, op, time_name) == _MESSAGE_PREFIX_CONN_FIRST
+            if laid_out:
                 data_start = offset + 46
                 data_end = data_start + data_length
                 if data_end > end:
@@ -298,6 +348,54 @@ def _chunk_messages(raw, wanted):
                 secs, nsecs = _TIME.unpack(fields["time"])
                 messages[conn].append((secs + 1e-9 * nsecs, raw[data_start:data_end]))
         offset = data_end
+    return messages
+
+
+def _message_templates(conn):
+    """The first 34 bytes of a message record of connection ``conn`` in either layout (_MESSAGE_HEADER and
+    _MESSAGE_HEADER_CONN_FIRST: header length, then the fields with their lengths, up to the time)."""
+    return [np.frombuffer(struct.pack("<II3sBI5sII5s", _MESSAGE_HEADER_LENGTH, 4, b"op=", OP_MESSAGE, 9, b"conn=",
+                                      conn, 13, b"time="), dtype=np.uint8),
+            np.frombuffer(struct.pack("<II5sII3sBI5s", _MESSAGE_HEADER_LENGTH, 9, b"conn=", conn, 4, b"op=",
+                                      OP_MESSAGE, 13, b"time="), dtype=np.uint8)]
+
+
+def _indexed_messages(raw, offsets, counts, wanted):
+    """_chunk_messages of the wanted connections, from the message records at the offsets the chunk's index
+    gives (the others are not looked at), located and checked for all at once. None where the index and the
+    records disagree (a count, a record not laid out as rosbag writes it, a record past the chunk): the chunk is
+    then parsed record by record, which also finds any corruption."""
+    if offsets is None:
+        return None
+    buffer = np.frombuffer(raw, dtype=np.uint8)
+    messages = {}
+    for conn in wanted:
+        at = offsets.get(conn)
+        if at is None:
+            if counts.get(conn):
+                return None
+            messages[conn] = []
+            continue
+        if at.size != counts.get(conn, 0):
+            return None
+        if not at.size:
+            messages[conn] = []
+            continue
+        at = np.sort(at)
+        if at[-1] + 46 > buffer.size:
+            return None
+        heads = buffer[at[:, None] + np.arange(46)]            # each record's header and data length
+        if not any(np.array_equal(heads[:, :34], np.broadcast_to(template, (at.size, 34)))
+                   for template in _message_templates(conn)):
+            return None
+        secs, nsecs, lengths = np.ascontiguousarray(heads[:, 34:46]).view("<u4").T.astype(np.int64)
+        starts = at + 46
+        ends = starts + lengths
+        # A record may not run past the chunk, nor into the next record of its connection.
+        if ends[-1] > buffer.size or np.any(ends[:-1] > at[1:]):
+            return None
+        times = secs + 1e-9 * nsecs
+        messages[conn] = [(t, raw[start:end]) for t, start, end in zip(times.tolist(), starts.tolist(), ends.tolist())]
     return messages
 
 
