@@ -28,9 +28,12 @@ MAX_ANGULAR_SPEED = 4.0 * math.pi   # rad/s
 MAX_TF_GAP = 1.0             # s
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
+_WXYZ = [3, 0, 1, 2]     # quaternion rows x, y, z, w reordered w, x, y, z
 # Beams a pose step works on at once: its temporaries then stay in the CPU's cache (a whole recording's beams
-# at once take half as long again per beam).
-BLOCK = 8192
+# at once take half as long again per beam), and the live node's batch of about 16 scans (some 8000 beams) is
+# one block, not one and a scrap (each block costs some 20 µs of NumPy calls). Measured ad hoc: 8192, 16384 and
+# 32768 beams a block cost 49, 31 and 34 ns a beam on 130 000 beams.
+BLOCK = 16384
 
 
 class PoseError(ValueError):
@@ -56,38 +59,36 @@ def quaternion_conjugate(q):
 
 def rotate(q, v):
     """Vectors v (N×3 or 3) rotated by unit quaternions q (N×4 or 4), broadcast: v + 2w(u×v) + 2u×(u×v).
-    Written out per coordinate (np.cross costs several times as much on long arrays); the result is stored
-    coordinate by coordinate, so its columns are contiguous like the projection's."""
+    The result is stored coordinate by coordinate, so its columns are contiguous like the projection's."""
     q = np.asarray(q, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
-    out = np.empty((3,) + np.broadcast(q[..., 0], v[..., 0]).shape)
-    _rotate_rows(*(q[..., i] for i in range(4)), *(v[..., i] for i in range(3)),
-                 out=(out[0, ...], out[1, ...], out[2, ...]))
-    return np.moveaxis(out, 0, -1)
+    shape = np.broadcast(q[..., 0], v[..., 0]).shape
+    return np.moveaxis(_rotate_cyclic(_cyclic(q[..., :3], shape), q[..., 3], _cyclic(v, shape)), 0, -1)
 
 
-def _rotate_rows(x, y, z, w, vx, vy, vz, out=None):
-    """[x', y', z']: the vectors (vx, vy, vz) rotated by the unit quaternions (x, y, z, w), element by element,
-    as v + w·c + u×c with c = 2·u×v; into the three arrays ``out`` when given. In place where it can be: on a
-    batch of beams the temporaries cost as much as the arithmetic."""
-    cx = y * vz
-    cx -= z * vy
-    cx += cx
-    cy = z * vx
-    cy -= x * vz
-    cy += cy
-    cz = x * vy
-    cz -= y * vx
-    cz += cz
-    rows = []
-    for index, (base, c, u1, c2, u2, c1) in enumerate(((vx, cx, y, cz, z, cy), (vy, cy, z, cx, x, cz),
-                                                       (vz, cz, x, cy, y, cx))):
-        row = np.multiply(w, c, out=None if out is None else out[index])
-        row += base
-        row += u1 * c2
-        row -= u2 * c1
-        rows.append(row)
+def _cyclic(vectors, shape, dtype=np.float64):
+    """Vectors (…×3) as the rows x, y, z, x, y (5 × shape): rows[1:4] and rows[2:5] are then the components
+    shifted by one and by two, so a cross product takes three whole-array operations instead of nine."""
+    rows = np.empty((5,) + shape, dtype=dtype)
+    rows[0:3] = np.moveaxis(vectors, -1, 0)
+    rows[3:5] = rows[0:2]
     return rows
+
+
+def _rotate_cyclic(u, w, v):
+    """The vectors v rotated by the unit quaternions (u, w), element by element: v + w·c + u×c with c = 2·u×v
+    (u and v as _cyclic rows, w broadcast against them). Returns the 3 rows x, y, z. In place where it can be:
+    on a batch of beams the temporaries cost as much as the arithmetic."""
+    c = np.empty_like(v)
+    np.multiply(u[1:4], v[2:5], out=c[0:3])
+    c[0:3] -= u[2:5] * v[1:4]
+    c[0:3] += c[0:3]
+    c[3:5] = c[0:2]
+    rotated = c[0:3] * w
+    rotated += v[0:3]
+    rotated += u[1:4] * c[2:5]
+    rotated -= u[2:5] * c[1:4]
+    return rotated
 
 
 # --- one moving transform ----------------------------------------------------------------------------------
@@ -173,33 +174,30 @@ class PoseTrack:
     def _prepare(self, times, translations, rotations, static):
         # One hemisphere from sample to sample, so slerp takes the short way.
         if rotations.shape[0] > 1:
-            flips = np.sum(rotations[1:] * rotations[:-1], axis=1) < 0
+            flips = np.einsum("ij,ij->i", rotations[1:], rotations[:-1]) < 0
             if flips.any():
                 sign = np.cumprod(np.concatenate([[1.0], np.where(flips, -1.0, 1.0)]))
                 rotations = rotations * sign[:, None]
         self.static = bool(static)
         self.times, self.translations, self.rotations = times, translations, rotations
-        # Per segment: the slerp angle, the unit quaternion towards the next sample, the position step, and the
-        # segments no robot can cover (a jump), inside which there is no pose. Each component is kept as a
-        # contiguous row (coordinate-major): gathering from 1-D arrays is the cheapest per beam.
-        self._columns = np.ascontiguousarray(rotations.T)
-        self._positions_xyz = np.ascontiguousarray(translations.T)
         if times.size > 1:
             dt = np.diff(times)
-            dot = np.minimum(np.sum(rotations[1:] * rotations[:-1], axis=1), 1.0)
+            first, last = rotations[:-1], rotations[1:]
             # A tiny angle stands in for 0: sin(sθ)/sin θ is then s to machine precision.
-            self._theta = np.maximum(np.arccos(dot), 1e-9)
-            # Slerp as q0·cos(sθ) + r·sin(sθ), r the unit quaternion orthogonal to q0 towards q1: per beam two
-            # gathers, a cosine and a sine per component pair, where w0·q0 + w1·q1 needs both ends and 1/sin θ.
-            towards = (rotations[1:] - np.cos(self._theta)[:, None] * rotations[:-1]) / np.sin(self._theta)[:, None]
-            self._towards = np.ascontiguousarray(towards.T)
+            theta = np.maximum(np.arccos(np.minimum(np.einsum("ij,ij->i", first, last), 1.0)), 1e-9)
+            # Slerp as q0·cos(sθ) + r·sin(sθ), r the unit quaternion orthogonal to q0 towards q1: per beam one
+            # gather, a cosine and a sine, where w0·q0 + w1·q1 needs both ends and 1/sin θ.
+            towards = (last - np.cos(theta)[:, None] * first) / np.sin(theta)[:, None]
             steps = np.diff(translations, axis=0)
-            self._steps_xyz = np.ascontiguousarray(steps.T)
-            # What BeamPoses.apply gathers per beam for the slerp, in float32: angle, start and towards rows.
-            self._rotation_rows32 = np.vstack([self._theta, self._columns[:, :-1], self._towards]).astype(np.float32)
-            distance = np.linalg.norm(steps, axis=1)
-            self.jumps = ((distance > MAX_LINEAR_SPEED * dt) | (2.0 * self._theta > MAX_ANGULAR_SPEED * dt)
-                          | (dt > MAX_TF_GAP))
+            # Per segment, as rows (what BeamPoses gathers per beam, all rows in one take): the slerp angle, the
+            # first sample's rotation and the one towards the next (each w, x, y, z: see BeamPoses.apply for
+            # why w comes first), and the first sample's position and the step to the next.
+            self._rotation_rows = np.vstack([theta, first.T[_WXYZ], towards.T[_WXYZ]])
+            self._rotation_rows32 = self._rotation_rows.astype(np.float32)
+            self._translation_rows = np.vstack([translations[:-1].T, steps.T])
+            distance = np.sqrt(np.einsum("ij,ij->i", steps, steps))
+            # The segments no robot can cover (a jump) or a hole: no pose inside them.
+            self.jumps = (distance > MAX_LINEAR_SPEED * dt) | (2.0 * theta > MAX_ANGULAR_SPEED * dt) | (dt > MAX_TF_GAP)
             self._positions = np.arange(times.size, dtype=np.float64)
         else:
             self.jumps = np.zeros(0, dtype=bool)
@@ -267,20 +265,13 @@ class BeamPoses:
         """The Poses (float64 quaternions and translations), formed once."""
         if self._poses is None:
             n, track = self.ok.size, self.track
-            # Coordinate-major storage (N×4 and N×3 views of 4×N and 3×N): the per-beam arithmetic reads rows.
+            # Coordinate-major storage (N×4 and N×3 views of 4×N and 3×N), as the per-beam arithmetic makes them.
             rotations, translations = np.empty((4, n)), np.empty((3, n))
             for start in range(0, n, BLOCK):
                 block = slice(start, start + BLOCK)
                 lower, fraction = track._locate(self.times[block])
-                phase = track._theta.take(lower)
-                phase *= fraction
-                cos_phase, sin_phase = np.cos(phase), np.sin(phase)
-                for row, first, towards in zip(rotations[:, block], track._columns, track._towards):
-                    np.multiply(first.take(lower), cos_phase, out=row)
-                    row += towards.take(lower) * sin_phase
-                for row, first, step in zip(translations[:, block], track._positions_xyz, track._steps_xyz):
-                    np.multiply(step.take(lower), fraction, out=row)
-                    row += first.take(lower)
+                rotations[:, block] = _slerp(track._rotation_rows, lower, fraction)[[2, 3, 4, 1]]   # x, y, z, w
+                _translate(track, lower, fraction, translations[:, block])
             rotations, translations = rotations.T, translations.T
             if not self.ok.all():
                 rotations[~self.ok], translations[~self.ok] = IDENTITY, 0.0
@@ -310,23 +301,39 @@ class BeamPoses:
         for start in range(0, n, BLOCK):
             block = slice(start, start + BLOCK)
             lower, fraction = track._locate(self.times[block])
-            phase, x, y, z, w, towards_x, towards_y, towards_z, towards_w = (
-                row.take(lower) for row in track._rotation_rows32)
-            phase *= fraction.astype(np.float32)
-            cos_phase, sin_phase = np.cos(phase), np.sin(phase)
-            for component, towards in ((x, towards_x), (y, towards_y), (z, towards_z), (w, towards_w)):
-                component *= cos_phase      # q = q0·cos(sθ) + r·sin(sθ), in place
-                towards *= sin_phase
-                component += towards
-            rotated = _rotate_rows(x, y, z, w, *(points[block, axis].astype(np.float32) for axis in range(3)))
-            for row, part, first, step in zip(moved[:, block], rotated, track._positions_xyz, track._steps_xyz):
-                np.multiply(step.take(lower), fraction, out=row)
-                row += first.take(lower)
-                row += part
+            rows = _slerp(track._rotation_rows32, lower, fraction)
+            # w first: with x and y copied after z (over the spent "towards" rows), rows 2-6 are x, y, z, x, y,
+            # the quaternion's vector part as _cyclic rows, with no copy of z.
+            rows[5:7] = rows[2:4]
+            out = moved[:, block]
+            _translate(track, lower, fraction, out)
+            out += _rotate_cyclic(rows[2:7], rows[1], _cyclic(points[block], (lower.size,), np.float32))
         moved = moved.T
         if not self.ok.all():
             moved[~self.ok] = points[~self.ok]
         return moved
+
+
+
+def _slerp(rotation_rows, lower, fraction):
+    """The segments' rotation rows (PoseTrack._rotation_rows, float64 or float32) gathered at ``lower`` with
+    rows 1-4 the slerped quaternion (w, x, y, z) at each ``fraction``, in place on the gathered copy."""
+    rows = rotation_rows.take(lower, axis=1)
+    phase = rows[0]
+    np.multiply(phase, fraction, out=phase, casting="same_kind")
+    quaternion, towards = rows[1:5], rows[5:9]
+    quaternion *= np.cos(phase)
+    towards *= np.sin(phase)
+    quaternion += towards
+    return rows
+
+
+def _translate(track, lower, fraction, out):
+    """The interpolated positions (3 rows) into ``out``: the segment's first position plus its step times the
+    fraction."""
+    rows = track._translation_rows.take(lower, axis=1)
+    np.multiply(rows[3:6], fraction, out=out)
+    out += rows[0:3]
 
 
 # --- a recording's TF tree -----------------------------------------------------------------------------------
