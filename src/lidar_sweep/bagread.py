@@ -1031,9 +1031,13 @@ def decode_transforms(messages, receive_times=False):
     ``receive_times``, each value also carries the receive time of each sample's message (for mapping TF
     stamps onto the receive clock). Raises BagError on a message that does not decode."""
     messages = list(messages)
-    by_length = {}
-    for ordinal, (_, data) in enumerate(messages):
-        by_length.setdefault(len(data), []).append(ordinal)
+    lengths = list(map(len, (data for _, data in messages)))
+    if len(set(lengths)) == 1:      # one publisher's messages (the usual batch): no grouping loop
+        by_length = {lengths[0]: range(len(messages))}
+    else:
+        by_length = {}
+        for ordinal, length in enumerate(lengths):
+            by_length.setdefault(length, []).append(ordinal)
     # link -> ([ordinal, time, values (7), receive time] lists of the one-by-one decoded, [arrays of the rows])
     samples = {}
     for ordinals in by_length.values():
@@ -1113,7 +1117,7 @@ def _decode_uniform(messages, ordinals, samples):
     size = len(first)
     if count != 1 or 24 + length + child_length + _TRANSFORM.size != size:
         return False
-    rows = np.frombuffer(b"".join(bytes(messages[o][1]) for o in ordinals), dtype=np.uint8).reshape(-1, size)
+    rows = np.frombuffer(b"".join([messages[o][1] for o in ordinals]), dtype=np.uint8).reshape(-1, size)
     # Everything but the seq, the stamp and the seven values must be the first message's bytes.
     fixed = np.r_[0:4, 16:size - _TRANSFORM.size]
     if not (rows[:, fixed] == rows[0, fixed]).all():
