@@ -120,9 +120,10 @@ def test_indexed_reading_of_a_rosbag_record_recording(real_bag, monkeypatch):
     assert parsed == 0 and read == chunks
 
 
-def test_an_index_that_disagrees_with_the_records_is_not_trusted(tmp_path, monkeypatch):
-    """Index entries pointing at the wrong bytes: the chunk is parsed record by record and gives its messages
-    as they are."""
+@pytest.mark.parametrize("damage", ["offset", "header"])
+def test_an_index_that_disagrees_with_the_records_is_not_trusted(tmp_path, monkeypatch, damage):
+    """Index entries pointing at the wrong bytes, or index data records that are not what the format puts after
+    a chunk: the chunk is parsed record by record and gives its messages as they are."""
     path = tmp_path / "wall.bag"
     write_wall_bag(str(path), duration=4.0)
     data = bytearray(path.read_bytes())
@@ -131,11 +132,15 @@ def test_an_index_that_disagrees_with_the_records_is_not_trusted(tmp_path, monke
         position = reader.chunks[0][0]
         reader._read_chunk(position)
         index_at = reader._file.tell()
-    # The first index data record after the chunk: shift its first entry's offset by one byte.
+    # The first index data record after the chunk: shift its first entry's offset by one byte, or make its
+    # header's first field length absurd.
     header_length = int.from_bytes(data[index_at:index_at + 4], "little")
     first_entry = index_at + 4 + header_length + 4
-    offset = int.from_bytes(data[first_entry + 8:first_entry + 12], "little")
-    data[first_entry + 8:first_entry + 12] = (offset + 1).to_bytes(4, "little")
+    if damage == "offset":
+        offset = int.from_bytes(data[first_entry + 8:first_entry + 12], "little")
+        data[first_entry + 8:first_entry + 12] = (offset + 1).to_bytes(4, "little")
+    else:
+        data[index_at + 4:index_at + 8] = (10 ** 6).to_bytes(4, "little")
     bad = tmp_path / "shifted.bag"
     bad.write_bytes(bytes(data))
     indexed, by_record, (parsed, _, _) = messages_both_ways(bad, ("/scan", "/servo/angle"), monkeypatch)

@@ -251,24 +251,26 @@ class BagReader:
         data records that follow the chunk just read (``records`` of them, one per connection in it); None
         where they are not there as the format puts them (the chunk is then parsed record by record)."""
         offsets = {}
-        for _ in range(records):
-            prefix = self._file.read(4)
-            if len(prefix) < 4:
-                return None
-            header = self._file.read(_U32.unpack(prefix)[0])
-            length = self._file.read(4)
-            if len(length) < 4:
-                return None
-            data = self._file.read(_U32.unpack(length)[0])
-            fields = _fields(header)
-            if fields.get("op", b"\0")[0] != OP_INDEX or fields.get("ver") != _U32.pack(1) or "conn" not in fields:
-                return None
-            (conn,) = _U32.unpack(fields["conn"])
-            if conn in wanted:
-                if len(data) % 12:
+        try:
+            for _ in range(records):
+                prefix = self._file.read(4)
+                if len(prefix) < 4:
                     return None
-                # Entries of (time secs, nsecs, offset), 12 bytes each: the offset is the third word.
-                offsets[conn] = np.frombuffer(data, dtype="<u4").reshape(-1, 3)[:, 2].astype(np.int64)
+                header = self._file.read(_U32.unpack(prefix)[0])
+                length = self._file.read(4)
+                if len(length) < 4:
+                    return None
+                data = self._file.read(_U32.unpack(length)[0])
+                fields = _fields(header)
+                if (fields.get("op", b"\0")[:1] != bytes([OP_INDEX]) or fields.get("ver") != _U32.pack(1)
+                        or len(fields.get("conn", b"")) != 4 or len(data) % 12):
+                    return None
+                (conn,) = _U32.unpack(fields["conn"])
+                if conn in wanted:
+                    # Entries of (time secs, nsecs, offset), 12 bytes each: the offset is the third word.
+                    offsets[conn] = np.frombuffer(data, dtype="<u4").reshape(-1, 3)[:, 2].astype(np.int64)
+        except (BagError, struct.error, ValueError):
+            return None       # not index records after all: the chunk itself still says what it holds
         return offsets
 
     def _read_chunk(self, position):

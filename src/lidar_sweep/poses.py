@@ -314,7 +314,6 @@ class BeamPoses:
         return moved
 
 
-
 def _slerp(rotation_rows, lower, fraction):
     """The segments' rotation rows (PoseTrack._rotation_rows, float64 or float32) gathered at ``lower`` with
     rows 1-4 the slerped quaternion (w, x, y, z) at each ``fraction``, in place on the gathered copy."""
