@@ -55,10 +55,11 @@ def simulated_messages(seconds=24.0):
 TF_LATE = 0.02     # s: odometry received this long after its stamp, in process as live
 
 
-def tf_feed(scans):
+def tf_feed(scans, wobble=True):
     """(hook, messages): the node's pose hook (a LivePoses) holding base_link -> sweep_base (static), and
-    odom -> base_link (test/test_motion_support: a 0.5 m circle at 0.25 m/s) at 50 Hz over the scans' time as
-    (receive time, serialised TFMessage), received TF_LATE after their stamps, to be fed as they arrive."""
+    odom -> base_link (test/test_motion_support: a 0.5 m circle at 0.25 m/s, with a pitch wobble or, ``wobble``
+    False, on a level floor) at 50 Hz over the scans' time as (receive time, serialised TFMessage), received
+    TF_LATE after their stamps, to be fed as they arrive."""
     from tf2_msgs.msg import TFMessage
 
     from lidar_sweep.nodes.tf_poses import LivePoses
@@ -77,13 +78,13 @@ def tf_feed(scans):
     hook.add_message(serialised(motion.transform_msg("base_link", "sweep_base", first, *motion.SWEEP_ON_BASE)),
                      static=True)
     stamps = first + np.arange(int((last - first) * motion.TF_RATE) + 1) / motion.TF_RATE
-    xyz, q = motion.base_in_odom(stamps)
+    xyz, q = motion.base_in_odom(stamps, wobble=wobble)
     messages = [(t + TF_LATE, serialised(motion.transform_msg("odom", "base_link", t, p, r)))
                 for t, p, r in zip(stamps, xyz, q)]
     return hook, messages
 
 
-def bench_in_process(scans, angles, fixed_frame=""):
+def bench_in_process(scans, angles, fixed_frame="", wobble=True):
     """Both front ends from the same serialised LaserScan bytes: the node's path (numpy_msg deserialisation,
     ScanBatch, held until covered, projected in batches when due) and projectLaser's (rospy deserialisation,
     projection). Angle messages are fed between the scans as they would arrive."""
@@ -104,7 +105,7 @@ def bench_in_process(scans, angles, fixed_frame=""):
     config = configuration.validate({"servo_lag": LAG, "scan_stamp": "start", "fixed_frame": fixed_frame})
     hook, tf_messages = None, []
     if fixed_frame:
-        hook, tf_messages = tf_feed(scans)      # as the node gets them
+        hook, tf_messages = tf_feed(scans, wobble)      # as the node gets them
         assembler = LiveAssembler(config, poses=hook, pose_wait=0.5)
     else:
         assembler = LiveAssembler(config)
@@ -252,20 +253,22 @@ def ms(values):
 def best_of(scans, angles, rounds=5):
     """Each front end's round with the least total time (the machine is shared: the least disturbed one), for
     the node without and with a fixed frame, their rounds interleaved so that both see the same load."""
-    runs = [(bench_in_process(scans, angles), bench_in_process(scans, angles, "odom")) for _ in range(rounds)]
+    runs = [(bench_in_process(scans, angles), bench_in_process(scans, angles, "odom"),
+             bench_in_process(scans, angles, "odom", wobble=False)) for _ in range(rounds)]
     results = []
-    for which in (0, 1):
+    for which in (0, 1, 2):
         best = dict(min((r[which] for r in runs), key=lambda r: sum(r["scan"]) + sum(r["angle"]) + sum(r["tf"])))
         best["projectLaser"] = min((r[which]["projectLaser"] for r in runs), key=sum)
         results.append(best)
-    results[1]["cpu_ratio"] = float(np.median([fixed["scan_cpu"] / plain["scan_cpu"] for plain, fixed in runs]))
-    results[1]["all_cpu_ratio"] = float(np.median([fixed["all_cpu"] / plain["all_cpu"] for plain, fixed in runs]))
+    for which in (1, 2):
+        results[which]["cpu_ratio"] = float(np.median([r[which]["scan_cpu"] / r[0]["scan_cpu"] for r in runs]))
+        results[which]["all_cpu_ratio"] = float(np.median([r[which]["all_cpu"] / r[0]["all_cpu"] for r in runs]))
     return results
 
 
 def main():
     scans, angles = simulated_messages()
-    results, moving = best_of(scans, angles)
+    results, moving, level = best_of(scans, angles)
     with tempfile.TemporaryDirectory(prefix="bench_live_") as folder:
         tmp = Path(folder)
         for name in ("plain", "rolling", "fixed"):
@@ -307,15 +310,19 @@ def main():
                 "passes published", "scans dropped", "scan rate (Hz)", "angle rate (Hz)", "sweep period (s)"):
         if key in d:
             print("%-62s %8s" % ("node diagnostics: " + key, d[key]))
-    print("with ~fixed_frame odom: a robot driving a 0.5 m circle at 0.25 m/s, TF at 50 Hz, 20 ms late")
-    print("%-62s %s" % ("sweep_assembler per scan, fixed frame (ms)", ms(moving["scan"])))
-    print("%-62s %8.2f x   (goal <= 1.5 x)" % ("per-scan time with a fixed frame / without (wall, best rounds)",
-                                               np.mean(moving["scan"]) / np.mean(results["scan"])))
-    print("%-62s %8.2f x" % ("the same in CPU time, median of the interleaved rounds", moving["cpu_ratio"]))
-    print("%-62s %s" % ("sweep_assembler per TF message, fixed frame (ms)", ms(moving["tf"])))
-    print("%-62s %8.2f x   (goal <= 1.5 x)" % ("all callbacks (scans, angles, TF) per scan, fixed / without (CPU)",
-                                               moving["all_cpu_ratio"]))
-    print("%-62s %8.2f" % ("pose queries per scan (one per batch of beams)", moving["lookups"] / len(scans)))
+    print("with ~fixed_frame odom: a robot driving a 0.5 m circle at 0.25 m/s, TF at 50 Hz, 20 ms late; in process")
+    for label, run in (("pitching 0.03 rad (poses by quaternions)", moving),
+                       ("on a level floor (odometry turning about z alone: poses by yaw)", level)):
+        print("  " + label)
+        print("%-62s %s" % ("sweep_assembler per scan, fixed frame (ms)", ms(run["scan"])))
+        print("%-62s %8.2f x   (goal <= 1.5 x)" % ("per-scan time with a fixed frame / without (wall, best rounds)",
+                                                   np.mean(run["scan"]) / np.mean(results["scan"])))
+        print("%-62s %8.2f x" % ("the same in CPU time, median of the interleaved rounds", run["cpu_ratio"]))
+        print("%-62s %s" % ("sweep_assembler per TF message, fixed frame (ms)", ms(run["tf"])))
+        print("%-62s %8.2f x   (goal <= 1.5 x)" % ("all callbacks (scans, angles, TF) per scan, fixed / without "
+                                                   "(CPU)", run["all_cpu_ratio"]))
+        print("%-62s %8.2f" % ("pose queries per scan (one per batch of beams)", run["lookups"] / len(scans)))
+    print("live, the real nodes (TF from test_motion_support.py, pitching):")
     print("%-62s %7.2f %%   (goal <= 5 %% of one core)" % ("sweep_assembler CPU share at 10 Hz, fixed frame (median)",
                                                           100 * fixed["cpu"]))
     print("%-62s %s" % ("  each round (%), alternating with the plain ones", " ".join("%.2f" % (100 * r["cpu"])

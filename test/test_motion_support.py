@@ -30,14 +30,15 @@ def yaw_quaternion(yaw):
     return np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], axis=-1)
 
 
-def base_in_odom(times, reset=None):
+def base_in_odom(times, reset=None, wobble=True):
     """(translations N×3, quaternions N×4) of base_link in odom: a circle from bagtools.T0, with a little pitch
-    wobble; from ``reset`` (s after T0) on, odometry reset: the pose jumps by RESET_SHIFT and RESET_YAW."""
+    wobble (``wobble`` False: none, odometry that turns about z alone); from ``reset`` (s after T0) on,
+    odometry reset: the pose jumps by RESET_SHIFT and RESET_YAW."""
     tau = np.asarray(times, dtype=np.float64).reshape(-1) - bagtools.T0
     yaw = YAW_RATE * tau
     radius = SPEED / YAW_RATE
     xyz = np.stack([radius * np.sin(yaw), radius * (1 - np.cos(yaw)), 0.005 * np.sin(2 * tau)], axis=1)
-    pitch = 0.03 * np.sin(1.3 * tau)
+    pitch = 0.03 * np.sin(1.3 * tau) * wobble
     q_pitch = np.stack([np.zeros_like(pitch), np.sin(pitch / 2), np.zeros_like(pitch), np.cos(pitch / 2)], axis=1)
     q = quaternion_multiply(yaw_quaternion(yaw), q_pitch)
     if reset is not None:

@@ -18,13 +18,14 @@ def yaw_quaternion(yaw):
     return np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], axis=-1)
 
 
-def odometry(times):
-    """base_link in odom driving a circle of radius SPEED / YAW_RATE, with a little roll wobble."""
+def odometry(times, wobble=True):
+    """base_link in odom driving a circle of radius SPEED / YAW_RATE, with a little roll wobble (or none: a
+    planar track, turning about z alone)."""
     tau = times - T0
     yaw = YAW_RATE * tau
     radius = SPEED / YAW_RATE
     xyz = np.stack([radius * np.sin(yaw), radius * (1 - np.cos(yaw)), 0.01 * np.sin(3 * tau)], axis=1)
-    roll = 0.05 * np.sin(2 * tau)
+    roll = 0.05 * np.sin(2 * tau) * wobble
     q_roll = np.stack([np.sin(roll / 2), 0 * roll, 0 * roll, np.cos(roll / 2)], axis=1)
     # yaw then roll (R = Rz·Rx): Hamilton product written out for these two.
     qz = yaw_quaternion(yaw)
@@ -47,11 +48,12 @@ def transform_msg(parent, child, stamp, xyz, q):
     return msg
 
 
-@pytest.fixture(scope="module")
-def recorded():
-    """The same TF given to our TransformStore and to tf2's BufferCore."""
+@pytest.fixture(scope="module", params=["rolling", "planar"])
+def recorded(request):
+    """The same TF given to our TransformStore and to tf2's BufferCore: odometry with a roll wobble (poses by
+    quaternions) and without (a planar chain: poses by yaw)."""
     times = T0 + np.arange(int(DURATION * RATE) + 1) / RATE
-    xyz, q = odometry(times)
+    xyz, q = odometry(times, wobble=request.param == "rolling")
     store = TransformStore()
     store.add("odom", "base_footprint", times, xyz, q)
     buffer = tf2_py.BufferCore(rospy.Duration(3600))
@@ -60,6 +62,7 @@ def recorded():
     for (parent, child), (p, r) in STATIC.items():
         store.add(parent, child, [0.0], [p], [r], static=True)
         buffer.set_transform_static(transform_msg(parent, child, 0.0, p, r), "test")
+    assert store.track("odom", "sweep_base").planar == (request.param == "planar")
     return store, buffer
 
 
@@ -257,3 +260,23 @@ def test_a_live_store_keeps_its_coverage_through_non_finite_and_zero_samples():
     poses = store.lookup("odom", "sweep_base", times[[10, -1]])
     assert poses.ok.all() and np.isfinite(poses.translations).all()
     np.testing.assert_allclose(poses.translations, xyz[[10, -1]], atol=1e-12)
+
+
+def test_a_track_turning_about_z_alone_is_moved_by_its_yaw_and_any_tilt_by_quaternions():
+    """Planar (x and y of every quaternion within PLANAR_TOLERANCE of 0): points moved by the interpolated yaw,
+    as the float64 slerp's poses move them, across a turn through ±180° (the yaw wraps there); a tilt of
+    2e-6 rad makes the track not planar."""
+    times = T0 + np.arange(0.0, 4.0, 0.02)
+    yaw = 2.5 + 1.5 * (times - T0)           # through 180° at about 0.43 s
+    xyz = np.stack([np.cos(times), np.sin(times), 0.1 * times], axis=1)
+    points = np.random.default_rng(8).uniform(-8, 8, (5000, 3))
+    queries = np.sort(np.random.default_rng(9).uniform(T0 - 0.1, T0 + 4.0, 5000))
+    for tilt, planar in ((0.0, True), (1e-12, True), (1e-6, False)):
+        q = yaw_quaternion(yaw)
+        q[:, 0] = tilt
+        track = PoseTrack(times, xyz, q / np.linalg.norm(q, axis=1)[:, None])
+        assert track.planar == planar
+        poses = track.at(queries)
+        assert 0 < poses.ok.sum() < queries.size
+        np.testing.assert_allclose(poses.apply(points), float64_apply(poses, points), rtol=0,
+                                   atol=1e-9 if planar else 2e-5)

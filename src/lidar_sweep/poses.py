@@ -27,6 +27,10 @@ MAX_ANGULAR_SPEED = 4.0 * math.pi   # rad/s
 # interpolate across any gap in its cache; the live hook (nodes/tf_poses.py) refuses it with the same limit.
 MAX_TF_GAP = 1.0             # s
 
+# A track whose rotations are all about z (x and y of every quaternion within this of 0: a tilt below 2e-9 rad,
+# 0.1 µm at 40 m) turns about z alone: a ground robot's odometry, with the links that do not tilt it.
+PLANAR_TOLERANCE = 1e-9
+
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 _WXYZ = [3, 0, 1, 2]     # quaternion rows x, y, z, w reordered w, x, y, z
 # Beams a pose step works on at once: its temporaries then stay in the CPU's cache (a whole recording's beams
@@ -195,12 +199,21 @@ class PoseTrack:
             self._rotation_rows = np.vstack([theta, first.T[_WXYZ], towards.T[_WXYZ]])
             self._rotation_rows32 = self._rotation_rows.astype(np.float32)
             self._translation_rows = np.vstack([translations[:-1].T, steps.T])
+            # Turning about z alone, a pose is a yaw and a position: slerp between two such rotations is the
+            # yaw interpolated linearly (the short way, as slerp in one hemisphere goes), and moving a point
+            # needs a cosine, a sine and four products, where the quaternion's rotation takes some twenty.
+            self.planar = bool(np.all(np.abs(rotations[:, :2]) <= PLANAR_TOLERANCE))
+            if self.planar:
+                yaw = 2.0 * np.arctan2(rotations[:, 2], rotations[:, 3])
+                turn = np.remainder(np.diff(yaw) + math.pi, 2.0 * math.pi) - math.pi
+                self._yaw_rows = np.vstack([yaw[:-1], turn])
             distance = np.sqrt(np.einsum("ij,ij->i", steps, steps))
             # The segments no robot can cover (a jump) or a hole: no pose inside them.
             self.jumps = (distance > MAX_LINEAR_SPEED * dt) | (2.0 * theta > MAX_ANGULAR_SPEED * dt) | (dt > MAX_TF_GAP)
             self._positions = np.arange(times.size, dtype=np.float64)
         else:
             self.jumps = np.zeros(0, dtype=bool)
+            self.planar = False
         jumps = np.flatnonzero(self.jumps)
         self._jump_starts, self._jump_ends = times[jumps], times[jumps + 1]
 
@@ -295,18 +308,22 @@ class BeamPoses:
     def apply(self, points):
         """Points (N×3, one per pose) moved by their poses: per block the slerp and the rotation in float32 (as
         the projection's trigonometry: < 3 µm at 40 m, far below the sensor's millimetre, and half the memory
-        traffic), the translation in float64 (odometry coordinates may be large)."""
+        traffic), the translation in float64 (odometry coordinates may be large); on a planar track the yaw
+        and its rotation in float64."""
         track, n = self.track, self.ok.size
         moved = np.empty((3, n))
         for start in range(0, n, BLOCK):
             block = slice(start, start + BLOCK)
             lower, fraction = track._locate(self.times[block])
+            out = moved[:, block]
+            _translate(track, lower, fraction, out)
+            if track.planar:
+                _add_yawed(track, lower, fraction, points[block], out)
+                continue
             rows = _slerp(track._rotation_rows32, lower, fraction)
             # w first: with x and y copied after z (over the spent "towards" rows), rows 2-6 are x, y, z, x, y,
             # the quaternion's vector part as _cyclic rows, with no copy of z.
             rows[5:7] = rows[2:4]
-            out = moved[:, block]
-            _translate(track, lower, fraction, out)
             out += _rotate_cyclic(rows[2:7], rows[1], _cyclic(points[block], (lower.size,), np.float32))
         moved = moved.T
         if not self.ok.all():
@@ -325,6 +342,24 @@ def _slerp(rotation_rows, lower, fraction):
     towards *= np.sin(phase)
     quaternion += towards
     return rows
+
+
+def _add_yawed(track, lower, fraction, points, out):
+    """Add to ``out`` (3 rows) the points (N×3) turned by the planar track's interpolated yaw (float64)."""
+    rows = track._yaw_rows.take(lower, axis=1)
+    yaw = rows[1]
+    yaw *= fraction
+    yaw += rows[0]
+    cos_yaw, sin_yaw = np.cos(yaw), np.sin(yaw)
+    x, y = points[:, 0], points[:, 1]
+    turned = cos_yaw * x
+    turned -= sin_yaw * y
+    out[0] += turned
+    sin_yaw *= x
+    cos_yaw *= y
+    sin_yaw += cos_yaw
+    out[1] += sin_yaw
+    out[2] += points[:, 2]
 
 
 def _translate(track, lower, fraction, out):

@@ -60,6 +60,7 @@ from lidar_sweep.beams import NO_TRANSFORM
 from lidar_sweep.clocks import LiveStamps
 from lidar_sweep.cloud import Cloud
 from lidar_sweep.geometry import LaserTransforms
+from lidar_sweep.heap import give_back_freed_memory
 from lidar_sweep.live import (
     DEFAULT_PROCESS_PERIOD,
     JumpDetector,
@@ -531,7 +532,7 @@ class SweepAssemblerNode:
             now = time.monotonic()
             if now >= next_trim:
                 next_trim = now + TRIM_PERIOD
-                _give_back_memory()
+                give_back_freed_memory()
             if self.tf_pending:
                 with self.lock:         # the servo stopped sending: what is pending goes out anyway
                     self._send_tf(now)
@@ -544,23 +545,6 @@ class SweepAssemblerNode:
                     self.rospy.logwarn_throttle(10, "diagnostics: %s" % error)
                 next_time = now + period
             time.sleep(min(0.1, max(0.0, next_time - now)))
-
-
-def _give_back_memory():
-    """Return freed heap to the system (glibc keeps what a burst's large temporaries left free; without this
-    the node stays at its peak size after a burst). A no-op where there is no glibc."""
-    global _MALLOC_TRIM
-    if _MALLOC_TRIM is None:
-        try:
-            import ctypes
-            _MALLOC_TRIM = ctypes.CDLL("libc.so.6").malloc_trim
-        except (OSError, AttributeError):
-            _MALLOC_TRIM = False
-    if _MALLOC_TRIM:
-        _MALLOC_TRIM(0)
-
-
-_MALLOC_TRIM = None
 
 
 def _keep(values, value):

@@ -477,8 +477,10 @@ def run(args):
     from lidar_sweep import bagread
     from lidar_sweep import config as configuration
     from lidar_sweep.cloud_io import OutputError
+    from lidar_sweep.heap import keep_freed_memory
     from lidar_sweep.progress import Progress
     from lidar_sweep.reader_process import ReaderProcessError
+    keep_freed_memory()     # the chunks' temporaries from the heap, not from fresh pages each (lidar_sweep.heap)
     try:
         config = load_configuration(args)
         if not os.path.exists(args.bag):

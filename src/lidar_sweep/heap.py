@@ -1,0 +1,47 @@
+"""glibc's heap, set for NumPy's large temporaries (ROS-free; a no-op where the C library is not glibc).
+
+By default glibc serves every allocation of 128 KB or more by a fresh mmap, gives it back to the system when it
+is freed, and trims the heap's top whenever 128 KB or more of it is free. The beam pipeline's temporaries are of
+that size (a chunk's beams: hundreds of kB to a few MB an array), so each one starts as untouched pages,
+faulted in on its first write. bag_to_cloud keeps them in the heap instead (keep_freed_memory); measured ad hoc
+on a 60 s recording, three interleaved rounds, best CPU of 5 runs each: 28-34 ms against 32-48 ms as glibc
+comes, 41-46 against 48-75 with --fixed-frame. The live node, whose batches are small, gives back what a burst
+left instead (give_back_freed_memory), so that it does not stay at its peak size.
+"""
+import ctypes
+import ctypes.util
+
+# mallopt parameters (malloc.h)
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+# Blocks up to this size from the heap (glibc's most: 32 MiB on 64-bit), and this much free at its top kept.
+HEAP_BLOCKS = 32 << 20
+KEEP_FREE = 64 << 20
+
+_libc = None
+
+
+def _glibc():
+    global _libc
+    if _libc is None:
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _libc = libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else False
+        except OSError:
+            _libc = False
+    return _libc
+
+
+def keep_freed_memory():
+    """Serve large blocks from the heap and keep up to KEEP_FREE of it when freed, for the rest of the process
+    (its children inherit it). Returns whether glibc took it."""
+    libc = _glibc()
+    if not libc:
+        return False
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, HEAP_BLOCKS)) and bool(libc.mallopt(M_TRIM_THRESHOLD, KEEP_FREE))
+
+
+def give_back_freed_memory():
+    """Return the heap's free memory to the system now (glibc keeps what a burst of large temporaries left)."""
+    libc = _glibc()
+    if libc:
+        libc.malloc_trim(0)
