@@ -17,7 +17,7 @@ import time
 import numpy as np
 from bench_offline import errors, rig_config, simulate  # the same recordings and measures as the offline bench
 
-from lidar_sweep import bagread, beams
+from lidar_sweep import bagread, beams, heap
 from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.geometry import mount_from_config
 from lidar_sweep.poses import FixedFramePoses
@@ -92,6 +92,7 @@ def main():
     parser.add_argument("--quick", action="store_true", help="short recordings, exact odometry only")
     parser.add_argument("--out", help="folder for the recordings (default: a temporary one)")
     args = parser.parse_args()
+    heap.keep_freed_memory()     # as bag_to_cloud, whose assembler is measured here, runs (lidar_sweep.heap)
     duration = "12" if args.quick else "30"
     latencies = LATENCIES[:1] if args.quick else LATENCIES
     folder = args.out or tempfile.mkdtemp(prefix="bench_motion_")

@@ -16,6 +16,7 @@ import rosbag
 import yaml
 
 from lidar_sweep import config as configuration
+from lidar_sweep import heap
 from lidar_sweep.cloud_io import read_cloud, write_cloud
 from lidar_sweep.filters import valid_ranges
 from lidar_sweep.geometry import mount_from_config
@@ -276,6 +277,9 @@ def main():
     parser.add_argument("--out", help="keep the recordings in this folder")
     args = parser.parse_args()
     folder = args.out or tempfile.mkdtemp(prefix="bench_offline_")
+    # bag_to_cloud sets glibc's heap for its chunks (lidar_sweep.heap) when it runs; set here from the start, so
+    # every way measured in this process, rosbag's too, runs with the same allocator settings.
+    heap.keep_freed_memory()
     os.makedirs(folder, exist_ok=True)
     rows = accuracy_table(folder, 20.0 if args.quick else 40.0)
     print_accuracy(rows, 10.0)

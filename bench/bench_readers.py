@@ -23,7 +23,7 @@ from pathlib import Path
 
 import yaml
 
-from lidar_sweep import bagread
+from lidar_sweep import bagread, heap
 from lidar_sweep.cloud_io import read_cloud
 from lidar_sweep.scene import load_scene, surface_error
 from lidar_sweep.tools import bag_to_cloud, sweep_sim
@@ -231,6 +231,9 @@ def main():
     parser.add_argument("--quick", action="store_true", help="a 60 s bag, one run each")
     args = parser.parse_args()
     folder = tempfile.mkdtemp(prefix="bench_readers_")
+    # bag_to_cloud sets glibc's heap for its chunks (lidar_sweep.heap) when it runs; set here from the start, so
+    # every way measured in this process, rosbag's too, runs with the same allocator settings.
+    heap.keep_freed_memory()
     try:
         throughput(folder, 60.0 if args.quick else 300.0, 1 if args.quick else 3)
         accuracy(folder)

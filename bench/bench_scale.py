@@ -20,7 +20,7 @@ import rosbag
 import yaml
 from bench_offline import peak_memory_of  # the same measure as the offline bench's memory table
 
-from lidar_sweep import bagread, filters
+from lidar_sweep import bagread, filters, heap
 from lidar_sweep import config as configuration
 from lidar_sweep.filters import VoxelGrid
 from lidar_sweep.tools import bag_to_cloud, sweep_sim
@@ -326,6 +326,9 @@ def main():
                         help="folder for the recordings, kept for the next run (default bench_out/)")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
+    # bag_to_cloud sets glibc's heap for its chunks (lidar_sweep.heap) when it runs; set here from the start, so
+    # every way measured in this process, rosbag's too, runs with the same allocator settings.
+    heap.keep_freed_memory()
     marginal(args.out, 200, 1000)
     stages(args.out, 200, 1000)
     if args.marginal_only:
