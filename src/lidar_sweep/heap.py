@@ -3,10 +3,12 @@
 By default glibc serves every allocation of 128 KB or more by a fresh mmap, gives it back to the system when it
 is freed, and trims the heap's top whenever 128 KB or more of it is free. The beam pipeline's temporaries are of
 that size (a chunk's beams: hundreds of kB to a few MB an array), so each one starts as untouched pages,
-faulted in on its first write. bag_to_cloud keeps them in the heap instead (keep_freed_memory); measured ad hoc
-on a 60 s recording, three interleaved rounds, best CPU of 5 runs each: 28-34 ms against 32-48 ms as glibc
-comes, 41-46 against 48-75 with --fixed-frame. The live node, whose batches are small, gives back what a burst
-left instead (give_back_freed_memory), so that it does not stay at its peak size.
+faulted in on its first write (some 2 µs a page on this machine). bag_to_cloud keeps them in the heap instead
+(keep_freed_memory). Measured ad hoc on a 60 s recording (600 scans, its 4 chunks), each run after a first in
+the same process: 3820 page faults a run as glibc comes and 1 with the heap kept (5083 and 4 with
+--fixed-frame); CPU, best of 5, interleaved rounds: 28-34 ms against 32-48 ms, 41-46 against 48-75 with
+--fixed-frame. On bench_scale's recordings: 1.4 and 0.4 faults a scan. The live node gives back what its bursts
+left instead (give_back_freed_memory, every few seconds), so that it does not stay at its peak size.
 """
 import ctypes
 import ctypes.util
