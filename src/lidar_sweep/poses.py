@@ -46,9 +46,19 @@ class PoseError(ValueError):
 
 # --- quaternions (x, y, z, w), vectorised over the first axis --------------------------------------------
 def quaternion_multiply(a, b):
-    """a·b (the rotation b, then a) for quaternions of shape (4,) or (N, 4), broadcast."""
-    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    """a·b (the rotation b, then a) for quaternions of shape (4,) or (N, 4), broadcast. With one side a single
+    quaternion (a chain's static link, composed at every knot) it is one matrix product."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if b.ndim == 1 or (b.shape[0] == 1 and a.ndim == 2):
+        bx, by, bz, bw = b.reshape(4).tolist()
+        product = a @ np.array([[bw, -bz, by, -bx], [bz, bw, -bx, -by], [-by, bx, bw, -bz], [bx, by, bz, bw]])
+        return product if b.ndim == 2 or a.ndim == 2 else product.reshape(4)
+    if a.ndim == 1 or a.shape[0] == 1:
+        ax, ay, az, aw = a.reshape(4).tolist()
+        return b @ np.array([[aw, az, -ay, -ax], [-az, aw, ax, -ay], [ay, -ax, aw, -az], [ax, ay, az, aw]])
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     return np.stack([aw * bx + ax * bw + ay * bz - az * by,
                      aw * by - ax * bz + ay * bw + az * bx,
                      aw * bz + ax * by - ay * bx + az * bw,
@@ -67,14 +77,15 @@ def rotate(q, v):
     q = np.asarray(q, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     shape = np.broadcast(q[..., 0], v[..., 0]).shape
-    return np.moveaxis(_rotate_cyclic(_cyclic(q[..., :3], shape), q[..., 3], _cyclic(v, shape)), 0, -1)
+    return _rotate_cyclic(_cyclic(q[..., :3], shape), q[..., 3], _cyclic(v, shape)).T
 
 
 def _cyclic(vectors, shape, dtype=np.float64):
-    """Vectors (…×3) as the rows x, y, z, x, y (5 × shape): rows[1:4] and rows[2:5] are then the components
-    shifted by one and by two, so a cross product takes three whole-array operations instead of nine."""
+    """Vectors (N×3, or one of 3 broadcast to ``shape``) as the rows x, y, z, x, y (5 × shape): rows[1:4] and
+    rows[2:5] are then the components shifted by one and by two, so a cross product takes three whole-array
+    operations instead of nine."""
     rows = np.empty((5,) + shape, dtype=dtype)
-    rows[0:3] = np.moveaxis(vectors, -1, 0)
+    rows[0:3] = vectors.T if vectors.ndim == 2 else vectors.reshape((3,) + (1,) * len(shape))
     rows[3:5] = rows[0:2]
     return rows
 
@@ -184,20 +195,16 @@ class PoseTrack:
                 rotations = rotations * sign[:, None]
         self.static = bool(static)
         self.times, self.translations, self.rotations = times, translations, rotations
+        self._rotation_rows = self._rotation_rows32 = None
         if times.size > 1:
             dt = np.diff(times)
             first, last = rotations[:-1], rotations[1:]
             # A tiny angle stands in for 0: sin(sθ)/sin θ is then s to machine precision.
             theta = np.maximum(np.arccos(np.minimum(np.einsum("ij,ij->i", first, last), 1.0)), 1e-9)
-            # Slerp as q0·cos(sθ) + r·sin(sθ), r the unit quaternion orthogonal to q0 towards q1: per beam one
-            # gather, a cosine and a sine, where w0·q0 + w1·q1 needs both ends and 1/sin θ.
-            towards = (last - np.cos(theta)[:, None] * first) / np.sin(theta)[:, None]
+            self._theta = theta
             steps = np.diff(translations, axis=0)
-            # Per segment, as rows (what BeamPoses gathers per beam, all rows in one take): the slerp angle, the
-            # first sample's rotation and the one towards the next (each w, x, y, z: see BeamPoses.apply for
-            # why w comes first), and the first sample's position and the step to the next.
-            self._rotation_rows = np.vstack([theta, first.T[_WXYZ], towards.T[_WXYZ]])
-            self._rotation_rows32 = self._rotation_rows.astype(np.float32)
+            # Per segment, as rows (what BeamPoses gathers per beam, all rows in one take): the first sample's
+            # position and the step to the next; the rotations' rows (_rotation_table) when first asked for.
             self._translation_rows = np.vstack([translations[:-1].T, steps.T])
             # Turning about z alone, a pose is a yaw and a position: slerp between two such rotations is the
             # yaw interpolated linearly (the short way, as slerp in one hemisphere goes), and moving a point
@@ -216,6 +223,19 @@ class PoseTrack:
             self.planar = False
         jumps = np.flatnonzero(self.jumps)
         self._jump_starts, self._jump_ends = times[jumps], times[jumps + 1]
+
+    def _rotation_table(self, single=False):
+        """Per segment, as rows: the slerp angle, the first sample's rotation and the unit quaternion towards
+        the next (each w, x, y, z: see BeamPoses.apply for why w comes first); float64, or float32 (``single``).
+        Made on first use: a planar track's points are moved without them."""
+        if self._rotation_rows is None:
+            first, last, theta = self.rotations[:-1], self.rotations[1:], self._theta
+            # Slerp as q0·cos(sθ) + r·sin(sθ), r the unit quaternion orthogonal to q0 towards q1: per beam one
+            # gather, a cosine and a sine, where w0·q0 + w1·q1 needs both ends and 1/sin θ.
+            towards = (last - np.cos(theta)[:, None] * first) / np.sin(theta)[:, None]
+            self._rotation_rows = np.vstack([theta, first.T[_WXYZ], towards.T[_WXYZ]])
+            self._rotation_rows32 = self._rotation_rows.astype(np.float32)
+        return self._rotation_rows32 if single else self._rotation_rows
 
     @property
     def size(self):
@@ -283,7 +303,7 @@ class BeamPoses:
             for start in range(0, n, BLOCK):
                 block = slice(start, start + BLOCK)
                 lower, fraction = track._locate(self.times[block])
-                rotations[:, block] = _slerp(track._rotation_rows, lower, fraction)[[2, 3, 4, 1]]   # x, y, z, w
+                rotations[:, block] = _slerp(track._rotation_table(), lower, fraction)[[2, 3, 4, 1]]   # x, y, z, w
                 _translate(track, lower, fraction, translations[:, block])
             rotations, translations = rotations.T, translations.T
             if not self.ok.all():
@@ -320,7 +340,7 @@ class BeamPoses:
             if track.planar:
                 _add_yawed(track, lower, fraction, points[block], out)
                 continue
-            rows = _slerp(track._rotation_rows32, lower, fraction)
+            rows = _slerp(track._rotation_table(single=True), lower, fraction)
             # w first: with x and y copied after z (over the spent "towards" rows), rows 2-6 are x, y, z, x, y,
             # the quaternion's vector part as _cyclic rows, with no copy of z.
             rows[5:7] = rows[2:4]
@@ -332,7 +352,7 @@ class BeamPoses:
 
 
 def _slerp(rotation_rows, lower, fraction):
-    """The segments' rotation rows (PoseTrack._rotation_rows, float64 or float32) gathered at ``lower`` with
+    """The segments' rotation rows (PoseTrack._rotation_table, float64 or float32) gathered at ``lower`` with
     rows 1-4 the slerped quaternion (w, x, y, z) at each ``fraction``, in place on the gathered copy."""
     rows = rotation_rows.take(lower, axis=1)
     phase = rows[0]
