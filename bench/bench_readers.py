@@ -5,7 +5,9 @@ flags are worth.
    raw iteration of the scan and angle messages (rosbag's Python API with raw=True, rosbags' rosbag1 reader,
    lidar_sweep.bagread's chunk reader); read and decode into NumPy scan batches; and the whole bag_to_cloud job
    with bagread and with rosbags as its ROS 1 reader (a rosbags-backed reader swapped in for the run). The same
-   recording converted to rosbag2 (sqlite3, mcap) gives bag_to_cloud's throughput on ROS 2.
+   recording converted to rosbag2 (sqlite3, mcap) gives bag_to_cloud's throughput on ROS 2. Then the real LD19
+   recording of ../shared/data (made by rosbag record, whose records lay their header fields out otherwise):
+   rosbag's raw iteration of its scans beside bagread's, through the chunks' index and record by record.
 2. Accuracy per driver layout (RMS point-to-surface against the scene) with the flags the README's table gives
    and with forward beam order assumed.
 
@@ -206,6 +208,37 @@ def throughput(folder, duration, repeat):
           "rosbags for ROS 2" % ("bagread" if ratio > 1.0 else "rosbags", ratio))
 
 
+REAL_BAG = Path(__file__).resolve().parents[2] / "shared" / "data" / "ld19_room_static.bag"
+
+
+def real_recording(repeat):
+    """The real LD19 recording (rosbag record, C++: its message records put conn before op): its /scan read
+    raw by rosbag's API and by bagread, through the chunks' index and record by record."""
+    if not REAL_BAG.is_file():
+        print("Real recording: %s is absent (shared data not beside the repository): skipped" % REAL_BAG)
+        return
+
+    def bagread_scans(indexed):
+        with bagread.BagReader(str(REAL_BAG)) as reader:
+            if not indexed:
+                reader.chunk_counts = {}
+            ids = [c.id for c in reader.connections_on("/scan")]
+            return sum(len(messages[conn]) for messages, _ in reader.chunk_messages(ids) for conn in ids)
+
+    def rosbag_scans():
+        import rosbag
+        with rosbag.Bag(str(REAL_BAG)) as bag:
+            return sum(1 for _ in bag.read_messages(topics=["/scan"], raw=True))
+
+    print("Real recording %s (rosbag record; scans/s, raw iteration of /scan, best of %d)" % (REAL_BAG.name,
+                                                                                          repeat))
+    for label, function in (("rosbag API, read_messages(raw=True)", rosbag_scans),
+                            ("bagread through the chunks' index", lambda: bagread_scans(True)),
+                            ("bagread record by record", lambda: bagread_scans(False))):
+        count, elapsed = best(function, repeat)
+        print("  %-44s %12.0f" % (label, count / elapsed))
+
+
 def accuracy(folder):
     print("Accuracy per driver layout (30 deg/s, 8 s, mcap; RMS / p95 point-to-surface in mm; floor 8.0 mm RMS)")
     print("  %-18s %-40s %16s %16s" % ("layout", "flags", "with the flags", "forward assumed"))
@@ -236,6 +269,7 @@ def main():
     heap.keep_freed_memory()
     try:
         throughput(folder, 60.0 if args.quick else 300.0, 1 if args.quick else 3)
+        real_recording(1 if args.quick else 5)
         accuracy(folder)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
