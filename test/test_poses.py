@@ -280,3 +280,33 @@ def test_a_track_turning_about_z_alone_is_moved_by_its_yaw_and_any_tilt_by_quate
         assert 0 < poses.ok.sum() < queries.size
         np.testing.assert_allclose(poses.apply(points), float64_apply(poses, points), rtol=0,
                                    atol=1e-9 if planar else 2e-5)
+
+
+def test_a_links_samples_grow_in_place_let_the_oldest_go_and_merge_what_comes_out_of_order():
+    """_LinkSamples against the plain way (everything concatenated, sorted stably, the last of equal stamps
+    kept, then cut at the keep time), sample by sample: in order (appended in place, past several growths),
+    out of order, a repeated stamp; a view handed out earlier keeps its values."""
+    from lidar_sweep.poses import _in_time_order, _LinkSamples
+
+    rng = np.random.default_rng(12)
+    times = np.arange(3000) * 0.02
+    times[1500:1503] = times[1500:1503][::-1]          # out of order
+    times[2000] = times[1999]                          # a repeated stamp: the later one counts
+    translations, rotations = rng.normal(size=(3000, 3)), rng.normal(size=(3000, 4))
+    samples, keep = _LinkSamples(), 10.0
+    views = []
+    for k in range(3000):
+        samples.add(times[k:k + 1], translations[k:k + 1], rotations[k:k + 1])
+        if k % 7 == 0 or k > 1990:
+            newest = times[:k + 1].max()
+            samples.settle(newest - keep)
+            expected = _in_time_order(times[:k + 1], translations[:k + 1], rotations[:k + 1])
+            recent = expected[0] >= newest - keep
+            for got, want in zip(samples.view(), expected):
+                np.testing.assert_array_equal(got, want[recent])
+            if k % 700 == 0:
+                views.append(([v.copy() for v in samples.view()], samples.view()))
+    assert samples.size == int(np.count_nonzero(np.unique(times) >= times.max() - keep))
+    for copies, view in views:
+        for copy, array in zip(copies, view):
+            np.testing.assert_array_equal(copy, array)

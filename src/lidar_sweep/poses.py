@@ -407,11 +407,12 @@ class TransformStore:
         self.clear()
 
     def clear(self):
-        self._samples = {}      # (parent, child) -> [(times, translations, rotations), ...]
+        self._samples = {}      # (parent, child) -> _LinkSamples
         self._static = set()    # links sent on /tf_static (static, even if also sent on /tf)
         self._parent = {}       # child -> parent: a frame has one parent in a TF tree (the latest wins)
         self._newest = {}       # link -> newest sample time
-        self._tracks = None
+        self._tracks = {}       # link -> PoseTrack (offline every link; live the static ones), as of _build
+        self._changed = set()   # links with samples added since the last _build
         self._chains = {}
         self._links = {}        # (target, source) -> chain(): the tree's shape changes far less than its samples
 
@@ -425,28 +426,23 @@ class TransformStore:
         if self._parent.get(child) != parent or link not in self._samples or (static and link not in self._static):
             self._parent[child] = parent
             self._links = {}
-        self._samples.setdefault(link, []).append((times, translations, rotations))
+        self._samples.setdefault(link, _LinkSamples()).add(times, translations, rotations)
         if static:
             self._static.add(link)
         self._newest[link] = max(self._newest.get(link, -math.inf), float(times.max()))
-        self._tracks = None
+        self._changed.add(link)
         self._chains = {}
 
     def _build(self):
-        if self._tracks is None:
-            self._tracks = {}
-            for link, parts in self._samples.items():
-                static = link in self._static
-                times = np.concatenate([p[0] for p in parts])
-                translations = np.concatenate([p[1] for p in parts])
-                rotations = np.concatenate([p[2] for p in parts])
-                if self.keep is not None and not static:
-                    recent = times >= self._newest[link] - self.keep
-                    times, translations, rotations = times[recent], translations[recent], rotations[recent]
-                times, translations, rotations = _in_time_order(times, translations, rotations)
-                self._samples[link] = [(times, translations, rotations)]     # compacted: valid, in time order
-                if self.keep is None or static:
-                    self._tracks[link] = PoseTrack(times, translations, rotations, static=static)
+        """The links' samples settled (in time order; live, those older than ``keep`` let go) and a PoseTrack
+        of each link (live, of each static link only), for the links changed since the last call."""
+        for link in self._changed:
+            static = link in self._static
+            samples = self._samples[link]
+            samples.settle(self._newest[link] - self.keep if self.keep is not None and not static else -math.inf)
+            if self.keep is None or static:
+                self._tracks[link] = PoseTrack(*samples.view(), static=static)
+        self._changed.clear()
         return self._tracks
 
     @property
@@ -463,7 +459,7 @@ class TransformStore:
         """One line of the tree's links, for messages: ``odom -> base_link (moving, 500 samples), ...``."""
         self._build()
         links = ["%s -> %s (%s)" % (p, c, "static" if (p, c) in self._static else
-                                    "moving, %d samples" % self._samples[(p, c)][0][0].size)
+                                    "moving, %d samples" % self._samples[(p, c)].size)
                  for p, c in sorted(self._samples)]
         return ", ".join(links) if links else "none"
 
@@ -551,7 +547,7 @@ class TransformStore:
         spans = dict(self._build())
         moving = [link for link in links if link not in spans]
         for link in moving:
-            times, translations, rotations = self._samples[link][0]
+            times, translations, rotations = self._samples[link].view()
             before, after = _bracket(times, first, last)
             window = (times[before:after], translations[before:after], rotations[before:after])
             # One moving link (the usual odom -> base_link): the chain's knots are its own samples (valid and in
@@ -585,6 +581,64 @@ class TransformStore:
         up_links, down_links = self.chain(target, source)
         moving = [self._newest[link] for link in up_links + down_links if link not in self._static]
         return min(moving) if moving else math.inf
+
+
+class _LinkSamples:
+    """One link's samples: once settled, valid and in time order, in arrays with room to grow at the end. Samples
+    that come after the newest and in order (a live /tf) are appended in place, and the oldest are let go by
+    moving the start, so keeping a cache costs what comes and goes, not the whole cache, at every use; samples
+    out of order are merged by a stable sort, the last of equal stamps kept (as tf2 keeps them). The arrays a
+    view gives are never written again."""
+
+    def __init__(self):
+        self._times, self._translations, self._rotations = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4))
+        self._start = self._end = 0
+        self._added = []
+
+    def add(self, times, translations, rotations):
+        self._added.append((times, translations, rotations))
+
+    @property
+    def size(self):
+        return self._end - self._start
+
+    def view(self):
+        start, end = self._start, self._end
+        return self._times[start:end], self._translations[start:end], self._rotations[start:end]
+
+    def settle(self, keep_from=-math.inf):
+        """Merge in what was added since the last call, then let go of the samples before ``keep_from``."""
+        if self._added:
+            added = self._added[0] if len(self._added) == 1 else tuple(
+                np.concatenate([part[i] for part in self._added]) for i in range(3))
+            self._added = []
+            times = added[0]
+            newest = self._times[self._end - 1] if self._end > self._start else -math.inf
+            if times[0] > newest and (times.size < 2 or bool(np.all(times[1:] > times[:-1]))):
+                self._append(*added)
+            else:
+                merged = _in_time_order(*(np.concatenate([old, new]) for old, new in zip(self.view(), added)))
+                self._times, self._translations, self._rotations = merged
+                self._start, self._end = 0, merged[0].size
+        if keep_from > -math.inf and self._end > self._start:
+            self._start += int(np.searchsorted(self._times[self._start:self._end], keep_from, side="left"))
+
+    def _append(self, times, translations, rotations):
+        count, kept = times.size, self._end - self._start
+        if self._end + count > self._times.size:      # full: the kept samples to the front of arrays twice their need
+            capacity = max(2 * (kept + count), 256)
+            arrays = []
+            for old in (self._times, self._translations, self._rotations):
+                new = np.empty((capacity,) + old.shape[1:])
+                new[:kept] = old[self._start:self._end]
+                arrays.append(new)
+            self._times, self._translations, self._rotations = arrays
+            self._start, self._end = 0, kept
+        end = self._end + count
+        self._times[self._end:end] = times
+        self._translations[self._end:end] = translations
+        self._rotations[self._end:end] = rotations
+        self._end = end
 
 
 class _Samples(NamedTuple):
