@@ -240,11 +240,12 @@ class SweepAssembler:
         poses = None
         if self.poses is not None:
             # Poses only for the beams that can still make a point: the lookup is the costliest step per beam.
-            wanted = np.flatnonzero(placed)
-            poses = self.poses.poses(config["frame_id"], beams.times[wanted])
+            everyone = bool(placed.all())
+            wanted = None if everyone else np.flatnonzero(placed)
+            poses = self.poses.poses(config["frame_id"], beams.times if everyone else beams.times[wanted])
             if not poses.ok.all():
                 placed = placed.copy() if placed is has_angle else placed
-                placed[wanted[~poses.ok]] = False
+                placed[np.flatnonzero(~poses.ok) if everyone else wanted[~poses.ok]] = False
                 poses = poses.select(poses.ok)
         used_count = int(np.count_nonzero(placed))
         angle_count = used_count if placed is has_angle else int(np.count_nonzero(has_angle))
