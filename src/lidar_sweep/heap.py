@@ -11,7 +11,6 @@ the same process: 3820 page faults a run as glibc comes and 1 with the heap kept
 left instead (give_back_freed_memory, every few seconds), so that it does not stay at its peak size.
 """
 import ctypes
-import ctypes.util
 
 # mallopt parameters (malloc.h)
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
@@ -25,11 +24,19 @@ _libc = None
 def _glibc():
     global _libc
     if _libc is None:
-        try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-            _libc = libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else False
-        except OSError:
-            _libc = False
+        _libc = False
+        # libc.so.6 by name first: ctypes.util.find_library runs ldconfig (tens of ms at a tool's start).
+        for name in ("libc.so.6", None):
+            try:
+                if name is None:
+                    from ctypes.util import find_library
+                    name = find_library("c")
+                libc = ctypes.CDLL(name)
+            except (OSError, TypeError):
+                continue
+            if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim"):
+                _libc = libc
+                break
     return _libc
 
 

@@ -7,10 +7,12 @@ vectorised over query times: the assembler asks for one pose per beam.
 
 - ``PoseTrack``: the samples of one moving transform, interpolated as tf2 does (position linearly, rotation
   by slerp), never extrapolated, and not across a jump (an odometry reset: a step no robot can make).
+  ``at(times)`` gives a ``BeamPoses``: the poses evaluated block by block as they are used, ``apply`` moving
+  points by them in one pass (by the yaw alone where the track turns about z alone).
 - ``TransformStore``: every link of a recording's /tf and /tf_static; ``lookup(target, source, times)``
   gives what tf2's lookup_transform does, from the chain composed once at the links' sample times.
 - ``FixedFramePoses``: the hook the assembler calls (pose of a frame in the fixed frame at given times).
-Nothing here imports ROS; the live node fills a PoseTrack from a tf2 buffer instead.
+Nothing here imports ROS; the live node (nodes/tf_poses) feeds a TransformStore the /tf it receives.
 """
 import math
 from typing import NamedTuple
