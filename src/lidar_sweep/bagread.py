@@ -1132,26 +1132,26 @@ def _decode_uniform(messages, ordinals, samples):
     return True
 
 
-def transform_chunks(path, topics=TF_TOPICS, receive_times=False):
-    """(static, decode_transforms of one connection's messages in one chunk) for the TF topics of the bag at
-    ``path``, chunk by chunk (static: the connection is /tf_static). Raises BagError."""
-    with BagReader(path) as reader:
-        connections = [c for c in reader.connections.values() if c.topic in topics]
-        for conn in connections:
-            if conn.type not in TF_TYPES:
-                raise BagError("%s: topic %s has type %s, not tf2_msgs/TFMessage" % (path, conn.topic, conn.type))
-        if not connections:
-            return
-        static = {c.id for c in connections if c.topic == "/tf_static"}
-        for messages, _ in reader.chunk_messages([c.id for c in connections]):
-            for conn, pairs in messages.items():
-                if not pairs:
-                    continue
-                try:
-                    links = decode_transforms(pairs, receive_times)
-                except BagError as error:
-                    raise BagError("%s: %s" % (path, error))
-                yield conn in static, links
+def transform_chunks(reader, topics=TF_TOPICS, receive_times=False):
+    """(static, decode_transforms of one connection's messages in one chunk) for the TF topics of the open
+    BagReader ``reader``, chunk by chunk (static: the connection is /tf_static). Raises BagError."""
+    path = reader.path
+    connections = [c for c in reader.connections.values() if c.topic in topics]
+    for conn in connections:
+        if conn.type not in TF_TYPES:
+            raise BagError("%s: topic %s has type %s, not tf2_msgs/TFMessage" % (path, conn.topic, conn.type))
+    if not connections:
+        return
+    static = {c.id for c in connections if c.topic == "/tf_static"}
+    for messages, _ in reader.chunk_messages([c.id for c in connections]):
+        for conn, pairs in messages.items():
+            if not pairs:
+                continue
+            try:
+                links = decode_transforms(pairs, receive_times)
+            except BagError as error:
+                raise BagError("%s: %s" % (path, error))
+            yield conn in static, links
 
 
 def decode_angles(messages, type_name):

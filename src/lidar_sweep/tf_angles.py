@@ -64,7 +64,8 @@ def read_samples(reader, decoder_of):
     from lidar_sweep import bagread
     if reader.format == "ros1":
         parts = {}
-        for static, links in bagread.transform_chunks(reader.path, receive_times=True):
+        # The recording's own reader (its index read once), not a second one of the same file.
+        for static, links in bagread.transform_chunks(reader, receive_times=True):
             for (parent, child), (times, translations, rotations, receive) in links.items():
                 parts.setdefault((parent, child, static), []).append((times, receive, translations, rotations))
         return {key: LinkSamples(*(np.concatenate([chunk[i] for chunk in chunks]) for i in range(4)))
