@@ -43,3 +43,15 @@ def test_large_temporaries_reuse_their_pages_once_the_heap_keeps_them():
     assert faults("default") > 10 * 1000
     assert faults("keep") < 500
     heap.give_back_freed_memory()       # callable, returns nothing
+
+
+def test_without_glibc_the_heap_is_left_as_it_comes(monkeypatch):
+    """No libc.so.6 to open (another C library): keep_freed_memory says so and changes nothing, and giving
+    memory back does nothing; neither raises."""
+    def cdll(name, *args, **kwargs):
+        raise OSError("%s: cannot open shared object file" % name)
+
+    monkeypatch.setattr(heap.ctypes, "CDLL", cdll)
+    monkeypatch.setattr(heap, "_libc", None)
+    assert heap.keep_freed_memory() is False
+    heap.give_back_freed_memory()

@@ -22,21 +22,14 @@ _libc = None
 
 
 def _glibc():
+    """The C library when it is glibc (its soname is libc.so.6 on every Linux), else False."""
     global _libc
     if _libc is None:
-        _libc = False
-        # libc.so.6 by name first: ctypes.util.find_library runs ldconfig (tens of ms at a tool's start).
-        for name in ("libc.so.6", None):
-            try:
-                if name is None:
-                    from ctypes.util import find_library
-                    name = find_library("c")
-                libc = ctypes.CDLL(name)
-            except (OSError, TypeError):
-                continue
-            if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim"):
-                _libc = libc
-                break
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+        except OSError:
+            libc = None
+        _libc = libc if libc is not None and hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else False
     return _libc
 
 
