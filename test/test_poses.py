@@ -282,6 +282,36 @@ def test_a_track_turning_about_z_alone_is_moved_by_its_yaw_and_any_tilt_by_quate
                                    atol=1e-9 if planar else 2e-5)
 
 
+def test_points_moved_in_place_are_those_moved_into_a_new_array():
+    """apply(points, overwrite=True) (the beam pipeline's own temporary, rows of a 3×N array) moves them where
+    they are: the same values as into a new array, planar and tilted, over more than one block, with beams that
+    have no pose left as they were; without it, or for points not laid out as rows, the input is not touched."""
+    from lidar_sweep import poses as poses_module
+
+    n = poses_module.BLOCK + 999
+    times = T0 + np.arange(0.0, 4.0, 0.02)
+    xyz = np.stack([np.cos(times), np.sin(times), 0.1 * times], axis=1)
+    queries = np.sort(np.random.default_rng(10).uniform(T0 - 0.1, T0 + 4.1, n))
+    rows = np.random.default_rng(11).uniform(-8, 8, (3, n))
+    for tilt in (0.0, 1e-3):
+        q = yaw_quaternion(2.5 + 1.5 * (times - T0))
+        q[:, 0] = tilt
+        track = PoseTrack(times, xyz, q / np.linalg.norm(q, axis=1)[:, None])
+        assert track.planar == (tilt == 0.0)
+        poses = track.at(queries)
+        assert 0 < poses.ok.sum() < n
+        expected = poses.apply(rows.T)
+        np.testing.assert_array_equal(rows, np.random.default_rng(11).uniform(-8, 8, (3, n)))   # untouched
+        own = rows.copy()
+        moved = poses.apply(own.T, overwrite=True)
+        assert np.shares_memory(moved, own)
+        np.testing.assert_array_equal(moved, expected)
+        np.testing.assert_array_equal(moved[~poses.ok], rows.T[~poses.ok])
+        row_major = np.ascontiguousarray(rows.T)       # not rows of a 3×N array: a new array, the input kept
+        np.testing.assert_array_equal(poses.apply(row_major, overwrite=True), expected)
+        np.testing.assert_array_equal(row_major, rows.T)
+
+
 def test_a_links_samples_grow_in_place_let_the_oldest_go_and_merge_what_comes_out_of_order():
     """_LinkSamples against the plain way (everything concatenated, sorted stably, the last of equal stamps
     kept, then cut at the keep time), sample by sample: in order (appended in place, past several growths),

@@ -67,4 +67,5 @@ def project(mount, beams, angles, poses=None):
     """Points (N×3) of ``beams`` at servo ``angles``: in the sweep base frame, or moved by ``poses`` (a
     poses.Poses, one per beam: the sweep base frame's pose in the fixed frame at each beam's time)."""
     points = mount.project(beams.ranges, beams.bearings, angles)
-    return points if poses is None else poses.apply(points)
+    # The points are this call's own temporary: the poses move them in place.
+    return points if poses is None else poses.apply(points, overwrite=True)

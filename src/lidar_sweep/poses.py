@@ -141,8 +141,9 @@ class Poses(NamedTuple):
     def select(self, index):
         return Poses(self.rotations[index], self.translations[index], self.ok[index])
 
-    def apply(self, points):
-        """Points (N×3, one per pose) moved by their poses."""
+    def apply(self, points, overwrite=False):
+        """Points (N×3, one per pose) moved by their poses (into a new array: ``overwrite``, as BeamPoses.apply
+        takes it, is allowed but not needed here)."""
         if self.ok.size <= BLOCK:
             moved = rotate(self.rotations, points)
             moved += self.translations
@@ -210,12 +211,13 @@ class PoseTrack:
             self._translation_rows = np.vstack([translations[:-1].T, steps.T])
             # Turning about z alone, a pose is a yaw and a position: slerp between two such rotations is the
             # yaw interpolated linearly (the short way, as slerp in one hemisphere goes), and moving a point
-            # needs a cosine, a sine and four products, where the quaternion's rotation takes some twenty.
+            # needs a cosine, a sine and four products, where the quaternion's rotation takes some twenty. Its
+            # rows: the translation rows, then the first sample's yaw and the turn to the next.
             self.planar = bool(np.all(np.abs(rotations[:, :2]) <= PLANAR_TOLERANCE))
             if self.planar:
                 yaw = 2.0 * np.arctan2(rotations[:, 2], rotations[:, 3])
                 turn = np.remainder(np.diff(yaw) + math.pi, 2.0 * math.pi) - math.pi
-                self._yaw_rows = np.vstack([yaw[:-1], turn])
+                self._planar_rows = np.vstack([self._translation_rows, yaw[:-1], turn])
             distance = np.sqrt(np.einsum("ij,ij->i", steps, steps))
             # The segments no robot can cover (a jump) or a hole: no pose inside them.
             self.jumps = (distance > MAX_LINEAR_SPEED * dt) | (2.0 * theta > MAX_ANGULAR_SPEED * dt) | (dt > MAX_TF_GAP)
@@ -327,29 +329,39 @@ class BeamPoses:
     def compose(self, other):
         return self.poses().compose(other)
 
-    def apply(self, points):
+    def apply(self, points, overwrite=False):
         """Points (N×3, one per pose) moved by their poses: per block the slerp and the rotation in float32 (as
         the projection's trigonometry: < 3 µm at 40 m, far below the sensor's millimetre, and half the memory
         traffic), the translation in float64 (odometry coordinates may be large); on a planar track the yaw
-        and its rotation in float64."""
+        and its rotation in float64. ``overwrite``: the points are a temporary of the caller's, laid out as
+        rows (the transpose of a 3×N array, as Mount.project makes them), and are moved in place: no output
+        array to allocate and fill, and the data stays where the cache has it."""
         track, n = self.track, self.ok.size
-        moved = np.empty((3, n))
+        in_place = overwrite and points.dtype == np.float64 and points.T.flags.c_contiguous
+        moved = points.T if in_place else np.empty((3, n))
+        kept = None
+        if not self.ok.all():
+            kept = np.flatnonzero(~self.ok)
+            kept = (kept, points[kept].copy())
         for start in range(0, n, BLOCK):
             block = slice(start, start + BLOCK)
             lower, fraction = track._locate(self.times[block])
             out = moved[:, block]
-            _translate(track, lower, fraction, out)
             if track.planar:
-                _add_yawed(track, lower, fraction, points[block], out)
+                if not in_place:
+                    out[...] = points[block].T
+                _move_yawed(track, lower, fraction, out)
                 continue
             rows = _slerp(track._rotation_table(single=True), lower, fraction)
             # w first: with x and y copied after z (over the spent "towards" rows), rows 2-6 are x, y, z, x, y,
             # the quaternion's vector part as _cyclic rows, with no copy of z.
             rows[5:7] = rows[2:4]
-            out += _rotate_cyclic(rows[2:7], rows[1], _cyclic(points[block], (lower.size,), np.float32))
+            rotated = _rotate_cyclic(rows[2:7], rows[1], _cyclic(points[block], (lower.size,), np.float32))
+            _translate(track, lower, fraction, out)
+            out += rotated
         moved = moved.T
-        if not self.ok.all():
-            moved[~self.ok] = points[~self.ok]
+        if kept is not None:
+            moved[kept[0]] = kept[1]
         return moved
 
 
@@ -366,22 +378,25 @@ def _slerp(rotation_rows, lower, fraction):
     return rows
 
 
-def _add_yawed(track, lower, fraction, points, out):
-    """Add to ``out`` (3 rows) the points (N×3) turned by the planar track's interpolated yaw (float64)."""
-    rows = track._yaw_rows.take(lower, axis=1)
-    yaw = rows[1]
+def _move_yawed(track, lower, fraction, rows):
+    """Move the points ``rows`` (3 rows, in place) by the planar track's interpolated yaw and position (float64):
+    its rows gathered in one take (position, step, yaw, turn), x and y turned with one temporary."""
+    pose = track._planar_rows.take(lower, axis=1)
+    yaw = pose[7]
     yaw *= fraction
-    yaw += rows[0]
+    yaw += pose[6]
     cos_yaw, sin_yaw = np.cos(yaw), np.sin(yaw)
-    x, y = points[:, 0], points[:, 1]
-    turned = cos_yaw * x
-    turned -= sin_yaw * y
-    out[0] += turned
+    position = pose[3:6]
+    position *= fraction
+    position += pose[0:3]
+    x, y = rows[0], rows[1]
+    turned_y = np.multiply(sin_yaw, y)
+    y *= cos_yaw
     sin_yaw *= x
-    cos_yaw *= y
-    sin_yaw += cos_yaw
-    out[1] += sin_yaw
-    out[2] += points[:, 2]
+    y += sin_yaw
+    x *= cos_yaw
+    x -= turned_y
+    rows += position
 
 
 def _translate(track, lower, fraction, out):
