@@ -153,12 +153,45 @@ def test_voxel_grid_keeps_several_runs_while_fed():
     ground there is more than one run, each sorted, no key in two."""
     rng = np.random.default_rng(3)
     grid = VoxelGrid(0.1)
+    grid.GATHER_POINTS = 1000        # each part reduced as it comes
     for part in range(50):
         grid.add(rng.uniform(0, 1, (1000, 3)) + [part, 0, 0], np.zeros(1000), np.zeros(1000))
     assert len(grid._runs) > 1
     keys = np.concatenate([run[0] for run in grid._runs])
     assert np.unique(keys).size == keys.size == grid.occupied
     assert all((np.diff(run[0]) > 0).all() for run in grid._runs)
+
+
+def test_voxel_grid_gathers_parts_over_ground_seen_before_and_not_over_new_ground():
+    """Parts over the same room are reduced several at a time (at most GATHER_POINTS waiting), parts over new
+    ground one by one; either way the cloud is that of the grid that reduces every part as it comes."""
+    rng = np.random.default_rng(21)
+    for room in (True, False):
+        gathering, one_by_one = VoxelGrid(0.05), VoxelGrid(0.05)
+        one_by_one.GATHER_POINTS = 1
+        reduced, most_waiting = [], 0
+        original = gathering._add_part
+
+        def counted(points, intensity, times):
+            reduced.append(len(points))
+            original(points, intensity, times)
+
+        gathering._add_part = counted
+        for part in range(40):
+            # A room: 1000 voxels, seen again by every part; new ground: each part 3 m on from the last.
+            points = rng.uniform(0, 0.5, (5000, 3)) + ([0, 0, 0] if room else [3.0 * part, 0, 0])
+            intensity, times = rng.uniform(0, 255, 5000), part + rng.uniform(0, 1, 5000)
+            gathering.add(points, intensity, times)
+            one_by_one.add(points, intensity, times)
+            most_waiting = max(most_waiting, gathering._waiting_points)
+        assert gathering.occupied == one_by_one.occupied
+        for got, expected in zip(gathering.result(), one_by_one.result()):
+            np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+        if room:       # the first two alone (new ground, then seen before), then gathered
+            assert reduced[:2] == [5000, 5000] and min(reduced[2:]) > 5000 and sum(reduced) == 40 * 5000
+            assert most_waiting < VoxelGrid.GATHER_POINTS
+        else:
+            assert reduced == [5000] * 40 and most_waiting == 0
 
 
 def test_empty_voxel_grid_gives_an_empty_cloud():

@@ -60,19 +60,43 @@ class VoxelGrid:
     # (10000 scans, 2.6 M voxels, one process) the merges fell from about 30 to 9 µs a scan.
     _FANOUT = 16
 
+    # Over ground seen before (a room swept again and again), parts are reduced together once this many points
+    # wait: the passes see mostly the same voxels, so several passes reduced at once search the map for each
+    # of them once, not once a pass. Over new ground (a map that keeps growing) there is nothing to save and
+    # the larger sort costs more per point, so each part is reduced as it comes.
+    GATHER_POINTS = 1 << 16
+    _REVISITED = 0.5                 # share of a part's voxels found in the map that makes it "ground seen before"
+
     def __init__(self, size):
         if size <= 0:
             raise ValueError("voxel size must be positive")
         self.size = float(size)
         self._runs = []              # (keys, slots, level), oldest (highest level) first
         self._store = _Store()
+        self._waiting = []           # parts not reduced yet: (points, intensity, times), float64
+        self._waiting_points = 0
+        self._revisited = False      # most of the last reduced part's voxels were in the map already
 
     def add(self, points, intensity, times):
         points = np.asarray(points, dtype=np.float64)
         if not len(points):
             return
-        keys, sums = _reduce(self.size, points, np.asarray(intensity, dtype=np.float64),
-                             np.asarray(times, dtype=np.float64))
+        self._waiting.append((points, np.asarray(intensity, dtype=np.float64), np.asarray(times, dtype=np.float64)))
+        self._waiting_points += len(points)
+        if not self._revisited or self._waiting_points >= self.GATHER_POINTS:
+            self._reduce_waiting()
+
+    def _reduce_waiting(self):
+        if not self._waiting:
+            return
+        parts, self._waiting, self._waiting_points = self._waiting, [], 0
+        if len(parts) == 1:
+            self._add_part(*parts[0])
+        else:
+            self._add_part(*(np.concatenate([part[k] for part in parts]) for k in range(3)))
+
+    def _add_part(self, points, intensity, times):
+        keys, sums = _reduce(self.size, points, intensity, times)
         # Voxels already in a run take the part's sums in their slots; the rest get new slots and a new run.
         # Each run is searched only for the keys no earlier run held (the oldest, largest run first: on ground
         # seen before it holds nearly all of them, and the small runs after it are searched for few keys).
@@ -93,6 +117,7 @@ class VoxelGrid:
                 # take: a gather of whole columns, several times faster than fancy indexing sums[:, index]
                 self._store.absorb(run_slots[low + at[held]], sums.take(new[held], axis=1))
                 new = new[~held]
+        self._revisited = keys.size - new.size > self._REVISITED * keys.size
         if new.size:
             slots = self._store.append(sums if new.size == keys.size else sums.take(new, axis=1))
             self._runs.append((keys[new], slots, 0))
@@ -102,10 +127,12 @@ class VoxelGrid:
 
     @property
     def occupied(self):
+        self._reduce_waiting()
         return self._store.used
 
     def result(self):
         """(centroids N×3, mean intensity (float32), earliest time) of every occupied voxel, in key order."""
+        self._reduce_waiting()
         if len(self._runs) > 1:
             self._runs = [_merge(self._runs)]
         if not self._runs:
