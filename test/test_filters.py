@@ -172,7 +172,7 @@ def test_voxel_grid_gathers_parts_over_ground_seen_before_and_not_over_new_groun
         reduced, most_waiting = [], 0
         original = gathering._add_part
 
-        def counted(points, intensity, times):
+        def counted(points, intensity, times, reduced=reduced, original=original):
             reduced.append(len(points))
             original(points, intensity, times)
 
