@@ -439,6 +439,24 @@ def test_bad_config_values(wall_bag, tmp_path):
     expect_error([wall_bag, "-o", tmp_path / "x.ply", "--config", config], "range_max", tmp_path)
 
 
+def test_voxels_too_small_for_the_cloud_are_refused_by_name(wall_bag, tmp_path, monkeypatch, capsys):
+    """A voxel size whose keys cannot hold a pass (2 × range_max) is refused with the configuration; a merged
+    cloud that grows wider than the keys reach (a long drive in the fixed frame; here the reach is lowered to
+    100 voxels, 1 m, so that the box room is that cloud) ends the run with exit 2 and one line, no file."""
+    from lidar_sweep import config, filters  # config holds the keys' true reach from here on
+    from lidar_sweep.tools import bag_to_cloud
+
+    assert config.VOXEL_KEY_SPAN == 1 << 21
+    expect_error([wall_bag, "-o", tmp_path / "x.ply", "--voxel", "0.000001"],
+                 "voxel_size 1e-06 m is too small for range_max 12 m", tmp_path)
+    monkeypatch.setattr(filters, "VOXEL_KEY_SPAN", 100)
+    status = bag_to_cloud.main([str(wall_bag), "-o", str(tmp_path / "x.ply"), "--voxel", "0.01", "--quiet"])
+    stderr = capsys.readouterr().err
+    assert status == 2 and len(stderr.strip().splitlines()) == 1, stderr
+    assert "--voxel 0.01: the cloud spans more than 100 voxels of 0.01 m (1 m) along" in stderr, stderr
+    assert not [f for f in os.listdir(str(tmp_path)) if f.endswith((".ply", ".pcd", ".png", ".part"))]
+
+
 def test_bad_output_suffix(wall_bag, tmp_path):
     expect_error([wall_bag, "-o", tmp_path / "x.xyz"], "must end in .ply or .pcd", tmp_path)
 

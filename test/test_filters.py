@@ -75,10 +75,28 @@ def test_voxel_grid_fed_in_parts_equals_fed_at_once():
         np.testing.assert_allclose(a, b, rtol=1e-6)
 
 
-def test_voxel_grid_refuses_points_beyond_its_keys():
+def test_voxels_reach_a_span_from_the_first_point_not_a_distance_from_the_origin():
+    """Keys count cells from the first point's: a cloud far from the origin (a robot 5 km out in odom) is
+    voxelled as one near it; one wider than 2^21 voxels along an axis is refused, naming why, as are points
+    that are not finite."""
     import pytest
-    with pytest.raises(ValueError, match="do not fit"):
-        VoxelGrid(0.001).add(np.array([[5000.0, 0, 0]]), [0.0], [0.0])
+
+    from lidar_sweep.filters import VoxelRangeError
+    rng = np.random.default_rng(14)
+    points = rng.uniform(-2, 2, (3000, 3))
+    intensity, times = rng.uniform(0, 255, 3000), rng.uniform(0, 9, 3000)
+    far = points + [5000.0, -3000.0, 20.0]
+    near_grid, far_grid = VoxelGrid(0.001), VoxelGrid(0.001)
+    near_grid.add(points, intensity, times)
+    far_grid.add(far, intensity, times)
+    assert far_grid.occupied == near_grid.occupied > 2000
+    np.testing.assert_allclose(far_grid.result()[0], near_grid.result()[0] + [5000.0, -3000.0, 20.0], atol=1e-9)
+    np.testing.assert_array_equal(voxel_downsample(far, 0.001, intensity, times)[2], far_grid.result()[2])
+    with pytest.raises(VoxelRangeError, match=r"spans more than 2097152 voxels of 0\.001 m \(2097 m\) along x"):
+        far_grid.add(far[:10] + [2100.0, 0, 0], intensity[:10], times[:10])     # 2^21 mm is 2097 m
+        far_grid.result()
+    with pytest.raises(VoxelRangeError, match="not finite"):
+        voxel_downsample(np.array([[0.0, 0, 0], [np.nan, 0, 0]]), 0.05)
 
 
 class _ReferenceVoxelGrid:
@@ -249,6 +267,27 @@ def _crowded_points(rng, count, half_width, size):
     return points[rng.permutation(len(points))]
 
 
+def test_a_map_that_drifts_away_from_its_first_part_is_keyed_again_and_stays_the_same():
+    """Parts moving 2 km one way at 1 mm voxels, seen again on the way: past 2^20 voxels from where the keys
+    counted from, the map's keys are counted from the centre again (each run shifted), and the cloud is the
+    reference's, in the same order."""
+    rng = np.random.default_rng(15)
+    grid, reference = VoxelGrid(0.001), _ReferenceVoxelGrid(0.001)
+    grid.GATHER_POINTS = 1
+    origins = []
+    for part, x in enumerate(np.linspace(-1040.0, 1040.0, 25)):
+        points = rng.uniform(0, 0.05, (400, 3)) + [x, 0, 0]
+        if part % 3 == 2:     # and somewhere seen before
+            points = np.concatenate([points, rng.uniform(0, 0.05, (400, 3)) + [-1040.0, 0, 0]])
+        intensity, times = rng.uniform(0, 255, len(points)), rng.uniform(0, 9, len(points))
+        grid.add(points, intensity, times)
+        reference.add(points, intensity, times)
+        origins.append(tuple(grid._origin))
+    assert len(set(origins)) > 2 and len(grid._runs) > 1
+    for got, expected in zip(grid.result(), reference.result()):
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-9)
+
+
 def test_voxel_grid_one_part_is_the_reference_bit_for_bit_however_wide():
     """A part is ordered by its voxels' numbers in its own bounding box, by one, two or three 16-bit radix
     passes, or by the keys themselves where the box holds more than 2^48 voxels: each way gives the reference's
@@ -262,7 +301,8 @@ def test_voxel_grid_one_part_is_the_reference_bit_for_bit_however_wide():
             points = np.abs(points) % (0.9 * size) + 0.001       # all in one voxel
         intensity = rng.uniform(0, 255, len(points)).astype(np.float32)
         times = rng.uniform(0, 10, len(points))
-        local, bits = filters._local_keys(*filters._cells(points, size))
+        centre = filters._centre(*filters._cell_bounds(points, size))
+        local, bits = filters._local_keys(*filters._cells(points, size, centre))
         widths[None if local is None else bits if bits <= 16 else 32 if bits <= 32 else 48] = True
         grid, reference = VoxelGrid(size), _ReferenceVoxelGrid(size)
         grid.add(points, intensity, times)

@@ -4,6 +4,7 @@ same clear message everywhere.
 """
 import math
 
+from lidar_sweep.filters import VOXEL_KEY_SPAN
 from lidar_sweep.geometry import PRESETS
 
 
@@ -129,6 +130,12 @@ def validate(overrides, base=None):
         checked.append([low, high])
     config["keep_bearings"] = checked
     config["voxel_size"] = finite_number("voxel_size", config["voxel_size"], 0.0, 100.0)
+    if 0.0 < config["voxel_size"] and 2.0 * config["range_max"] >= VOXEL_KEY_SPAN * config["voxel_size"]:
+        # A pass's points lie within range_max of the sensor: voxels must be able to hold that span.
+        raise ConfigError("voxel_size %g m is too small for range_max %g m: a pass may span 2 x range_max, and "
+                          "voxels hold %d a side (use at least %.2g m, or 0 for none)"
+                          % (config["voxel_size"], config["range_max"], VOXEL_KEY_SPAN,
+                             4.0 * config["range_max"] / VOXEL_KEY_SPAN))
     config["reversal_hysteresis"] = finite_number("reversal_hysteresis", config["reversal_hysteresis"], 0.0, 90.0,
                                             low_open=True)
     if config["angle_units"] not in (None, "deg", "rad"):

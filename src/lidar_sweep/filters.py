@@ -2,6 +2,10 @@
 import numpy as np
 
 
+class VoxelRangeError(ValueError):
+    """A cloud wider than voxel keys reach: 2^21 voxels along an axis (about 100 km at 5 cm, 2 km at 1 mm)."""
+
+
 def valid_ranges(ranges, range_min, range_max):
     """True where a range makes a point: finite, non-zero and inside [range_min, range_max].
 
@@ -76,6 +80,8 @@ class VoxelGrid:
         self._waiting = []           # parts not reduced yet: (points, intensity, times), float64
         self._waiting_points = 0
         self._revisited = False      # most of the last reduced part's voxels were in the map already
+        self._origin = None          # the cell keys count from: the centre of what the map spans
+        self._bounds = None          # (low, high): the least and greatest cell fed, per axis
 
     def add(self, points, intensity, times):
         points = np.asarray(points, dtype=np.float64)
@@ -96,7 +102,8 @@ class VoxelGrid:
             self._add_part(*(np.concatenate([part[k] for part in parts]) for k in range(3)))
 
     def _add_part(self, points, intensity, times):
-        keys, sums = _reduce(self.size, points, intensity, times)
+        self._cover(*_cell_bounds(points, self.size))
+        keys, sums = _reduce(self.size, points, intensity, times, self._origin)
         # Voxels already in a run take the part's sums in their slots; the rest get new slots and a new run.
         # Each run is searched only for the keys no earlier run held (the oldest, largest run first: on ground
         # seen before it holds nearly all of them, and the small runs after it are searched for few keys).
@@ -124,6 +131,26 @@ class VoxelGrid:
         runs = self._runs
         while len(runs) >= self._FANOUT and len({run[2] for run in runs[-self._FANOUT:]}) == 1:
             runs[-self._FANOUT:] = [_merge(runs[-self._FANOUT:])]
+
+    def _cover(self, low, high):
+        """Make the keys reach the cells ``low`` to ``high`` as well as what the map holds: where they do not,
+        the keys are counted from the centre of the whole span again (each run's keys shifted by one
+        constant, which keeps their order); VoxelRangeError where the span is too wide for any origin."""
+        if self._bounds is not None:
+            low = [min(a, b) for a, b in zip(low, self._bounds[0])]
+            high = [max(a, b) for a, b in zip(high, self._bounds[1])]
+        _check_span(low, high, self.size)
+        self._bounds = (low, high)
+        half = 1 << (_BITS - 1)
+        if self._origin is not None and all(
+                -half <= a - o and b - o < half for a, b, o in zip(low, high, self._origin)):
+            return
+        origin = _centre(low, high)
+        if self._origin is not None:
+            dx, dy, dz = (new - old for new, old in zip(origin, self._origin))
+            shift = (dx << (2 * _BITS)) + (dy << _BITS) + dz         # what each key loses (_pack)
+            self._runs = [(keys - shift, slots, level) for keys, slots, level in self._runs]
+        self._origin = origin
 
     @property
     def occupied(self):
@@ -212,26 +239,49 @@ class _Store:
         return centroids, intensity, earliest
 
 
-_BITS = 21                           # per axis in a voxel's key: ±2^20 voxels (±10 km at 1 cm)
+_BITS = 21                           # per axis in a voxel's key: a span of 2^21 voxels (21 km at 1 cm)
+VOXEL_KEY_SPAN = 1 << _BITS
 _DIGIT = 16                          # bits per radix pass of _voxel_order
 _FEW_FALLS = 64                      # voxels of a part whose times fall, taken one by one (else reduceat)
 
 
-def _cells(points, size):
-    """(cells, low, high): each point's voxel as integer coordinates, three int64 arrays (x, y, z) each worked
-    out on its own column (no N×3 temporaries), and their least and greatest per axis (ints); ValueError
-    where a point lies beyond the keys' reach (or is not finite)."""
-    half = 1 << (_BITS - 1)
+def _cell_bounds(points, size):
+    """(low, high): the least and greatest cell of the points along each axis (lists of ints). VoxelRangeError
+    where a point is not finite (or so far out that its cell is not an exact integer)."""
+    low, high = [], []
+    for axis in range(3):
+        column = points[:, axis]
+        least, greatest = np.floor(column.min() / size), np.floor(column.max() / size)
+        if not (abs(least) < 2.0 ** 52 and abs(greatest) < 2.0 ** 52):     # NaN fails this too
+            raise VoxelRangeError("points that are not finite (or beyond 10^15 voxels) have no voxel")
+        low.append(int(least))
+        high.append(int(greatest))
+    return low, high
+
+
+def _check_span(low, high, size):
+    """VoxelRangeError unless the cells from ``low`` to ``high`` (per axis) fit the keys: under 2^21 a side."""
+    for axis in range(3):
+        if high[axis] - low[axis] >= VOXEL_KEY_SPAN:
+            raise VoxelRangeError("the cloud spans more than %d voxels of %g m (%.0f m) along %s: too wide for "
+                                  "voxels this small" % (VOXEL_KEY_SPAN, size, VOXEL_KEY_SPAN * size, "xyz"[axis]))
+
+
+def _centre(low, high):
+    return [(a + b) // 2 for a, b in zip(low, high)]
+
+
+def _cells(points, size, origin):
+    """(cells, low, high): each point's voxel as integer coordinates counted from the cell ``origin`` (within
+    ±2^20 of it: see _check_span), three int64 arrays (x, y, z) each worked out on its own column (no N×3
+    temporaries), and their least and greatest per axis (ints)."""
     cells, low, high = [], [], []
     for axis in range(3):
         cell = np.floor(points[:, axis] / size)
-        least, greatest = float(cell.min()), float(cell.max())
-        if not (least >= -half and greatest < half):
-            raise ValueError("points more than %.0f m from the origin do not fit voxels of %g m"
-                             % (half * size, size))
+        cell -= origin[axis]
+        low.append(int(cell.min()))
+        high.append(int(cell.max()))
         cells.append(cell.astype(np.int64))
-        low.append(int(least))
-        high.append(int(greatest))
     return cells, low, high
 
 
@@ -275,14 +325,15 @@ def _voxel_order(keys, bits):
     return order
 
 
-def _reduce(size, points, intensity, times):
-    """(sorted distinct keys, their sums as store columns) of one part's points in voxels of edge ``size``.
+def _reduce(size, points, intensity, times, origin):
+    """(sorted distinct keys, their sums as store columns) of one part's points in voxels of edge ``size``,
+    the keys counting cells from ``origin`` (_cells).
     The points are ordered by their voxel numbers inside the part's bounding box (_local_keys), which sort as
     the keys do, with a radix sort (_voxel_order): the same stable order as an argsort of the keys, faster.
     Sums by bincount, which adds each voxel's points in the order fed; the earliest time is each voxel's
     first where its times rise in the order fed, else their least (by reduceat where many voxels need it: it
     is several times slower on a pass of mostly single-point voxels)."""
-    cells, low, high = _cells(points, size)
+    cells, low, high = _cells(points, size, origin)
     local, bits = _local_keys(cells, low, high)
     spread = local is None
     if spread:                       # a part spanning more than 2^48 voxels: sorted by its keys themselves
@@ -336,9 +387,13 @@ def voxel_downsample(points, voxel_size, intensity=None, times=None):
     if voxel_size <= 0 or len(points) == 0:
         return points, intensity, times
     # One part: VoxelGrid's reduction alone, its sums turned into the cloud with no store in between.
-    _, sums = _reduce(float(voxel_size), points,
+    size = float(voxel_size)
+    low, high = _cell_bounds(points, size)
+    _check_span(low, high, size)
+    _, sums = _reduce(size, points,
                       np.zeros(len(points)) if intensity is None else np.asarray(intensity, dtype=np.float64),
-                      np.zeros(len(points)) if times is None else np.asarray(times, dtype=np.float64))
+                      np.zeros(len(points)) if times is None else np.asarray(times, dtype=np.float64),
+                      _centre(low, high))
     count = sums[_COUNT]
     centroids = np.empty((count.size, 3))
     np.divide(sums[_SUMS].T, count[:, None], out=centroids)

@@ -409,7 +409,7 @@ def summary(args, config, assembler, passes, merged_points, files, angle_type, u
     read = scans.get("read", 0)
     used = scans.get("used", 0)
     complete = sum(1 for p in passes if p.complete)
-    voxels = " after %.3f m voxels" % config["voxel_size"] if config["voxel_size"] > 0 else ""
+    voxels = " after %g m voxels" % config["voxel_size"] if config["voxel_size"] > 0 else ""
     first = min(p.first for p in passes)
     last = max(p.last for p in passes)
     lines = [
@@ -477,6 +477,7 @@ def run(args):
     from lidar_sweep import bagread
     from lidar_sweep import config as configuration
     from lidar_sweep.cloud_io import OutputError
+    from lidar_sweep.filters import VoxelRangeError
     from lidar_sweep.heap import keep_freed_memory
     from lidar_sweep.progress import Progress
     from lidar_sweep.reader_process import ReaderProcessError
@@ -490,6 +491,9 @@ def run(args):
         lines = convert(args, config, progress)
     except (InputError, configuration.ConfigError, bagread.BagError, OutputError, ReaderProcessError) as error:
         print("bag_to_cloud: error: %s" % error, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except VoxelRangeError as error:      # the merged cloud's span, known only as it comes
+        print("bag_to_cloud: error: --voxel %g: %s" % (args.voxel, error), file=sys.stderr)
         return EXIT_BAD_INPUT
     except OSError as error:    # a safety net: every expected one is turned into one of the errors above
         print("bag_to_cloud: error: %s: %s" % (error.filename or "", error.strerror or error), file=sys.stderr)
