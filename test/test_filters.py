@@ -301,8 +301,7 @@ def test_voxel_grid_one_part_is_the_reference_bit_for_bit_however_wide():
             points = np.abs(points) % (0.9 * size) + 0.001       # all in one voxel
         intensity = rng.uniform(0, 255, len(points)).astype(np.float32)
         times = rng.uniform(0, 10, len(points))
-        centre = filters._centre(*filters._cell_bounds(points, size))
-        local, bits = filters._local_keys(*filters._cells(points, size, centre))
+        local, bits = filters._local_keys(*filters._cells(points, size, filters._centre))
         widths[None if local is None else bits if bits <= 16 else 32 if bits <= 32 else 48] = True
         grid, reference = VoxelGrid(size), _ReferenceVoxelGrid(size)
         grid.add(points, intensity, times)

@@ -102,8 +102,7 @@ class VoxelGrid:
             self._add_part(*(np.concatenate([part[k] for part in parts]) for k in range(3)))
 
     def _add_part(self, points, intensity, times):
-        self._cover(*_cell_bounds(points, self.size))
-        keys, sums = _reduce(self.size, points, intensity, times, self._origin)
+        keys, sums = _reduce(self.size, points, intensity, times, self._cover)
         # Voxels already in a run take the part's sums in their slots; the rest get new slots and a new run.
         # Each run is searched only for the keys no earlier run held (the oldest, largest run first: on ground
         # seen before it holds nearly all of them, and the small runs after it are searched for few keys).
@@ -133,9 +132,10 @@ class VoxelGrid:
             runs[-self._FANOUT:] = [_merge(runs[-self._FANOUT:])]
 
     def _cover(self, low, high):
-        """Make the keys reach the cells ``low`` to ``high`` as well as what the map holds: where they do not,
-        the keys are counted from the centre of the whole span again (each run's keys shifted by one
-        constant, which keeps their order); VoxelRangeError where the span is too wide for any origin."""
+        """The origin to count a part's cells from, given their least and greatest (absolute) cells: the keys
+        must reach them as well as what the map holds. Where they do not, the keys are counted from the centre
+        of the whole span again (each run's keys shifted by one constant, which keeps their order);
+        VoxelRangeError where the span is too wide for any origin."""
         if self._bounds is not None:
             low = [min(a, b) for a, b in zip(low, self._bounds[0])]
             high = [max(a, b) for a, b in zip(high, self._bounds[1])]
@@ -144,13 +144,14 @@ class VoxelGrid:
         half = 1 << (_BITS - 1)
         if self._origin is not None and all(
                 -half <= a - o and b - o < half for a, b, o in zip(low, high, self._origin)):
-            return
+            return self._origin
         origin = _centre(low, high)
         if self._origin is not None:
             dx, dy, dz = (new - old for new, old in zip(origin, self._origin))
             shift = (dx << (2 * _BITS)) + (dy << _BITS) + dz         # what each key loses (_pack)
             self._runs = [(keys - shift, slots, level) for keys, slots, level in self._runs]
         self._origin = origin
+        return origin
 
     @property
     def occupied(self):
@@ -245,20 +246,6 @@ _DIGIT = 16                          # bits per radix pass of _voxel_order
 _FEW_FALLS = 64                      # voxels of a part whose times fall, taken one by one (else reduceat)
 
 
-def _cell_bounds(points, size):
-    """(low, high): the least and greatest cell of the points along each axis (lists of ints). VoxelRangeError
-    where a point is not finite (or so far out that its cell is not an exact integer)."""
-    low, high = [], []
-    for axis in range(3):
-        column = points[:, axis]
-        least, greatest = np.floor(column.min() / size), np.floor(column.max() / size)
-        if not (abs(least) < 2.0 ** 52 and abs(greatest) < 2.0 ** 52):     # NaN fails this too
-            raise VoxelRangeError("points that are not finite (or beyond 10^15 voxels) have no voxel")
-        low.append(int(least))
-        high.append(int(greatest))
-    return low, high
-
-
 def _check_span(low, high, size):
     """VoxelRangeError unless the cells from ``low`` to ``high`` (per axis) fit the keys: under 2^21 a side."""
     for axis in range(3):
@@ -271,17 +258,31 @@ def _centre(low, high):
     return [(a + b) // 2 for a, b in zip(low, high)]
 
 
-def _cells(points, size, origin):
-    """(cells, low, high): each point's voxel as integer coordinates counted from the cell ``origin`` (within
-    ±2^20 of it: see _check_span), three int64 arrays (x, y, z) each worked out on its own column (no N×3
-    temporaries), and their least and greatest per axis (ints)."""
+def _part_span(low, high, size):
+    """The origin of a part on its own: the centre of its cells (VoxelRangeError if they span too much)."""
+    _check_span(low, high, size)
+    return _centre(low, high)
+
+
+def _cells(points, size, origin_of):
+    """(cells, low, high): each point's voxel as integer coordinates counted from an origin cell, three int64
+    arrays (x, y, z) each worked out on its own column (no N×3 temporaries), and their least and greatest per
+    axis (ints). ``origin_of(low, high)`` gives the origin from the part's least and greatest absolute cells
+    (its own centre, or a map's: VoxelGrid._cover). VoxelRangeError where a point is not finite."""
     cells, low, high = [], [], []
     for axis in range(3):
         cell = np.floor(points[:, axis] / size)
-        cell -= origin[axis]
-        low.append(int(cell.min()))
-        high.append(int(cell.max()))
+        least, greatest = float(cell.min()), float(cell.max())
+        if not (abs(least) < 2.0 ** 52 and abs(greatest) < 2.0 ** 52):     # NaN fails this too
+            raise VoxelRangeError("points that are not finite (or beyond 10^15 voxels) have no voxel")
         cells.append(cell.astype(np.int64))
+        low.append(int(least))
+        high.append(int(greatest))
+    origin = origin_of(low, high)
+    for axis in range(3):
+        cells[axis] -= origin[axis]
+        low[axis] -= origin[axis]
+        high[axis] -= origin[axis]
     return cells, low, high
 
 
@@ -325,15 +326,15 @@ def _voxel_order(keys, bits):
     return order
 
 
-def _reduce(size, points, intensity, times, origin):
+def _reduce(size, points, intensity, times, origin_of):
     """(sorted distinct keys, their sums as store columns) of one part's points in voxels of edge ``size``,
-    the keys counting cells from ``origin`` (_cells).
+    the keys counting cells from the origin ``origin_of`` gives (_cells).
     The points are ordered by their voxel numbers inside the part's bounding box (_local_keys), which sort as
     the keys do, with a radix sort (_voxel_order): the same stable order as an argsort of the keys, faster.
     Sums by bincount, which adds each voxel's points in the order fed; the earliest time is each voxel's
     first where its times rise in the order fed, else their least (by reduceat where many voxels need it: it
     is several times slower on a pass of mostly single-point voxels)."""
-    cells, low, high = _cells(points, size, origin)
+    cells, low, high = _cells(points, size, origin_of)
     local, bits = _local_keys(cells, low, high)
     spread = local is None
     if spread:                       # a part spanning more than 2^48 voxels: sorted by its keys themselves
@@ -388,12 +389,10 @@ def voxel_downsample(points, voxel_size, intensity=None, times=None):
         return points, intensity, times
     # One part: VoxelGrid's reduction alone, its sums turned into the cloud with no store in between.
     size = float(voxel_size)
-    low, high = _cell_bounds(points, size)
-    _check_span(low, high, size)
     _, sums = _reduce(size, points,
                       np.zeros(len(points)) if intensity is None else np.asarray(intensity, dtype=np.float64),
                       np.zeros(len(points)) if times is None else np.asarray(times, dtype=np.float64),
-                      _centre(low, high))
+                      lambda low, high: _part_span(low, high, size))
     count = sums[_COUNT]
     centroids = np.empty((count.size, 3))
     np.divide(sums[_SUMS].T, count[:, None], out=centroids)
