@@ -27,6 +27,7 @@ MOUNTS = ("perpendicular", "parallel")
 DRIVES = (("circle", ["--motion", "circle"]), ("spin", ["--motion", "spin"]),
           ("stop-and-go", ["--motion", "stop-and-go"]))
 LATENCIES = (0.0, 0.02, 0.05)
+COST_ROUNDS = 15
 
 
 def read(path):
@@ -123,11 +124,21 @@ def main():
                 if cost is None and latency == 0.0:
                     cost = (scans, plain_seconds, fixed_seconds, path, chunks, config, moving, store)
     scans, _, _, path, chunks, config, moving, store = cost
-    best_plain = min(assemble(chunks, config)[1] for _ in range(5))
-    best_fixed = min(assemble(chunks, moving, FixedFramePoses(store, "odom"))[1] for _ in range(5))
-    print("cost (assembler, %d scans of %s, best of 5): %.3f ms per scan without the fixed frame, %.3f ms with "
-          "(%.2fx)" % (scans, os.path.basename(path), 1000 * best_plain / scans, 1000 * best_fixed / scans,
-                       best_fixed / best_plain))
+    # Without and with the fixed frame in rounds of one each, their order alternating: this machine's speed
+    # drifts within minutes by more than the fixed frame adds, so each round's ratio compares like with like.
+    plain_seconds, fixed_seconds = [], []
+    for round_number in range(COST_ROUNDS):
+        ways = [(plain_seconds, config, None), (fixed_seconds, moving, store)]
+        for seconds, rig, poses_from in (ways if round_number % 2 else ways[::-1]):
+            seconds.append(assemble(chunks, rig, None if poses_from is None else
+                                    FixedFramePoses(poses_from, "odom"))[1])
+    ratios = np.array(fixed_seconds) / np.array(plain_seconds)
+    print("cost (assembler, %d scans of %s, %d rounds, interleaved): %.3f ms per scan without the fixed frame, "
+          "%.3f ms with (best rounds); with / without %.2fx (median of the rounds' ratios; quartiles %.2f-%.2f; "
+          "best against best %.2fx)" % (scans, os.path.basename(path), COST_ROUNDS, 1000 * min(plain_seconds) / scans,
+                                       1000 * min(fixed_seconds) / scans, np.median(ratios),
+                                       np.percentile(ratios, 25), np.percentile(ratios, 75),
+                                       min(fixed_seconds) / min(plain_seconds)))
 
 
 if __name__ == "__main__":
