@@ -457,6 +457,20 @@ def test_voxels_too_small_for_the_cloud_are_refused_by_name(wall_bag, tmp_path, 
     assert not [f for f in os.listdir(str(tmp_path)) if f.endswith((".ply", ".pcd", ".png", ".part"))]
 
 
+def test_an_output_name_that_is_a_pipe_or_a_device_is_not_replaced(wall_bag, tmp_path):
+    """Outputs are renamed into place, which would put a file where a pipe or /dev/null was: refused."""
+    import stat
+    folder = tmp_path / "special"
+    folder.mkdir()
+    pipes = [folder / "pipe.ply", folder / "pipe.png"]
+    for pipe in pipes:
+        os.mkfifo(str(pipe))
+    for args in (["-o", pipes[0]], ["-o", tmp_path / "x.ply", "--preview", pipes[1]]):
+        expect_error([wall_bag] + args, "is not a regular file (a device, a pipe or a socket)", tmp_path)
+    assert all(stat.S_ISFIFO(os.stat(str(pipe)).st_mode) for pipe in pipes)
+    assert sorted(os.listdir(str(folder))) == ["pipe.ply", "pipe.png"]
+
+
 def test_bad_output_suffix(wall_bag, tmp_path):
     expect_error([wall_bag, "-o", tmp_path / "x.xyz"], "must end in .ply or .pcd", tmp_path)
 

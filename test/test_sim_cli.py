@@ -171,12 +171,37 @@ def exit_status(argv):
     (["--range-noise", "-0.1"], "--range-noise"),
     (["--config", "/nonexistent/rig.yaml"], "cannot read config"),
     (["-o", "/nonexistent/folder/out.bag"], "does not exist"),
+    (["-o", ""], "file name is empty"),
+    (["-o", "out.txt"], "must end in .bag"),
 ])
 def test_bad_arguments_exit_2_with_one_clear_line(tmp_path, capsys, args, expected):
     assert exit_status(["-o", str(tmp_path / "out.bag"), "--duration", "1"] + args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("sweep_sim: error: ") and expected in err, err
     assert not list(tmp_path.iterdir())                      # nothing written
+
+
+def test_outputs_that_are_not_files_or_would_overwrite_an_input_are_refused(tmp_path, capsys):
+    """The bag and its truth file are renamed into place: a pipe (or a device: /dev/null) of that name is
+    refused, not replaced by a file; a truth file that is the --scene file, or a folder, is refused before
+    anything is written (no bag left without its truth)."""
+    import stat
+
+    pipe = tmp_path / "pipe.bag"
+    os.mkfifo(str(pipe))
+    scene = tmp_path / "q.truth.yaml"
+    shutil.copy(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config", "scenes",
+                             "room.yaml"), str(scene))
+    room = scene.read_text()
+    (tmp_path / "t.truth.yaml").mkdir()
+    for argv, expected in (([str(pipe)], "is not a regular file"),
+                           ([str(tmp_path / "q.bag"), "--scene", str(scene)], "truth would overwrite the input"),
+                           ([str(tmp_path / "t.bag")], "is a folder")):
+        assert exit_status(["--duration", "1", "-o"] + argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and expected in err, err
+    assert stat.S_ISFIFO(os.stat(str(pipe)).st_mode) and scene.read_text() == room
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pipe.bag", "q.truth.yaml", "t.truth.yaml"]
 
 
 def test_bad_config_key_is_refused(tmp_path, capsys):

@@ -76,14 +76,24 @@ def _quiet_native_output():
             os.close(fd)
 
 
+def check_replaceable(path):
+    """Refuse (OutputError) an output name that holds something other than a file: a folder, or a device, a
+    pipe or a socket (an output is renamed into place, which would put a file where /dev/null was)."""
+    if os.path.isdir(path):
+        raise OutputError("%s: is a folder, not a file" % path)
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise OutputError("%s: is not a regular file (a device, a pipe or a socket): not replaced" % path)
+
+
 def check_output_path(path, suffixes):
-    """Refuse early (before any work) an output whose suffix is unknown, that is a folder, or whose folder
-    does not exist or is not writable. Returns the suffix."""
+    """Refuse early (before any work) an output whose suffix is unknown, that is a folder or another thing than
+    a file (check_replaceable), or whose folder does not exist or is not writable. Returns the suffix."""
+    if not path:
+        raise OutputError("the output's file name is empty")
     suffix = os.path.splitext(path)[1].lower()
     if suffix not in suffixes:
         raise OutputError("%s: the file name must end in %s" % (path, " or ".join(suffixes)))
-    if os.path.isdir(path):
-        raise OutputError("%s: is a folder, not a file" % path)
+    check_replaceable(path)
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise OutputError("%s: folder %s does not exist" % (path, folder))
@@ -184,6 +194,7 @@ class AtomicPath:
         return size
 
     def commit(self):
+        check_replaceable(self.path)       # again: it may have come since the output was first checked
         with _naming(self.path):
             self.replaced = os.path.lexists(self.path)
             os.replace(self.temp, self.path)

@@ -16,7 +16,7 @@ import numpy as np
 
 from lidar_sweep import bagread, calibration
 from lidar_sweep import config as configuration
-from lidar_sweep.cloud_io import OutputError, check_distinct, interrupt_on_signals, stage_text
+from lidar_sweep.cloud_io import OutputError, check_distinct, check_output_path, interrupt_on_signals, stage_text
 from lidar_sweep.timing import ScanBatch
 from lidar_sweep.tools.recording_args import InputError, add_recording_arguments, configuration_from, open_recording
 
@@ -260,13 +260,7 @@ def run(args):
             raise InputError("--lag-range must be MIN < MAX within -1..1 s, not %g %g" % tuple(args.lag_range))
         if not os.path.exists(args.bag):
             raise InputError("%s: no such file" % args.bag)
-        folder = os.path.dirname(os.path.abspath(args.output))
-        if os.path.splitext(args.output)[1].lower() not in (".yaml", ".yml"):
-            raise InputError("%s: the output name must end in .yaml or .yml" % args.output)
-        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
-            raise InputError("%s: folder %s does not exist or is not writable" % (args.output, folder))
-        if os.path.isdir(args.output):
-            raise InputError("%s: is a folder, not a file" % args.output)
+        check_output_path(args.output, (".yaml", ".yml"))
         check_distinct([("recording", args.bag)] + ([("--config file", args.config)] if args.config else []),
                        [("-o", args.output)])
         recording, stamped, units, data = read_recording(args, config)

@@ -18,7 +18,15 @@ from pathlib import Path
 import numpy as np
 
 from lidar_sweep import sim_options
-from lidar_sweep.cloud_io import AtomicPath, OutputError, check_distinct, interrupt_on_signals, stage_text
+from lidar_sweep.cloud_io import (
+    AtomicPath,
+    OutputError,
+    check_distinct,
+    check_output_path,
+    check_replaceable,
+    interrupt_on_signals,
+    stage_text,
+)
 from lidar_sweep.robot_motion import BASE_FRAME, ODOM_FRAME
 from lidar_sweep.sim_options import FORMATS, SimOptionError
 
@@ -278,19 +286,15 @@ def main(argv=None):
         except SimOptionError as error:
             raise _Fail(str(error))
         output = args.output
-        folder = os.path.dirname(os.path.abspath(output))
-        if not os.path.isdir(folder):
-            raise _Fail("output folder %s does not exist" % folder)
-        if not os.access(folder, os.W_OK):
-            raise _Fail("output folder %s is not writable" % folder)
-        if os.path.isdir(output):
-            raise _Fail("output %s is a folder, not a bag file" % output)
+        check_output_path(output, (".bag",))
+        truth_path = str(Path(output).with_suffix(".truth.yaml"))
+        check_replaceable(truth_path)
         scene_file = [("--scene file", args.scene)] if args.scene and os.path.isfile(args.scene) else []
-        check_distinct(scene_file + ([("--config file", args.config)] if args.config else []), [("-o", output)])
+        check_distinct(scene_file + ([("--config file", args.config)] if args.config else []),
+                       [("-o", output), ("truth", truth_path)])
     except (_Fail, OutputError) as error:
         sys.stderr.write("sweep_sim: error: %s\n" % error)
         return 2
-    truth_path = str(Path(output).with_suffix(".truth.yaml"))
     options = setup.options
 
     import yaml
