@@ -437,6 +437,14 @@ def test_bad_config_values(wall_bag, tmp_path):
     expect_error([wall_bag, "-o", tmp_path / "x.ply", "--config", config], "unknown configuration key", tmp_path)
     config.write_text("range_min: 5\nrange_max: 1\n")
     expect_error([wall_bag, "-o", tmp_path / "x.ply", "--config", config], "range_max", tmp_path)
+    config.write_text("1: 2\nfoo: 3\n")          # a key YAML reads as a number
+    expect_error([wall_bag, "-o", tmp_path / "x.ply", "--config", config], "unknown configuration keys: 1, foo",
+                 tmp_path)
+    config.write_text("servo_lag: 3e-2\n")        # YAML 1.1 reads this as text
+    expect_error([wall_bag, "-o", tmp_path / "x.ply", "--config", config],
+                 "servo_lag must be a finite number, not '3e-2' (YAML reads that as text: write 0.03)", tmp_path)
+    config.write_bytes(b"\xff\xfe\x00garbage")
+    expect_error([wall_bag, "-o", tmp_path / "x.ply", "--config", config], "bad.yaml is not UTF-8 text", tmp_path)
 
 
 def test_voxels_too_small_for_the_cloud_are_refused_by_name(wall_bag, tmp_path, monkeypatch, capsys):

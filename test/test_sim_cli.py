@@ -212,6 +212,18 @@ def test_bad_config_key_is_refused(tmp_path, capsys):
     assert err.count("\n") == 1 and "unknown configuration key: servo_axes" in err
 
 
+def test_scene_files_with_a_number_for_a_key_or_not_utf8_are_refused_by_name(tmp_path, capsys):
+    scene = tmp_path / "odd.yaml"
+    for content, expected in ((b"name: a\n1: x\nsolids: []\n", "unknown top-level key 1"),
+                              (b"solids:\n  - {type: box, min: [0, 0, 0], max: [1, 1, 1], 7: 1}\n", "unknown key 7"),
+                              (b"\xff\xfe\x00garbage", "odd.yaml is not UTF-8 text")):
+        scene.write_bytes(content)
+        assert main(["--scene", str(scene), "--duration", "1", "-o", str(tmp_path / "out.bag")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and expected in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["odd.yaml"]
+
+
 @pytest.mark.skipif(shutil.which("rosrun") is None, reason="rosrun not on PATH (source .ws/devel/setup.bash)")
 def test_rosrun_entry_point(tmp_path):
     out = tmp_path / "r.bag"

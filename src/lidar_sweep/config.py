@@ -45,7 +45,14 @@ def finite_number(name, value, low=-math.inf, high=math.inf, low_open=False, int
     [low, high] (or (low, high] with ``low_open``), whole with ``integer``. The one check of a numeric setting
     (configuration keys, node parameters); ConfigError names ``name`` and the problem."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError("%s must be a finite number, not %r" % (name, value))
+        hint = ""
+        if isinstance(value, str):
+            try:     # YAML 1.1 (PyYAML) reads 1e-3 as text, 1.0e-3 and 0.001 as numbers
+                number = float(value)
+                hint = " (YAML reads that as text: write %r)" % number if math.isfinite(number) else ""
+            except ValueError:
+                pass
+        raise ConfigError("%s must be a finite number, not %r%s" % (name, value, hint))
     if integer and int(value) != value:
         raise ConfigError("%s must be a whole number, not %r" % (name, value))
     if value < low or value > high or (low_open and value == low):
@@ -71,7 +78,7 @@ def validate(overrides, base=None):
     Unknown keys are refused (a typo would otherwise be silently ignored). Raises ConfigError.
     """
     config = dict(DEFAULTS if base is None else base)
-    unknown = sorted(set(overrides) - set(DEFAULTS))
+    unknown = sorted(str(key) for key in set(overrides) - set(DEFAULTS))     # a YAML key may be a number
     if unknown:
         raise ConfigError("unknown configuration key%s: %s (known: %s)" % (
             "s" if len(unknown) > 1 else "", ", ".join(unknown), ", ".join(sorted(DEFAULTS))))
@@ -153,10 +160,12 @@ def load_yaml(path):
     """The mapping in a YAML configuration file (unchecked; pass it to validate). Raises ConfigError."""
     import yaml
     try:
-        with open(path) as stream:
+        with open(path, encoding="utf-8") as stream:
             data = yaml.safe_load(stream)
     except OSError as error:
         raise ConfigError("cannot read config %s: %s" % (path, error.strerror or error))
+    except UnicodeDecodeError as error:
+        raise ConfigError("config %s is not UTF-8 text (%s)" % (path, error))
     except yaml.YAMLError as error:
         raise ConfigError("config %s is not valid YAML: %s" % (path, error))
     if data is None:

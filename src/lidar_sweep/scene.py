@@ -86,7 +86,7 @@ def _check_solid(index, solid, source):
     if missing:
         plural = "s" if len(missing) > 1 else ""
         raise SceneError("%s: %s needs key%s %s" % (where, kind, plural, ", ".join(missing)))
-    unknown = sorted(set(solid) - set(required) - {"type", "name"})
+    unknown = sorted(str(key) for key in set(solid) - set(required) - {"type", "name"})    # a key may be a number
     if unknown:
         plural, known = "s" if len(unknown) > 1 else "", ", ".join(("name",) + required)
         raise SceneError("%s: unknown key%s %s for a %s (known: %s)" % (where, plural, ", ".join(unknown), kind, known))
@@ -136,7 +136,7 @@ class Scene:
         """A Scene from the mapping a scene YAML file holds (``name``, optional ``description``, ``solids``)."""
         if not isinstance(data, dict):
             raise SceneError("%s must hold a mapping with name and solids, not %s" % (source, type(data).__name__))
-        unknown = sorted(set(data) - {"name", "description", "solids"})
+        unknown = sorted(str(key) for key in set(data) - {"name", "description", "solids"})
         if unknown:
             plural = "s" if len(unknown) > 1 else ""
             raise SceneError("%s: unknown top-level key%s %s (known: name, description, solids)"
@@ -292,10 +292,12 @@ def load_scene(name_or_path):
             available = ", ".join(available_scenes()) or "none found in %s" % scenes_dir()
             raise SceneError("unknown scene %r (available: %s; or give a scene .yaml file)" % (text, available))
     try:
-        with open(str(path)) as stream:
+        with open(str(path), encoding="utf-8") as stream:
             data = yaml.safe_load(stream)
     except OSError as error:
         raise SceneError("cannot read scene %s: %s" % (path, error.strerror or error))
+    except UnicodeDecodeError as error:
+        raise SceneError("scene %s is not UTF-8 text (%s)" % (path, error))
     except yaml.YAMLError as error:
         message = str(error).replace("\n", " ")
         raise SceneError("scene %s is not valid YAML: %s" % (path, message))
