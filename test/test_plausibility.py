@@ -43,6 +43,7 @@ HOSTILE = [
     ("angle_increment", float("nan"), plausibility.BAD_ANGLE_INCREMENT),
     ("angle_increment", float("inf"), plausibility.BAD_ANGLE_INCREMENT),
     ("angle_increment", 1e30, plausibility.BAD_ANGLE_INCREMENT),
+    ("angle_increment", 0.0, plausibility.BAD_ANGLE_INCREMENT),     # every beam at one bearing
     ("time_increment", float("nan"), plausibility.BAD_TIME_INCREMENT),
     ("time_increment", float("inf"), plausibility.BAD_TIME_INCREMENT),
     ("time_increment", 1.0, plausibility.BAD_TIME_INCREMENT),       # a 450 s revolution

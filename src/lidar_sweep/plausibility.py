@@ -36,7 +36,8 @@ def scan_problem(count, angle_min, angle_increment, time_increment, scan_time):
         return TOO_MANY_BEAMS
     if not abs(angle_min) <= 4.0 * math.pi:
         return BAD_ANGLE_MIN
-    if not (abs(angle_increment) <= 2.0 * math.pi and abs(angle_increment) * span <= 4.0 * math.pi):
+    if not (abs(angle_increment) <= 2.0 * math.pi and abs(angle_increment) * span <= 4.0 * math.pi
+            and (angle_increment != 0.0 or span == 0)):
         return BAD_ANGLE_INCREMENT
     if not abs(time_increment) * span <= MAX_SCAN_SECONDS:
         return BAD_TIME_INCREMENT
@@ -58,9 +59,11 @@ def scan_problems(batch):
         checks = (
             (TOO_MANY_BEAMS, counts > MAX_BEAMS),
             (BAD_ANGLE_MIN, ~(np.abs(batch.angle_min) <= 4.0 * math.pi)),
-            # One beam spanning more than a turn, or the scan more than two turns, is no scanner's layout.
+            # One beam spanning more than a turn, the scan more than two turns, or every beam of it at one
+            # bearing is no scanner's layout.
             (BAD_ANGLE_INCREMENT, ~((np.abs(batch.angle_increment) <= 2.0 * math.pi)
-                                    & (np.abs(batch.angle_increment) * span <= 4.0 * math.pi))),
+                                    & (np.abs(batch.angle_increment) * span <= 4.0 * math.pi)
+                                    & ((batch.angle_increment != 0.0) | (span == 0)))),
             (BAD_TIME_INCREMENT, ~(np.abs(batch.time_increment) * span <= MAX_SCAN_SECONDS)),
             (BAD_SCAN_TIME, ~((batch.scan_time >= 0.0) & (batch.scan_time <= MAX_SCAN_SECONDS))),
         )
