@@ -90,8 +90,11 @@ def validate(overrides, base=None):
         if math.sqrt(sum(v * v for v in axis)) < 1e-9:
             raise ConfigError("servo_axis must not be the zero vector")
         config["servo_axis"] = axis
-    if not isinstance(config["frame_id"], str) or not config["frame_id"]:
-        raise ConfigError("frame_id must be a non-empty string, not %r" % (config["frame_id"],))
+    frame = config["frame_id"]
+    # A frame name as tf2 takes it: no spaces, no leading slash (tf2 refuses one; "/sweep_base" is sweep_base).
+    if not isinstance(frame, str) or not frame.lstrip("/") or frame != frame.strip() or " " in frame:
+        raise ConfigError("frame_id must be a frame name, not %r" % (frame,))
+    config["frame_id"] = frame.lstrip("/")
     config["servo_lag"] = finite_number("servo_lag", config["servo_lag"], -1.0, 1.0)
     config["servo_zero"] = finite_number("servo_zero", config["servo_zero"], -360.0, 360.0)
     if config["servo_direction"] not in (1, -1) or isinstance(config["servo_direction"], bool):
