@@ -155,9 +155,13 @@ def test_parallel_mount_zero_from_level_floor(tmp_path):
     (["{dir}/bad.yaml", "-o", "{dir}/o.yaml"], "not a rosbag"),
     (["{bag}", "-o", "{dir}/o.yaml", "--scan-topic", "/nothing"], "/nothing"),
     (["{bag}", "--mount", "sideways", "-o", "{dir}/o.yaml"], "invalid choice"),
+    (["{bag}", "-o", "{dir}/o.yaml", "--seed", "2147483648"], "--seed: must be 0 to 2147483647"),
+    (["{bag}", "-o", "{dir}/o.yaml", "--seed", "-1"], "--seed: must be 0 to 2147483647"),
+    (["{bag}", "-o", "{dir}/o.yaml", "--config", "{dir}/binary.yaml"], "binary.yaml is not UTF-8 text"),
 ])
 def test_bad_input_exits_2(perpendicular, tmp_path, arguments, message):
     (tmp_path / "bad.yaml").write_text("servo_lagg: 0.1\n")
+    (tmp_path / "binary.yaml").write_bytes(b"\xff\xfe\x00garbage")
     arguments = [a.format(dir=tmp_path, bag=perpendicular["bag"]) for a in arguments]
     result = run("calibrate_sweep", *arguments, check=False)
     assert result.returncode == 2

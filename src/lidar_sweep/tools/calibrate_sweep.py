@@ -76,7 +76,8 @@ def build_parser():
                         help="external reference for the servo zero (default keep: not observable otherwise)")
     parser.add_argument("--lag-range", type=float, nargs=2, default=(-0.1, 0.4), metavar=("MIN", "MAX"),
                         help="seconds searched for the lag before refining (default -0.1 0.4)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed of the point sampling (default 0)")
+    parser.add_argument("--seed", type=_seed, default=0, help="random seed of the point sampling, 0 to 2147483647 "
+                        "(default 0)")
     parser.add_argument("--quiet", action="store_true", help="print only warnings")
     parser.add_argument("--verbose", action="store_true", help="print each solver step")
     return parser
@@ -127,6 +128,17 @@ def read_recording(args, config):
 
 # The better beam order's best forward/backward disagreement must beat the other's by this factor to count.
 BEAM_ORDER_MARGIN = 1.1
+
+
+def _seed(text):
+    """--seed: a whole number that both NumPy's and Open3D's generators take (Open3D's is a C int)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError("must be a whole number, not %r" % text)
+    if not 0 <= value < 1 << 31:
+        raise argparse.ArgumentTypeError("must be 0 to 2147483647, not %s" % text)
+    return value
 
 
 def detect_beam_order(data, config, lag_range, seed=0):
