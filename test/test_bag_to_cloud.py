@@ -479,6 +479,34 @@ def test_an_output_name_that_is_a_pipe_or_a_device_is_not_replaced(wall_bag, tmp
     assert sorted(os.listdir(str(folder))) == ["pipe.ply", "pipe.png"]
 
 
+def test_a_clock_that_stands_still_is_named_not_used(wall_bag, tmp_path):
+    """Scans whose header stamps are all one (a driver that never sets them) cannot be timed: refused by name.
+    Messages whose receive times are all one (a bag written by a script) keep their header stamps, not
+    mapped onto that clock (which put every scan at one time): the same cloud as the recording as it came."""
+    import rospy
+    still_stamps, still_receive = tmp_path / "stamps.bag", tmp_path / "receive.bag"
+    with rosbag.Bag(str(wall_bag)) as bag, rosbag.Bag(str(still_stamps), "w") as stamps, \
+            rosbag.Bag(str(still_receive), "w") as receive:
+        first = None
+        for topic, msg, t in bag.read_messages():
+            first = first or t
+            receive.write(topic, msg, first)
+            if topic == "/scan":
+                msg.header.stamp = rospy.Time(0)
+            stamps.write(topic, msg, t)
+    expect_error([still_stamps, "-o", tmp_path / "x.ply"], "the header stamps of /scan do not advance", tmp_path)
+    expect_error([still_receive, "-o", tmp_path / "x.ply", "--stamps", "receive"],
+                 "--stamps receive: the receive times do not advance", tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    status, stdout, stderr = run(still_receive, "-o", out / "still.ply")
+    assert status == 0 and "header stamps as recorded: the receive times do not advance" in stdout, stderr
+    status, _, stderr = run(wall_bag, "-o", out / "as_it_came.ply")
+    assert status == 0, stderr
+    np.testing.assert_array_equal(read_cloud(str(out / "still.ply")).points,
+                                  read_cloud(str(out / "as_it_came.ply")).points)
+
+
 def test_bad_output_suffix(wall_bag, tmp_path):
     expect_error([wall_bag, "-o", tmp_path / "x.xyz"], "must end in .ply or .pcd", tmp_path)
 

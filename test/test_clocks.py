@@ -75,3 +75,13 @@ def test_receive_clock_for_a_stream_follows_offset_and_drift():
     # map late by at most their own delay; once a few windows are known, within a millisecond.
     assert np.all(error > -1e-3) and np.max(np.abs(error[stamps.size // 4:])) < 1e-3
     assert stream.clock_map().knots.size <= 30.0 / clocks.ENVELOPE_WINDOW + 2
+
+
+def test_a_clock_that_stands_still_is_told_from_one_that_runs_off():
+    from lidar_sweep.clocks import still_clock
+    receive = 100.0 + np.arange(200) * 0.1
+    assert still_clock(np.zeros(200), receive) == "stamps"                 # a driver that never stamps
+    assert still_clock(5e3 + receive * 1.001, receive) is None              # another clock, drifting: it runs
+    assert still_clock(receive - 0.01, np.full(200, 100.0)) == "receive"    # one receive time for all
+    assert still_clock(np.zeros(5), np.linspace(0, 0.5, 5)) is None         # too short to tell
+    assert still_clock([np.nan, 1.0], [0.0, 2.0]) is None

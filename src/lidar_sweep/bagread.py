@@ -709,6 +709,13 @@ class SweepRecording:
         # anyway for the angles); named "/tf PARENT -> CHILD".
         tf_samples = self._tf_stamp_samples() if self.angle_from_tf else {}
         samples.update(tf_samples)
+        still = self._still_clocks(samples)
+        if still:
+            if self.stamps == "receive":
+                raise BagError("%s: --stamps receive: the receive times do not advance (%s): they cannot time "
+                               "anything; use --stamps header" % (self.path, still))
+            self.clock_note = "header stamps as recorded: the receive times do not advance (%s)" % still
+            return
         offsets = {self._role_name(role): clocks.clock_offset(*pair) for role, pair in samples.items()
                    if pair[0].size}
         use_receive, reason = clocks.choose_stamps(self.stamps, offsets)
@@ -723,6 +730,24 @@ class SweepRecording:
         drifts = ", ".join(sorted("%s drift %+.1f ppm" % (self._role_name(role), 1e6 * m.drift)
                                   for role, m in self.clock_maps.items()))
         self.clock_note = "%s; %s" % (reason, drifts)
+
+    def _still_clocks(self, samples):
+        """What describes the stamped topics whose receive times stand still (clocks.still_clock), "" if none.
+        Raises BagError where a topic's header stamps stand still: its messages cannot be timed at all."""
+        still = []
+        for role, (stamps, receive) in sorted(samples.items(), key=lambda item: str(item[0])):
+            which = clocks.still_clock(stamps, receive)
+            if which is None:
+                continue
+            span = "%d messages, stamps over %.3g s, received over %.3g s" % (
+                stamps.size, float(np.nanmax(stamps) - np.nanmin(stamps)),
+                float(np.nanmax(receive) - np.nanmin(receive)))
+            if which == "stamps":
+                raise BagError("%s: the header stamps of %s do not advance (%s): its messages cannot be timed"
+                               % (self.path, self._role_name(role), span))
+            if which == "receive":
+                still.append("%s: %s" % (self._role_name(role), span))
+        return "; ".join(still)
 
     def _role_name(self, role):
         """The topic (or, for the TF angle, the link) a clock role stands for, in the summary."""

@@ -136,6 +136,28 @@ class ReceiveClock:
         return self.clock_map()(stamps)
 
 
+# A clock that spans less than this share of the other's over the same messages (the other spanning at least
+# STILL_SPAN) stands still: stamps all alike (a driver that never sets them), or receive times all alike (a
+# recording written by a script with one time for every message). It cannot time anything.
+STILL_SHARE = 1e-3
+STILL_SPAN = 1.0          # s
+
+
+def still_clock(stamps, receive_times):
+    """"stamps" or "receive" when that clock stands still while the other runs (see STILL_SHARE), else None."""
+    stamps = np.asarray(stamps, dtype=np.float64)
+    receive_times = np.asarray(receive_times, dtype=np.float64)
+    keep = np.isfinite(stamps) & np.isfinite(receive_times)
+    if np.count_nonzero(keep) < 2:
+        return None
+    stamp_span, receive_span = float(np.ptp(stamps[keep])), float(np.ptp(receive_times[keep]))
+    if receive_span >= STILL_SPAN and stamp_span < STILL_SHARE * receive_span:
+        return "stamps"
+    if stamp_span >= STILL_SPAN and receive_span < STILL_SHARE * stamp_span:
+        return "receive"
+    return None
+
+
 def clock_offset(stamps, receive_times):
     """Median (receive − stamp) in seconds: the clock offset plus a typical transport delay (NaN if none)."""
     stamps = np.asarray(stamps, dtype=np.float64)
