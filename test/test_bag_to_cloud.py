@@ -425,6 +425,8 @@ def test_no_usable_point_is_an_error(tmp_path):
     (["--mount", "sideways"], "invalid choice"),
     (["--servo-lag", "abc"], "invalid float value"),
     (["--config", "/nonexistent.yaml"], "cannot read config"),
+    (["--preview", ""], "file name is empty"),
+    (["--bag-out", ""], "file name is empty"),
 ])
 def test_bad_arguments(wall_bag, tmp_path, args, message):
     status, _, stderr = run(wall_bag, "-o", tmp_path / "x.ply", *args)

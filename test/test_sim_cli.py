@@ -172,6 +172,7 @@ def exit_status(argv):
     (["--config", "/nonexistent/rig.yaml"], "cannot read config"),
     (["-o", "/nonexistent/folder/out.bag"], "does not exist"),
     (["-o", ""], "file name is empty"),
+    (["--frame-id", "a b"], "--frame-id must be a frame name"),
     (["-o", "out.txt"], "must end in .bag"),
 ])
 def test_bad_arguments_exit_2_with_one_clear_line(tmp_path, capsys, args, expected):

@@ -258,8 +258,9 @@ def build(options, live=False):
                              "within -90 90, not %g %g" % (limits[0], limits[1]))
     _choice(options, "scan_stamp", ("start", "end"))
     _choice(options, "profile", PROFILES)
-    if not isinstance(options["frame_id"], str) or not options["frame_id"]:
-        raise SimOptionError("--frame-id must be a frame name, not %r" % (options["frame_id"],))
+    frame = options["frame_id"]
+    if not isinstance(frame, str) or not frame.lstrip("/") or frame != frame.strip() or " " in frame:
+        raise SimOptionError("--frame-id must be a frame name, not %r" % (frame,))
     try:
         scene = load_scene(options["scene"])
     except ValueError as error:

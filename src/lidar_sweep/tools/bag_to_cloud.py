@@ -452,9 +452,9 @@ def check_outputs(args):
         same_file,
     )
     check_output_path(args.output, CLOUD_SUFFIXES)
-    if args.bag_out:
+    if args.bag_out is not None:        # "" too: an empty name is refused, not taken for "no --bag-out"
         check_output_path(args.bag_out, (".bag",))
-    if args.preview:
+    if args.preview is not None:
         check_output_path(args.preview, (".png",))
     inputs = [("recording", args.bag)] + ([("--config file", args.config)] if args.config else [])
     outputs = ([] if args.per_sweep else [("-o", args.output)]) + (
