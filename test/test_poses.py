@@ -340,3 +340,23 @@ def test_a_links_samples_grow_in_place_let_the_oldest_go_and_merge_what_comes_ou
     for copies, view in views:
         for copy, array in zip(copies, view):
             np.testing.assert_array_equal(copy, array)
+
+
+def test_tf_samples_left_out_are_counted_and_named_where_a_frame_is_missing():
+    """Samples that are not finite or have no rotation, and a frame's transform to itself, are left out as they
+    come: counted per link in what the store describes, so a frame known only from such samples is missing
+    with the reason beside it, not as if the recording never had it."""
+    store = TransformStore()
+    times = T0 + np.arange(10) / RATE
+    xyz, q = odometry(times)
+    bad = q.copy()
+    bad[3] = np.nan
+    store.add("odom", "base_footprint", times, xyz, bad)
+    store.add("odom", "odom", times, xyz, q)
+    store.add("map", "odom", times[:4], xyz[:4], np.zeros((4, 4)))
+    assert store.left_out == {("odom", "base_footprint"): 1, ("odom", "odom"): 10, ("map", "odom"): 4}
+    described = store.describe()
+    assert described.startswith("odom -> base_footprint (moving, 9 samples); left out: ")
+    assert "map -> odom 4 samples, odom -> base_footprint 1 sample, odom -> odom 10 samples" in described
+    with pytest.raises(PoseError, match="map not in the recording's TF .* left out: map -> odom 4 samples"):
+        store.chain("map", "base_footprint")

@@ -432,12 +432,18 @@ class TransformStore:
         self._changed = set()   # links with samples added since the last _build
         self._chains = {}
         self._links = {}        # (target, source) -> chain(): the tree's shape changes far less than its samples
+        self.left_out = {}      # link -> samples not kept: not finite, no rotation, or a frame to itself
 
     def add(self, parent, child, times, translations, rotations, static=False):
         """Samples of the transform parent → child (p_parent = R·p_child + t), quaternions x, y, z, w."""
         parent, child = parent.lstrip("/"), child.lstrip("/")
         link = (parent, child)
+        given = np.size(times)
         times, translations, rotations = _valid_samples(times, translations, rotations)   # once, as they come
+        if parent == child:
+            times = times[:0]
+        if times.size < given:
+            self.left_out[link] = self.left_out.get(link, 0) + given - int(times.size)
         if not times.size:
             return
         if self._parent.get(child) != parent or link not in self._samples or (static and link not in self._static):
@@ -478,7 +484,12 @@ class TransformStore:
         links = ["%s -> %s (%s)" % (p, c, "static" if (p, c) in self._static else
                                     "moving, %d samples" % self._samples[(p, c)].size)
                  for p, c in sorted(self._samples)]
-        return ", ".join(links) if links else "none"
+        text = ", ".join(links) if links else "none"
+        if self.left_out:
+            text += "; left out: %s" % ", ".join("%s -> %s %d sample%s" % (p, c, n, "s" if n > 1 else "")
+                                                 for (p, c), n in sorted(self.left_out.items()))
+            text += " (not finite, no rotation, or a frame to itself)"
+        return text
 
     def _path_to_root(self, frame):
         path = [frame]
