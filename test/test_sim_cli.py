@@ -173,6 +173,9 @@ def exit_status(argv):
     (["-o", "/nonexistent/folder/out.bag"], "does not exist"),
     (["-o", ""], "file name is empty"),
     (["--frame-id", "a b"], "--frame-id must be a frame name"),
+    (["--motion", "circle", "--start", "100", "100", "0"], "leaves room 'walls' (or comes within 0.2 m of its "
+                                                           "walls) at the start"),
+    (["--motion", "stop-and-go", "--stop-and-go", "4000", "1"], "GO in [0.1, 3600] and STOP in [0, 3600]"),
     (["-o", "out.txt"], "must end in .bag"),
 ])
 def test_bad_arguments_exit_2_with_one_clear_line(tmp_path, capsys, args, expected):

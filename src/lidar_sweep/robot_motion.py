@@ -33,10 +33,10 @@ RAMP = 0.25                          # s
 ODOM_BLOCK = 1000                    # odometry samples drawn per noise generator (see Odometry.blocks)
 
 
-def _numbers(name, values, count):
+def _numbers(name, values, count, low=-1000.0, high=1000.0):
     if not isinstance(values, (list, tuple)) or len(values) != count:
         raise ValueError("%s must be %d numbers, not %r" % (name, count, values))
-    return tuple(finite_number(name, v, -1000.0, 1000.0) for v in values)
+    return tuple(finite_number(name, v, low, high) for v in values)
 
 
 class RobotBase:
@@ -83,7 +83,7 @@ class RobotBase:
                 kind, " along a straight path" if kind == "stop-and-go" else ""))
         if path in ("circle", "straight") and self.drive_speed == 0.0:
             raise ValueError("drive_speed must not be 0 for motion %s" % kind)
-        go, stop = _numbers("stop_and_go", stop_and_go, 2)
+        go, stop = _numbers("stop_and_go", stop_and_go, 2, -math.inf, math.inf)   # their own bounds below
         if not 0.1 <= go <= 3600.0 or not 0.0 <= stop <= 3600.0:
             raise ValueError("stop_and_go must be GO STOP seconds with GO in [0.1, 3600] and STOP in [0, 3600], "
                              "not %g %g" % (go, stop))
@@ -262,11 +262,13 @@ class RobotBase:
                     k = bad[0]
                     name = solid.get("name", solid["type"])
                     where = "(rig at x %.2f, y %.2f)" % (rig_x[k], rig_y[k])
+                    # The check begins a step before the start (odometry may be late): that is "at the start".
                     when = times[k] - self.t_start
+                    when = "%.2f s after the start" % when if when > 0.005 else "at the start"
                     if solid["type"] == "room":
-                        return ("the robot leaves room %r (or comes within %g m of its walls) %.2f s after the "
-                                "start %s" % (name, clearance, when, where))
-                    return ("the robot runs into %s %r (%.2f m from it, clearance %g m) %.2f s after the start %s"
+                        return ("the robot leaves room %r (or comes within %g m of its walls) %s %s"
+                                % (name, clearance, when, where))
+                    return ("the robot runs into %s %r (%.2f m from it, clearance %g m) %s %s"
                             % (solid["type"], name, max(gap[k], 0.0), clearance, when, where))
         return None
 
