@@ -220,7 +220,9 @@ def test_scene_files_with_a_number_for_a_key_or_not_utf8_are_refused_by_name(tmp
     scene = tmp_path / "odd.yaml"
     for content, expected in ((b"name: a\n1: x\nsolids: []\n", "unknown top-level key 1"),
                               (b"solids:\n  - {type: box, min: [0, 0, 0], max: [1, 1, 1], 7: 1}\n", "unknown key 7"),
-                              (b"\xff\xfe\x00garbage", "odd.yaml is not UTF-8 text")):
+                              (b"\xff\xfe\x00garbage", "odd.yaml is not UTF-8 text"),
+                              (b"solids: [{type: room, name: w, min: [1, 1, 1], max: [3, 3, 3]}]\n",
+                               "the rig stands at the origin, outside its room 'w'")):
         scene.write_bytes(content)
         assert main(["--scene", str(scene), "--duration", "1", "-o", str(tmp_path / "out.bag")]) == 2
         err = capsys.readouterr().err

@@ -310,6 +310,14 @@ def build(options, live=False):
     except (TypeError, ValueError) as error:
         raise SimOptionError(_named(error))
     clearance = _number(options, "clearance", 0.0, 10.0)
+    rooms = [solid for solid in scene.solids if solid["type"] == "room"]
+    if base.places_sweep_base_at_origin and rooms and not any(
+            all(low <= 0.0 <= high for low, high in zip(room["min"], room["max"])) for room in rooms):
+        # The standing rig is at the origin: outside every room it would see nothing (a recording of no point).
+        raise SimOptionError("scene %r: the rig stands at the origin, outside its room%s %s; a scene for a standing "
+                             "rig has the origin inside a room (or give --start and --motion)"
+                             % (scene.name, "s" if len(rooms) > 1 else "",
+                                ", ".join(repr(room.get("name", "room")) for room in rooms)))
     if not base.places_sweep_base_at_origin:
         # The whole time the pose is needed: TF starts a step early and ends at or after the last beam, late
         # odometry looks back by its latency.
