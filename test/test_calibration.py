@@ -151,6 +151,7 @@ def test_parallel_mount_zero_from_level_floor(tmp_path):
     (["{bag}", "-o", "{dir}/o.txt"], ".yaml"),
     (["{bag}", "-o", "{dir}/nowhere/o.yaml"], "does not exist"),
     (["{bag}", "-o", "{dir}/o.yaml", "--estimate", "wobble"], "unknown parameter"),
+    (["{bag}", "-o", "{dir}/o.yaml", "--estimate", "auto,lag"], "auto stands alone"),
     (["{bag}", "-o", "{dir}/o.yaml", "--config", "{dir}/bad.yaml"], "servo_lagg"),
     (["{dir}/bad.yaml", "-o", "{dir}/o.yaml"], "not a rosbag"),
     (["{bag}", "-o", "{dir}/o.yaml", "--scan-topic", "/nothing"], "/nothing"),
@@ -205,3 +206,13 @@ def test_student_recording_zero_from_sweep_centre(tmp_path):
     assert calibrated["servo_zero"] == pytest.approx(-90.0, abs=0.2)
     # Whole-degree angles stamped on receipt: the README's 2 ms goal (measured here 1.4 ms).
     assert abs(calibrated["servo_lag"] - truth["config"]["servo_lag"]) < 2e-3
+
+
+def test_a_recording_without_opposite_passes_reports_no_consistency_not_nan(tmp_path):
+    """Two seconds of one sweep direction: nothing to compare forward with backward. The tool warns, keeps
+    the starting values and says the consistency was not measured (it printed and wrote "nan mm")."""
+    bag, _ = simulate(tmp_path, "short", {"mount": "perpendicular"}, "2", "0.03")
+    out = tmp_path / "short.yaml"
+    result = run("calibrate_sweep", bag, "--config", start_config(tmp_path, "perpendicular"), "-o", out)
+    assert "forward/backward consistency: not measured" in result.stdout, result.stdout
+    assert "nan" not in result.stdout and "nan" not in out.read_text()

@@ -96,6 +96,8 @@ def parse_estimate(text):
             names += aliases[item]
         elif item in calibration.MOUNT_PARAMETERS:
             names.append(item)
+        elif item == "auto":
+            raise InputError("--estimate: auto stands alone (it chooses the parameters), not in a list: %r" % text)
         elif item != "lag":
             raise InputError("--estimate: unknown parameter %r (auto, lag, or a comma list of %s)"
                              % (item, ", ".join(calibration.MOUNT_PARAMETERS + ("offset", "tilt"))))
@@ -204,8 +206,9 @@ def yaml_text(result, config, overrides, args, recording):
                  "(they move the whole cloud): kept from the start configuration.")
     for warning in result.warnings:
         lines.append("# warning: %s" % warning)
-    lines.append("# forward/backward consistency %.2f -> %.2f mm RMS; %s" % (
-        1e3 * result.before.consistency_rms, 1e3 * result.after.consistency_rms,
+    lines.append("# forward/backward consistency %s; %s" % (
+        "%.2f -> %.2f mm RMS" % (1e3 * result.before.consistency_rms, 1e3 * result.after.consistency_rms)
+        if result.after.consistency_count else "not measured (no points of opposite passes to compare)",
         "large-plane RMS %.2f -> %.2f mm" % (1e3 * result.before.planarity_rms, 1e3 * result.after.planarity_rms)
         if result.after.plane_count else "no large plane found"))
     calibrated = result.config
@@ -237,10 +240,13 @@ def report_lines(result, recording, elapsed):
     lines.append("  %-15s %.4f deg (%s%s)" % ("servo_zero", math.degrees(zero.value), zero.note,
                                               ", +/- %.4f deg" % math.degrees(zero.sigma) if zero.sigma else ""))
     b, a = result.before, result.after
-    lines.append("  forward/backward consistency (RMS point-to-plane, %d points): %.2f mm before, %.2f mm "
-                 "after (median %.2f -> %.2f mm)" % (a.consistency_count, 1e3 * b.consistency_rms,
-                                                     1e3 * a.consistency_rms, 1e3 * b.consistency_median,
-                                                     1e3 * a.consistency_median))
+    if a.consistency_count:
+        lines.append("  forward/backward consistency (RMS point-to-plane, %d points): %.2f mm before, %.2f mm "
+                     "after (median %.2f -> %.2f mm)" % (a.consistency_count, 1e3 * b.consistency_rms,
+                                                         1e3 * a.consistency_rms, 1e3 * b.consistency_median,
+                                                         1e3 * a.consistency_median))
+    else:
+        lines.append("  forward/backward consistency: not measured (no points of opposite passes to compare)")
     if a.plane_count:
         lines.append("  planarity (RMS to the %d large planes, %d points): %.2f mm before, %.2f mm after" % (
             a.plane_count, a.planarity_count, 1e3 * b.planarity_rms, 1e3 * a.planarity_rms))
