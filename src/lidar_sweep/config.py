@@ -66,6 +66,16 @@ def finite_number(name, value, low=-math.inf, high=math.inf, low_open=False, int
     return int(value) if integer else float(value)
 
 
+def frame_name(name, value, empty=False):
+    """``value`` as a frame name as tf2 takes it: text with no spaces and no leading slash (tf2 refuses one:
+    "/sweep_base" is sweep_base); "" only where ``empty``. The one check of a frame setting; ConfigError
+    names ``name``."""
+    if not isinstance(value, str) or value != value.strip() or " " in value or not (
+            value.lstrip("/") or (empty and not value)):
+        raise ConfigError("%s must be a frame name%s, not %r" % (name, " (or empty)" if empty else "", value))
+    return value.lstrip("/")
+
+
 def _vector3(key, value):
     if not isinstance(value, (list, tuple)) or len(value) != 3:
         raise ConfigError("%s must be a list of three numbers [x, y, z], not %r" % (key, value))
@@ -90,11 +100,7 @@ def validate(overrides, base=None):
         if math.sqrt(sum(v * v for v in axis)) < 1e-9:
             raise ConfigError("servo_axis must not be the zero vector")
         config["servo_axis"] = axis
-    frame = config["frame_id"]
-    # A frame name as tf2 takes it: no spaces, no leading slash (tf2 refuses one; "/sweep_base" is sweep_base).
-    if not isinstance(frame, str) or not frame.lstrip("/") or frame != frame.strip() or " " in frame:
-        raise ConfigError("frame_id must be a frame name, not %r" % (frame,))
-    config["frame_id"] = frame.lstrip("/")
+    config["frame_id"] = frame_name("frame_id", config["frame_id"])
     config["servo_lag"] = finite_number("servo_lag", config["servo_lag"], -1.0, 1.0)
     config["servo_zero"] = finite_number("servo_zero", config["servo_zero"], -360.0, 360.0)
     if config["servo_direction"] not in (1, -1) or isinstance(config["servo_direction"], bool):
@@ -109,12 +115,7 @@ def validate(overrides, base=None):
     if config["stamps"] not in ("auto", "header", "receive"):
         raise ConfigError("stamps must be auto, header or receive, not %r" % (config["stamps"],))
     for key in ("fixed_frame", "target_frame"):
-        value = config[key]
-        if value is None:
-            value = ""
-        if not isinstance(value, str) or value != value.strip() or " " in value:
-            raise ConfigError("%s must be a frame name (or empty), not %r" % (key, value))
-        config[key] = value.lstrip("/")
+        config[key] = frame_name(key, "" if config[key] is None else config[key], empty=True)
     if config["target_frame"] and not config["fixed_frame"]:
         raise ConfigError("target_frame (%s) needs fixed_frame: without a fixed frame the clouds stay in "
                           "frame_id" % config["target_frame"])
@@ -145,7 +146,7 @@ def validate(overrides, base=None):
         raise ConfigError("voxel_size %g m is too small for range_max %g m: a pass may span 2 x range_max, and "
                           "voxels hold %d a side (use at least %.2g m, or 0 for none)"
                           % (config["voxel_size"], config["range_max"], VOXEL_KEY_SPAN,
-                             4.0 * config["range_max"] / VOXEL_KEY_SPAN))
+                             1.01 * 2.0 * config["range_max"] / VOXEL_KEY_SPAN))
     config["reversal_hysteresis"] = finite_number("reversal_hysteresis", config["reversal_hysteresis"], 0.0, 90.0,
                                             low_open=True)
     if config["angle_units"] not in (None, "deg", "rad"):

@@ -84,6 +84,8 @@ class VoxelGrid:
         self._bounds = None          # (low, high): the least and greatest cell fed, per axis
 
     def add(self, points, intensity, times):
+        """Feed a part (points N×3, their intensities and times). It may wait to be reduced with the next ones:
+        the arrays are kept until then, so the caller must not change them afterwards (a pass's cloud is not)."""
         points = np.asarray(points, dtype=np.float64)
         if not len(points):
             return

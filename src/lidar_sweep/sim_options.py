@@ -258,9 +258,10 @@ def build(options, live=False):
                              "within -90 90, not %g %g" % (limits[0], limits[1]))
     _choice(options, "scan_stamp", ("start", "end"))
     _choice(options, "profile", PROFILES)
-    frame = options["frame_id"]
-    if not isinstance(frame, str) or not frame.lstrip("/") or frame != frame.strip() or " " in frame:
-        raise SimOptionError("--frame-id must be a frame name, not %r" % (frame,))
+    try:
+        options["frame_id"] = sweep_config.frame_name("--frame-id", options["frame_id"])
+    except sweep_config.ConfigError as error:
+        raise SimOptionError(str(error))
     try:
         scene = load_scene(options["scene"])
     except ValueError as error:
