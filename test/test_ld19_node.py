@@ -319,7 +319,7 @@ def test_bad_parameter_is_refused_by_name(rig):
     rig.start_node("_bins:=-3")
     assert wait_for(lambda: rig.node.poll() is not None, 15.0)
     assert rig.node.returncode == 2
-    assert "~bins must be at least 0" in rig.node_log() and "Traceback" not in rig.node_log()
+    assert "~bins must be in [0, 3600]" in rig.node_log() and "Traceback" not in rig.node_log()
 
 
 def bag_revolutions(bag_path, first_scan, count, t0):
@@ -545,3 +545,27 @@ def test_ld19_launch_and_the_simulated_stream_on_a_link(roscore, tmp_path):
         for proc in procs:
             stop(proc)
         rig.close()
+
+
+@pytest.mark.parametrize("given, message", [
+    ({"~bins": 10000000}, "~bins must be in [0, 3600]"),
+    ({"~range_max": 0.0}, "~range_max must be in (0, 1000]"),
+    ({"~range_min": 20.0}, "~range_max (12) must be greater than ~range_min (20)"),
+    ({"~frame_id": "my laser"}, "~frame_id must be a frame name"),
+    ({"~frame_id": ""}, "~frame_id must be a frame name"),
+    ({"~crop_windows": ["12", "34"]}, "~crop_windows entries must be [from_deg, to_deg] pairs"),
+    ({"~crop_windows": [[float("nan"), 10]]}, "~crop_windows must be a finite number"),
+    ({"~crop_windows": [[0, 1e300]]}, "~crop_windows must be in [-720, 720]"),
+])
+def test_parameters_that_make_no_sense_are_refused_by_name(given, message):
+    from lidar_sweep.config import ConfigError
+    from lidar_sweep.nodes.ld19_driver import read_params
+    with pytest.raises(ConfigError) as refused:
+        read_params(lambda name, default=None: given.get(name, default))
+    assert message in str(refused.value)
+
+
+def test_crop_windows_may_wrap_through_zero():
+    from lidar_sweep.nodes.ld19_driver import read_params
+    params = read_params(lambda name, default=None: {"~crop_windows": [[350, 10]]}.get(name, default))
+    assert params["crop_windows"] == [(350.0, 10.0)] and params["frame_id"] == "laser"

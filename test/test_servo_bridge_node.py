@@ -8,6 +8,8 @@ import threading
 import time
 import tty
 
+import pytest
+
 from lidar_sweep.servo_link import encode_sample
 
 from servo_simcheck import read_echo
@@ -125,3 +127,18 @@ def test_bad_parameter_is_refused_clearly(roscore, tmp_path):
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=60, check=False)
     assert proc.returncode == 2
     assert "~baud must be at least 300" in proc.stdout
+
+
+@pytest.mark.parametrize("given, message", [
+    ({"~latency": 5.0}, "~latency must be in [0, 1]"),         # milliseconds given for seconds
+    ({"~speed_dps": -5.0}, "~speed_dps must be in (0, 1000]"),
+    ({"~rate_hz": 1000.0}, "~rate_hz must be in [50, 300]"),
+    ({"~us_per_deg": 0.5}, "~us_per_deg must be 1 to 50 in size"),
+    ({"~frame_id": "a b"}, "~frame_id must be a frame name"),
+])
+def test_parameters_beyond_what_the_firmware_takes_are_refused_by_name(given, message):
+    from lidar_sweep.config import ConfigError
+    from lidar_sweep.nodes.servo_bridge import read_params
+    with pytest.raises(ConfigError) as refused:
+        read_params(lambda name, default=None: given.get(name, default))
+    assert message in str(refused.value)

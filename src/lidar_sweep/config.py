@@ -76,6 +76,23 @@ def frame_name(name, value, empty=False):
     return value.lstrip("/")
 
 
+def bearing_windows(name, windows, wrap=False):
+    """``windows`` as a list of [from_deg, to_deg] pairs, each within ±720° and to > from (or, with ``wrap``,
+    counter-clockwise from ``from`` to ``to`` across 0: [350, 10]): the one check of a bearing-window setting
+    (keep_bearings, the LD19 driver's crop windows); ConfigError names ``name``."""
+    if not isinstance(windows, (list, tuple)):
+        raise ConfigError("%s must be a list of [from_deg, to_deg] pairs, not %r" % (name, windows))
+    checked = []
+    for window in windows:
+        if not isinstance(window, (list, tuple)) or len(window) != 2:
+            raise ConfigError("%s entries must be [from_deg, to_deg] pairs, not %r" % (name, window))
+        low, high = (finite_number(name, v, -720.0, 720.0) for v in window)
+        if high <= low and not wrap:
+            raise ConfigError("%s window %r is empty: to_deg must exceed from_deg" % (name, window))
+        checked.append([low, high])
+    return checked
+
+
 def _vector3(key, value):
     if not isinstance(value, (list, tuple)) or len(value) != 3:
         raise ConfigError("%s must be a list of three numbers [x, y, z], not %r" % (key, value))
@@ -128,18 +145,7 @@ def validate(overrides, base=None):
     if config["range_max"] <= config["range_min"]:
         raise ConfigError("range_max (%g) must be greater than range_min (%g)"
                           % (config["range_max"], config["range_min"]))
-    windows = config["keep_bearings"]
-    if not isinstance(windows, (list, tuple)):
-        raise ConfigError("keep_bearings must be a list of [from_deg, to_deg] pairs, not %r" % (windows,))
-    checked = []
-    for window in windows:
-        if not isinstance(window, (list, tuple)) or len(window) != 2:
-            raise ConfigError("keep_bearings entries must be [from_deg, to_deg] pairs, not %r" % (window,))
-        low, high = (finite_number("keep_bearings", v, -720.0, 720.0) for v in window)
-        if high <= low:
-            raise ConfigError("keep_bearings window %r is empty: to_deg must exceed from_deg" % (window,))
-        checked.append([low, high])
-    config["keep_bearings"] = checked
+    config["keep_bearings"] = bearing_windows("keep_bearings", config["keep_bearings"])
     config["voxel_size"] = finite_number("voxel_size", config["voxel_size"], 0.0, 100.0)
     if 0.0 < config["voxel_size"] and 2.0 * config["range_max"] >= VOXEL_KEY_SPAN * config["voxel_size"]:
         # A pass's points lie within range_max of the sensor: voxels must be able to hold that span.

@@ -16,7 +16,7 @@ import serial
 from diagnostic_msgs.msg import DiagnosticStatus
 from sensor_msgs.msg import LaserScan
 
-from lidar_sweep.config import ConfigError, finite_number
+from lidar_sweep.config import ConfigError, bearing_windows, finite_number, frame_name
 from lidar_sweep.ld19 import BAUD, Ld19Driver
 from lidar_sweep.rosmsg import scan_data_to_msg
 
@@ -31,11 +31,12 @@ def read_params(get=rospy.get_param):
     p = {
         "port": str(get("~port", "/dev/ttyUSB0")),
         "baud": finite_number("~baud", get("~baud", BAUD), 1, integer=True),
-        "frame_id": str(get("~frame_id", "laser")),
-        "bins": finite_number("~bins", get("~bins", 0), 0, integer=True),
+        "frame_id": frame_name("~frame_id", get("~frame_id", "laser")),
+        # 0: the sensor's own beams; more than 3600 (0.1° a bin) is no LD19's resolution, and costs memory.
+        "bins": finite_number("~bins", get("~bins", 0), 0, 3600, integer=True),
         "direction": str(get("~direction", "ccw")),
         "range_min": finite_number("~range_min", get("~range_min", 0.02), 0.0),
-        "range_max": finite_number("~range_max", get("~range_max", 12.0), 0.0),
+        "range_max": finite_number("~range_max", get("~range_max", 12.0), 0.0, 1000.0, low_open=True),
         "max_hole": finite_number("~max_hole", get("~max_hole", 30.0), 0.0),
         "silence_timeout": finite_number("~silence_timeout", get("~silence_timeout", 1.0), 0.05),
         "reconnect_max": finite_number("~reconnect_max", get("~reconnect_max", 5.0), 0.1),
@@ -43,13 +44,9 @@ def read_params(get=rospy.get_param):
     if p["direction"] not in ("ccw", "sensor", "cw"):
         raise ConfigError("~direction must be 'ccw' (REP-103 order) or 'sensor' (the sensor's clockwise order), "
                           "not %r" % (p["direction"],))
-    windows = get("~crop_windows", [])
-    try:
-        p["crop_windows"] = [(float(w[0]), float(w[1])) for w in windows]
-        if any(len(w) != 2 for w in windows):
-            raise ValueError
-    except (TypeError, ValueError, IndexError, KeyError):
-        raise ConfigError("~crop_windows must be a list of [from_deg, to_deg] pairs, not %r" % (windows,))
+    if p["range_max"] <= p["range_min"]:
+        raise ConfigError("~range_max (%g) must be greater than ~range_min (%g)" % (p["range_max"], p["range_min"]))
+    p["crop_windows"] = [tuple(w) for w in bearing_windows("~crop_windows", get("~crop_windows", []), wrap=True)]
     return p
 
 

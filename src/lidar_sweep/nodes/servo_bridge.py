@@ -11,6 +11,7 @@ latency (s, known fixed delay of the USB adapter, default 0), clock_window (s, 3
 sweep parameters sent to the device on every connect when set: min_deg, max_deg, speed_dps, accel_dps2,
 rate_hz, center_us, us_per_deg (see firmware/README.md; the pulse-width-to-angle map is the firmware's).
 """
+import math
 import threading
 import time
 
@@ -18,11 +19,15 @@ import rospy
 import serial
 from std_msgs.msg import String
 
-from lidar_sweep.config import ConfigError, finite_number
+from lidar_sweep.config import ConfigError, finite_number, frame_name
 from lidar_sweep.msg import ServoAngle
 from lidar_sweep.servo_link import FrameDecoder, LogLine, SampleStamper, sweep_command
 
 SWEEP_KEYS = ("min_deg", "max_deg", "speed_dps", "accel_dps2", "rate_hz", "center_us", "us_per_deg")
+# (low, high, low open) of each, as the firmware takes them (firmware/README.md)
+SWEEP_RANGES = {"min_deg": (-180.0, 180.0, False), "max_deg": (-180.0, 180.0, False),
+                "speed_dps": (0.0, 1000.0, True), "accel_dps2": (0.0, 20000.0, True), "rate_hz": (50.0, 300.0, False),
+                "center_us": (500.0, 2500.0, False), "us_per_deg": (-50.0, 50.0, False)}
 READ_TIMEOUT = 0.01       # s: reads return this often at least, so reads are timed closely
 SILENCE_TIMEOUT = 2.0     # s without a frame: the device is gone or wedged; reopen
 STATUS_FIRST, STATUS_EVERY = 10.0, 300.0  # s: when to log the clock estimate and frame losses
@@ -40,16 +45,21 @@ def read_params(get=rospy.get_param):
     }
     if not isinstance(p["port"], str) or not p["port"]:
         raise ConfigError("~port must be a device path, not %r" % (p["port"],))
-    if not isinstance(p["frame_id"], str):
-        raise ConfigError("~frame_id must be a string, not %r" % (p["frame_id"],))
-    for name, low in (("baud", 300), ("latency", 0.0), ("clock_window", 5.0), ("reconnect_max", 0.1)):
-        p[name] = finite_number("~" + name, p[name], low, integer=name == "baud")
+    p["frame_id"] = frame_name("~frame_id", p["frame_id"])
+    # latency: the adapter's fixed delay, milliseconds at most; a second or more is a unit mistake (ms for s).
+    for name, low, high in (("baud", 300, math.inf), ("latency", 0.0, 1.0), ("clock_window", 5.0, 3600.0),
+                            ("reconnect_max", 0.1, 3600.0)):
+        p[name] = finite_number("~" + name, p[name], low, high, integer=name == "baud")
     sweep = {}
     for key in SWEEP_KEYS:
         value = get("~" + key, None)
         if value is None:
             continue
-        sweep[key] = finite_number("~" + key, value)
+        low, high, low_open = SWEEP_RANGES[key]
+        sweep[key] = finite_number("~" + key, value, low, high, low_open=low_open)
+    if abs(sweep.get("us_per_deg", 10.0)) < 1.0:
+        raise ConfigError("~us_per_deg must be 1 to 50 in size (negative: a longer pulse turns the other way), "
+                          "not %r" % (sweep["us_per_deg"],))
     p["sweep_command"] = sweep_command(sweep)
     return p
 
