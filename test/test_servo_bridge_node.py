@@ -142,3 +142,16 @@ def test_parameters_beyond_what_the_firmware_takes_are_refused_by_name(given, me
     with pytest.raises(ConfigError) as refused:
         read_params(lambda name, default=None: given.get(name, default))
     assert message in str(refused.value)
+
+
+def test_a_command_longer_than_the_firmware_reads_is_not_sent():
+    """The firmware keeps 99 characters of a line: a longer one is refused with a warning, not cut short (or,
+    to a device that reads nothing, written until the node's only loop blocks)."""
+    from lidar_sweep.nodes.servo_bridge import COMMAND_MAX, ServoBridge, read_params
+    warnings = []
+    bridge = ServoBridge(read_params(lambda name, default=None: default), publish=None,
+                         log={"info": print, "warn": warnings.append, "error": print})
+    bridge.command("speed_dps=30 " * 2000)
+    assert bridge.pending == [] and "25999 characters not sent" in warnings[0] and str(COMMAND_MAX) in warnings[0]
+    bridge.command("  min_deg=-30\tmax_deg=60\n")
+    assert bridge.pending == ["min_deg=-30 max_deg=60"]

@@ -29,6 +29,8 @@ SWEEP_RANGES = {"min_deg": (-180.0, 180.0, False), "max_deg": (-180.0, 180.0, Fa
                 "speed_dps": (0.0, 1000.0, True), "accel_dps2": (0.0, 20000.0, True), "rate_hz": (50.0, 300.0, False),
                 "center_us": (500.0, 2500.0, False), "us_per_deg": (-50.0, 50.0, False)}
 READ_TIMEOUT = 0.01       # s: reads return this often at least, so reads are timed closely
+WRITE_TIMEOUT = 0.5       # s: a device that takes no bytes this long is wedged: reopen (the loop must not hang)
+COMMAND_MAX = 99          # characters of a command line the firmware reads (its COMMAND_MAX, less the NUL)
 SILENCE_TIMEOUT = 2.0     # s without a frame: the device is gone or wedged; reopen
 STATUS_FIRST, STATUS_EVERY = 10.0, 300.0  # s: when to log the clock estimate and frame losses
 
@@ -75,8 +77,13 @@ class ServoBridge:
         self.published = 0
 
     def command(self, text):
-        """Queue a command line for the device (sent as soon as the port is open)."""
-        line = text.replace("\n", " ").replace("\r", " ").strip()
+        """Queue a command line for the device (sent as soon as the port is open); a line longer than the
+        firmware reads is refused with a warning (it would keep only its start)."""
+        line = " ".join(text.split())
+        if len(line) > COMMAND_MAX:
+            self.log["warn"]("servo_bridge: sweep command of %d characters not sent: the firmware reads lines of "
+                             "at most %d" % (len(line), COMMAND_MAX))
+            return
         if line:
             with self.lock:
                 self.pending.append(line)
@@ -91,7 +98,8 @@ class ServoBridge:
         backoff = 0.2
         while not is_shutdown():
             try:
-                self.port = serial.Serial(self.p["port"], self.p["baud"], timeout=READ_TIMEOUT)
+                self.port = serial.Serial(self.p["port"], self.p["baud"], timeout=READ_TIMEOUT,
+                                          write_timeout=WRITE_TIMEOUT)
             except (serial.SerialException, OSError, ValueError) as exc:
                 self.log["error"]("servo_bridge: cannot open serial port %s at %s baud (%s); retrying in %.1f s"
                                   % (self.p["port"], self.p["baud"], exc, backoff))
