@@ -155,3 +155,15 @@ def test_a_command_longer_than_the_firmware_reads_is_not_sent():
     assert bridge.pending == [] and "25999 characters not sent" in warnings[0] and str(COMMAND_MAX) in warnings[0]
     bridge.command("  min_deg=-30\tmax_deg=60\n")
     assert bridge.pending == ["min_deg=-30 max_deg=60"]
+
+
+def test_firmware_text_is_escaped_and_a_flood_is_held_back_and_counted():
+    from lidar_sweep.nodes.servo_bridge import _printable, _Throttle
+    assert _printable("boot\x00\x1b[2J\rok \u2028") == "boot\\x00\\x1b[2J\\x0dok \\u2028"
+    now = [0.0]
+    throttle = _Throttle(burst=3, rate=1.0, clock=lambda: now[0])
+    said = [throttle.let_through("line %d" % k) for k in range(50)]     # a flood in one instant
+    assert said[:3] == ["line 0", "line 1", "line 2"] and said[3:] == [None] * 47
+    now[0] = 2.0
+    assert throttle.let_through("later") == "later (47 more like it not logged)"
+    assert throttle.let_through("next") == "next"

@@ -66,6 +66,32 @@ def read_params(get=rospy.get_param):
     return p
 
 
+class _Throttle:
+    """At most ``burst`` messages at once and ``rate`` a second after that; says how many it held back."""
+
+    def __init__(self, burst=20, rate=1.0, clock=time.monotonic):
+        self.burst, self.rate, self.clock = burst, rate, clock
+        self.tokens, self.last, self.held = float(burst), clock(), 0
+
+    def let_through(self, text):
+        """``text`` (with the count held back since the last one let through) or None to hold it back."""
+        now = self.clock()
+        self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
+        self.last = now
+        if self.tokens < 1.0:
+            self.held += 1
+            return None
+        self.tokens -= 1.0
+        held, self.held = self.held, 0
+        return text + (" (%d more like it not logged)" % held if held else "")
+
+
+def _printable(text):
+    """A device's text with control characters shown as escapes, so they reach no terminal raw."""
+    return "".join(c if c.isprintable() else "\\x%02x" % ord(c) if ord(c) < 256 else "\\u%04x" % ord(c)
+                   for c in text)
+
+
 class ServoBridge:
     def __init__(self, params, publish, log=None):
         self.p = params
@@ -75,6 +101,8 @@ class ServoBridge:
         self.lock = threading.Lock()
         self.pending = []           # command lines waiting for the port
         self.published = 0
+        # The firmware's log lines and its clock restarts come at frame rate from a misbehaving device.
+        self.throttles = {"firmware": _Throttle(), "restart": _Throttle(burst=3, rate=0.1)}
 
     def command(self, text):
         """Queue a command line for the device (sent as soon as the port is open); a line longer than the
@@ -152,12 +180,17 @@ class ServoBridge:
                 last_frame = time.monotonic()
                 got_any = True
                 if isinstance(frame, LogLine):
-                    self.log[frame.level]("servo firmware: %s" % frame.text)
+                    text = self.throttles["firmware"].let_through("servo firmware: %s" % _printable(frame.text))
+                    if text:
+                        self.log[frame.level](text)
                     continue
                 restarts = stamper.restarts
                 stamp, angle = stamper.stamp(frame)
                 if stamper.restarts != restarts:
-                    self.log["warn"]("servo_bridge: device clock restarted; clock estimate reset")
+                    text = self.throttles["restart"].let_through("servo_bridge: device clock restarted; clock "
+                                                                 "estimate reset")
+                    if text:
+                        self.log["warn"](text)
                     if self.p["sweep_command"]:
                         self.command(self.p["sweep_command"])
                 self.publish(stamp, angle)
