@@ -229,3 +229,23 @@ def test_bad_parameters_are_refused_by_name(roscore, tmp_path, param, message):
     assert result.returncode == 2, (result.stdout, result.stderr)
     assert "sweep_assembler: error: " in result.stderr and message in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_the_scans_frame_becomes_the_laser_frame_only_where_it_can_be_one():
+    """The sweep_base -> laser transform takes the scans' frame as its child: not a name tf2 refuses, not the
+    node's own frame_id (a transform of a frame to itself), and two lasers taking turns are warned of (under
+    a throttle), not logged at every scan."""
+    from types import SimpleNamespace
+
+    from lidar_sweep.nodes.sweep_assembler import SweepAssemblerNode
+    said = []
+    rospy = SimpleNamespace(loginfo=lambda text, *args: said.append(("info", text % args)),
+                            logwarn_throttle=lambda period, text: said.append(("warn", text)))
+    node = SimpleNamespace(frame_id="sweep_base", laser_frame="laser", laser_frame_from_scans=False, rospy=rospy)
+    for named in ("sweep_base", "my laser", "/sweep_base"):
+        SweepAssemblerNode._adopt_laser_frame(node, named)
+        assert node.laser_frame == "laser" and said.pop()[0] == "warn"
+    SweepAssemblerNode._adopt_laser_frame(node, "/base_scan")
+    assert node.laser_frame == "base_scan" and said.pop() == ("info", "laser frame is base_scan (from the scans)")
+    SweepAssemblerNode._adopt_laser_frame(node, "other_laser")
+    assert node.laser_frame == "other_laser" and "one laser is expected" in said.pop()[1] and not said

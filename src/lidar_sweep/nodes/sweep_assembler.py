@@ -100,7 +100,7 @@ class NodeParams:
         if self.obstacle_empty not in ("nan", "inf"):
             raise configuration.ConfigError("~obstacle_empty must be nan or inf, not %r" % (self.obstacle_empty,))
         self.publish_tf = bool(get("~publish_tf", True))
-        self.laser_frame = str(get("~laser_frame", "laser"))
+        self.laser_frame = configuration.frame_name("~laser_frame", get("~laser_frame", "laser"))
         self.tf_period = number("tf_period", 0.1, 0.0)
         self.reorder_window = number("reorder_window", 0.0, 0.0)
         self.hold_time = number("hold_time", 1.0, 0.0)
@@ -121,6 +121,7 @@ class SweepAssemblerNode:
         self.lock = threading.RLock()
         self.frame_id = config["frame_id"]
         self.laser_frame = params.laser_frame
+        self.laser_frame_from_scans = False    # set once a scan has named the laser frame
         self.to_radians = math.pi / 180.0 if config["angle_units"] == "deg" else 1.0
         self.assembler = None
         motion = self._setup_motion()
@@ -231,10 +232,32 @@ class SweepAssemblerNode:
             self.node_drops[batch] = self.node_drops.get(batch, 0) + 1
             return 0.0
         if msg.header.frame_id and msg.header.frame_id != self.laser_frame:
-            self.rospy.loginfo("laser frame is %s (from the scans)", msg.header.frame_id)
-            self.laser_frame = msg.header.frame_id
+            self._adopt_laser_frame(msg.header.frame_id)
         self.assembler.add_scans(batch)
         return self._process() if self._due() else 0.0
+
+    def _adopt_laser_frame(self, named):
+        """The scans' frame becomes the child of the sweep_base → laser transform, if it can be one: a frame
+        name, not frame_id itself (tf2 refuses a transform of a frame to itself). Scans that keep naming
+        different frames (two lasers on one topic) are warned of, not logged at every switch."""
+        try:
+            frame = configuration.frame_name("the scans' frame_id", named)
+        except configuration.ConfigError as error:
+            frame, problem = None, str(error)
+        else:
+            problem = None if frame != self.frame_id else "the scans' frame_id is %s, this node's own frame_id" % frame
+        if problem:
+            self.rospy.logwarn_throttle(10, "sweep_assembler: %s: the %s -> %s transform keeps its child frame"
+                                        % (problem, self.frame_id, self.laser_frame))
+            return
+        if frame == self.laser_frame:
+            return
+        if self.laser_frame_from_scans:
+            self.rospy.logwarn_throttle(10, "sweep_assembler: the scans name frame %s, then %s: one laser is "
+                                        "expected on the scan topic" % (self.laser_frame, frame))
+        else:
+            self.rospy.loginfo("laser frame is %s (from the scans)", frame)
+        self.laser_frame, self.laser_frame_from_scans = frame, True
 
     # --- processing --------------------------------------------------------------------------------------
     def _due(self):
