@@ -249,3 +249,23 @@ def test_the_scans_frame_becomes_the_laser_frame_only_where_it_can_be_one():
     assert node.laser_frame == "base_scan" and said.pop() == ("info", "laser frame is base_scan (from the scans)")
     SweepAssemblerNode._adopt_laser_frame(node, "other_laser")
     assert node.laser_frame == "other_laser" and "one laser is expected" in said.pop()[1] and not said
+
+
+def test_private_parameters_set_but_never_read_are_named():
+    """A typo (~rolling_windw) is no parameter of the node: read_params never asks for it, and the node warns of
+    it by name, where it was silently ignored. A dictionary parameter read by its name counts as read."""
+    from types import SimpleNamespace
+
+    from lidar_sweep.nodes.params import AskedParams
+    server = {"/ns/node/rolling_window": 2.0, "/ns/node/rolling_windw": 5.0, "/ns/node/crop/a": 1,
+              "/ns/node/crop/b": 2, "/ns/node/bogus/x": 3, "/ns/other/rolling_windw": 1, "/rosdistro": "noetic"}
+    said = []
+    fake = SimpleNamespace(resolve_name=lambda name: "/ns/node/" + name[1:], get_name=lambda: "/ns/node",
+                           get_param=lambda name, default=None: server.get("/ns/node/" + name[1:], default),
+                           has_param=lambda name: "/ns/node/" + name[1:] in server,
+                           get_param_names=lambda: list(server), logwarn=said.append)
+    asked = AskedParams(fake)
+    assert asked.get("~rolling_window", 0.0) == 2.0 and asked.get("~crop") is None and not asked.has("~mount")
+    assert asked.warn_unread("node") == ["~bogus", "~rolling_windw"]
+    assert said == ["node: private parameters ~bogus, ~rolling_windw set but not one of this node's: ignored "
+                    "(a typo?)"]

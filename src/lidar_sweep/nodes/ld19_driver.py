@@ -18,6 +18,7 @@ from sensor_msgs.msg import LaserScan
 
 from lidar_sweep.config import ConfigError, bearing_windows, finite_number, frame_name
 from lidar_sweep.ld19 import BAUD, Ld19Driver
+from lidar_sweep.nodes.params import AskedParams
 from lidar_sweep.rosmsg import scan_data_to_msg
 
 READ_PERIOD = 0.02        # s between reads: ~7 packets a read, 50 wake-ups a second rather than one a packet
@@ -242,11 +243,13 @@ def _reason(exc):
 
 def main(argv=None):
     rospy.init_node("ld19_driver")
+    asked = AskedParams(rospy)
     try:
-        params = read_params()
+        params = read_params(asked.get)
     except ConfigError as exc:
         rospy.logfatal("ld19_driver: %s", exc)
         return 2
+    asked.warn_unread("ld19_driver")
     node = Ld19Node(params)
     rospy.loginfo("ld19_driver: port %s, frame %s, %s beams, %s order", params["port"], params["frame_id"],
                   params["bins"] or "native", params["direction"])

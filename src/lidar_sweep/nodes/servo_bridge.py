@@ -21,6 +21,7 @@ from std_msgs.msg import String
 
 from lidar_sweep.config import ConfigError, finite_number, frame_name
 from lidar_sweep.msg import ServoAngle
+from lidar_sweep.nodes.params import AskedParams
 from lidar_sweep.servo_link import FrameDecoder, LogLine, SampleStamper, sweep_command
 
 SWEEP_KEYS = ("min_deg", "max_deg", "speed_dps", "accel_dps2", "rate_hz", "center_us", "us_per_deg")
@@ -206,11 +207,13 @@ class ServoBridge:
 
 def main():
     rospy.init_node("servo_bridge")
+    asked = AskedParams(rospy)
     try:
-        params = read_params()
+        params = read_params(asked.get)
     except ConfigError as exc:
         rospy.logfatal("servo_bridge: %s" % exc)
         return 2
+    asked.warn_unread("servo_bridge")
     pub = rospy.Publisher("servo/angle", ServoAngle, queue_size=50)
     msg = ServoAngle()
     msg.header.frame_id = params["frame_id"]

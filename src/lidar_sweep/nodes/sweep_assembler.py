@@ -70,6 +70,7 @@ from lidar_sweep.live import (
     RollingWindow,
 )
 from lidar_sweep.msg import ServoAngle
+from lidar_sweep.nodes.params import AskedParams
 from lidar_sweep.nodes.tf_poses import make_tf_poses
 from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
 from lidar_sweep.rosmsg import batch_from_scan, cloud_to_msg, obstacle_scan_to_msg, to_ros_time, transform_to_msg
@@ -583,13 +584,15 @@ def main(argv=None):
                          % " ".join(argv[1:]))
         return 2
     rospy.init_node("sweep_assembler")
+    asked = AskedParams(rospy)
     try:
-        config = read_config(rospy.get_param, rospy.has_param)
-        params = NodeParams(rospy.get_param)
+        config = read_config(asked.get, asked.has)
+        params = NodeParams(asked.get)
     except configuration.ConfigError as error:
         rospy.logfatal("sweep_assembler: %s" % error)
         sys.stderr.write("sweep_assembler: error: %s\n" % error)
         return 2
+    asked.warn_unread("sweep_assembler")
     node = SweepAssemblerNode(config, params)
     rospy.loginfo("sweep_assembler: %s mount, frame %s, lag %.3f s, scans stamped at their %s; publishing "
                   "sweep/cloud%s%s", config["mount"], config["frame_id"], config["servo_lag"],
