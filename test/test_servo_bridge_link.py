@@ -143,3 +143,23 @@ def test_sweep_command_text():
     assert sweep_command({"max_deg": 30.0, "min_deg": -12.5, "rate_hz": 100}) == \
         "min_deg=-12.5 max_deg=30 rate_hz=100"
     assert sweep_command({"speed_dps": 1e-7}) == "speed_dps=0"
+
+
+def test_a_device_clock_that_stands_still_stamps_nothing_and_one_that_jumps_ahead_starts_anew():
+    """A frame's device time that does not advance (a frozen clock) cannot be stamped: dropped and counted,
+    where every stamp fell further behind. A device clock that runs ahead of the host's by seconds between two
+    frames (it jumped) is a restart: the fit begins anew, where the stamps ran 4 s into the future."""
+    stamper = SampleStamper(115200)
+    host = 1000.0
+    stamps = []
+    for k in range(60):
+        t = 5000000 + (k if k < 30 else 30) * 20000                    # frozen from frame 30 on
+        stamped = stamper.stamp(Sample(k % 256, t, 0, 3000, 0.0, host + k * 0.02))
+        stamps.append(None if stamped is None else stamped[0])
+    assert stamps[30] is not None and stamps[31:] == [None] * 29 and stamper.stalled == 29
+    stamper = SampleStamper(115200)
+    for k in range(100):
+        t = 5000000 + k * 20000 + (4000000 if k >= 50 else 0)           # 4 s ahead from frame 50 on
+        stamp, _ = stamper.stamp(Sample(k % 256, t, 0, 3000, 0.0, host + k * 0.02 + 0.001))
+        assert abs(stamp - (host + k * 0.02)) < 0.01, (k, stamp - host - k * 0.02)
+    assert stamper.restarts == 1

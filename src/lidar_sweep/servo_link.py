@@ -250,6 +250,9 @@ class SampleStamper:
     feeds the clock estimate and reads the pulse edge's host time off it."""
 
     FRAME_BYTES = 6 + SAMPLE_LEN
+    # The device's clock may run ahead of the host's between two frames by this much at most: frames arrive
+    # after they are sent, so a device step larger than the host's by more is the clock jumping, not time.
+    MAX_AHEAD = 1.0      # s
 
     def __init__(self, baud, latency=0.0, bits_per_byte=10, window=30.0):
         self.byte_time = bits_per_byte / float(baud)
@@ -257,27 +260,40 @@ class SampleStamper:
         self.clock = DeviceClock()
         self.estimator = ClockEstimator(window=window)
         self.last_seq = None
+        self.last_send = None        # (device, host) send time of the last frame
         self.missed = 0
         self.restarts = 0
+        self.stalled = 0             # frames whose device time did not advance: not stamped
 
     def reset(self):
         self.clock.reset()
         self.estimator.reset()
         self.last_seq = None
+        self.last_send = None
 
     def stamp(self, sample):
-        """Returns (stamp, angle), both floats (s, rad)."""
+        """Returns (stamp, angle), both floats (s, rad), or None for a frame whose device time does not advance
+        (a clock that stands still stamps nothing rightly)."""
         send_dev = self.clock.seconds((sample.t_edge_us + sample.tx_lag_us) & 0xFFFFFFFF)
+        # The frame left over FRAME_BYTES byte times before its last byte arrived.
+        send_host = sample.end_time - self.FRAME_BYTES * self.byte_time - self.latency
+        if send_dev is not None and self.last_send is not None and (
+                send_dev - self.last_send[0]) - (send_host - self.last_send[1]) > self.MAX_AHEAD:
+            send_dev = None      # the device clock jumped forward: as a restart, the fit begins anew
         if send_dev is None:  # device restarted: its clock, and so the fit, begins anew
             self.restarts += 1
             self.estimator.reset()
             self.last_seq = None
+            self.clock.reset()
             send_dev = self.clock.seconds((sample.t_edge_us + sample.tx_lag_us) & 0xFFFFFFFF)
+        elif self.last_send is not None and send_dev <= self.last_send[0]:
+            self.stalled += 1
+            return None
         if self.last_seq is not None:
             self.missed += (sample.seq - self.last_seq - 1) % 256
         self.last_seq = sample.seq
-        # The frame left over FRAME_BYTES byte times before its last byte arrived.
-        self.estimator.add(send_dev, sample.end_time - self.FRAME_BYTES * self.byte_time - self.latency)
+        self.last_send = (send_dev, send_host)
+        self.estimator.add(send_dev, send_host)
         edge_dev = self.clock.extend(sample.t_edge_us)
         return self.estimator.host_time(edge_dev), sample.angle
 

@@ -103,7 +103,8 @@ class ServoBridge:
         self.pending = []           # command lines waiting for the port
         self.published = 0
         # The firmware's log lines and its clock restarts come at frame rate from a misbehaving device.
-        self.throttles = {"firmware": _Throttle(), "restart": _Throttle(burst=3, rate=0.1)}
+        self.throttles = {"firmware": _Throttle(), "restart": _Throttle(burst=3, rate=0.1),
+                          "stalled": _Throttle(burst=1, rate=0.1)}
 
     def command(self, text):
         """Queue a command line for the device (sent as soon as the port is open); a line longer than the
@@ -186,7 +187,15 @@ class ServoBridge:
                         self.log[frame.level](text)
                     continue
                 restarts = stamper.restarts
-                stamp, angle = stamper.stamp(frame)
+                stamped = stamper.stamp(frame)
+                if stamped is None:
+                    text = self.throttles["stalled"].let_through(
+                        "servo_bridge: the device clock does not advance: %d frames not published"
+                        % stamper.stalled)
+                    if text:
+                        self.log["warn"](text)
+                    continue
+                stamp, angle = stamped
                 if stamper.restarts != restarts:
                     text = self.throttles["restart"].let_through("servo_bridge: device clock restarted; clock "
                                                                  "estimate reset")
