@@ -133,7 +133,7 @@ def test_stamper_counts_missed_frames_and_resets_on_restart():
     stamper = SampleStamper(115200)
     for seq, t in ((1, 100000000), (2, 100020000), (5, 100080000), (0, 20000)):
         s = Sample(seq, t, 0, 3000, 0.0, 1.0 + t * 1e-6)
-        stamper.stamp(s)
+        assert stamper.stamp(s) is not None          # the frame after a restart is stamped, not taken as stalled
     assert stamper.missed == 2
     assert stamper.restarts == 1
 
@@ -154,7 +154,7 @@ def test_a_device_clock_that_stands_still_stamps_nothing_and_one_that_jumps_ahea
     stamps = []
     for k in range(60):
         t = 5000000 + (k if k < 30 else 30) * 20000                    # frozen from frame 30 on
-        stamped = stamper.stamp(Sample(k % 256, t, 0, 3000, 0.0, host + k * 0.02))
+        stamped = stamper.stamp(Sample(k % 256, t, 10 * (k % 7), 3000, 0.0, host + k * 0.02))  # lag varies
         stamps.append(None if stamped is None else stamped[0])
     assert stamps[30] is not None and stamps[31:] == [None] * 29 and stamper.stalled == 29
     stamper = SampleStamper(115200)
@@ -162,4 +162,4 @@ def test_a_device_clock_that_stands_still_stamps_nothing_and_one_that_jumps_ahea
         t = 5000000 + k * 20000 + (4000000 if k >= 50 else 0)           # 4 s ahead from frame 50 on
         stamp, _ = stamper.stamp(Sample(k % 256, t, 0, 3000, 0.0, host + k * 0.02 + 0.001))
         assert abs(stamp - (host + k * 0.02)) < 0.01, (k, stamp - host - k * 0.02)
-    assert stamper.restarts == 1
+    assert stamper.restarts == 1 and stamper.stalled == 0

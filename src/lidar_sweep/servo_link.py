@@ -260,7 +260,7 @@ class SampleStamper:
         self.clock = DeviceClock()
         self.estimator = ClockEstimator(window=window)
         self.last_seq = None
-        self.last_send = None        # (device, host) send time of the last frame
+        self.last_send = None        # (device send s, host send s, raw pulse edge µs) of the last frame
         self.missed = 0
         self.restarts = 0
         self.stalled = 0             # frames whose device time did not advance: not stamped
@@ -272,8 +272,11 @@ class SampleStamper:
         self.last_send = None
 
     def stamp(self, sample):
-        """Returns (stamp, angle), both floats (s, rad), or None for a frame whose device time does not advance
-        (a clock that stands still stamps nothing rightly)."""
+        """Returns (stamp, angle), both floats (s, rad), or None for a frame whose pulse edge has the last one's
+        device time (a clock that stands still stamps nothing rightly)."""
+        if self.last_send is not None and sample.t_edge_us == self.last_send[2]:
+            self.stalled += 1
+            return None
         send_dev = self.clock.seconds((sample.t_edge_us + sample.tx_lag_us) & 0xFFFFFFFF)
         # The frame left over FRAME_BYTES byte times before its last byte arrived.
         send_host = sample.end_time - self.FRAME_BYTES * self.byte_time - self.latency
@@ -286,13 +289,10 @@ class SampleStamper:
             self.last_seq = None
             self.clock.reset()
             send_dev = self.clock.seconds((sample.t_edge_us + sample.tx_lag_us) & 0xFFFFFFFF)
-        elif self.last_send is not None and send_dev <= self.last_send[0]:
-            self.stalled += 1
-            return None
         if self.last_seq is not None:
             self.missed += (sample.seq - self.last_seq - 1) % 256
         self.last_seq = sample.seq
-        self.last_send = (send_dev, send_host)
+        self.last_send = (send_dev, send_host, sample.t_edge_us)
         self.estimator.add(send_dev, send_host)
         edge_dev = self.clock.extend(sample.t_edge_us)
         return self.estimator.host_time(edge_dev), sample.angle
