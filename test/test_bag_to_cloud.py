@@ -465,6 +465,12 @@ def test_voxels_too_small_for_the_cloud_are_refused_by_name(wall_bag, tmp_path, 
     assert status == 2 and len(stderr.strip().splitlines()) == 1, stderr
     assert "--voxel 0.01: the cloud spans more than 100 voxels of 0.01 m (1 m) along" in stderr, stderr
     assert not [f for f in os.listdir(str(tmp_path)) if f.endswith((".ply", ".pcd", ".png", ".part"))]
+    config = tmp_path / "voxels.yaml"           # the size from the configuration file, not from --voxel
+    config.write_text("voxel_size: 0.01\n")
+    status = bag_to_cloud.main([str(wall_bag), "-o", str(tmp_path / "x.ply"), "--config", str(config), "--quiet"])
+    stderr = capsys.readouterr().err
+    assert status == 2 and "error: voxel_size 0.01: the cloud spans more than 100 voxels" in stderr, stderr
+    assert not [f for f in os.listdir(str(tmp_path)) if f.endswith((".ply", ".pcd", ".png", ".part"))]
 
 
 def test_an_output_name_that_is_a_pipe_or_a_device_is_not_replaced(wall_bag, tmp_path):

@@ -493,7 +493,9 @@ def run(args):
         print("bag_to_cloud: error: %s" % error, file=sys.stderr)
         return EXIT_BAD_INPUT
     except VoxelRangeError as error:      # the merged cloud's span, known only as it comes
-        print("bag_to_cloud: error: --voxel %g: %s" % (args.voxel, error), file=sys.stderr)
+        # The size came from --voxel or from the configuration file's voxel_size.
+        given = "--voxel %g" % args.voxel if args.voxel is not None else "voxel_size %g" % config["voxel_size"]
+        print("bag_to_cloud: error: %s: %s" % (given, error), file=sys.stderr)
         return EXIT_BAD_INPUT
     except OSError as error:    # a safety net: every expected one is turned into one of the errors above
         print("bag_to_cloud: error: %s: %s" % (error.filename or "", error.strerror or error), file=sys.stderr)
