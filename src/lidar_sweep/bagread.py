@@ -1058,7 +1058,7 @@ def decode_transforms(messages, receive_times=False):
     ``receive_times``, each value also carries the receive time of each sample's message (for mapping TF
     stamps onto the receive clock). Raises BagError on a message that does not decode."""
     messages = list(messages)
-    lengths = list(map(len, (data for _, data in messages)))
+    lengths = [len(data) for _, data in messages]
     if len(set(lengths)) == 1:      # one publisher's messages (the usual batch): no grouping loop
         by_length = {lengths[0]: range(len(messages))}
     else:
@@ -1084,22 +1084,26 @@ def decode_transforms(messages, receive_times=False):
                 _decode_each(messages, layout, samples)
     out = {}
     for link, (each, rows) in samples.items():
-        parts = rows + ([(np.array(each[0], dtype=np.int64), np.array(each[1], dtype=np.float64),
-                          np.array(each[2], dtype=np.float64).reshape(-1, 7), np.array(each[3], dtype=np.float64))]
-                        if each[0] else [])
-        ordinals, times, values, receive = (np.concatenate([part[k] for part in parts]) for k in range(4))
-        if ordinals.size > 1 and not np.all(ordinals[1:] >= ordinals[:-1]):
-            order = np.argsort(ordinals, kind="stable")
-            times, values, receive = times[order], values[order], receive[order]
+        parts = rows + ([(each[0], np.array(each[1], dtype=np.float64),
+                          np.array(each[2], dtype=np.float64).reshape(-1, 7), each[3])] if each[0] else [])
+        if len(parts) == 1 and (rows or len(by_length) == 1):
+            # One run of rows, or the messages of one length decoded one by one in order: nothing to join.
+            ordinals, times, values, receive = parts[0]
+        else:
+            ordinals, times, values = (np.concatenate([np.asarray(part[k]) for part in parts]) for k in range(3))
+            receive = [r for part in parts for r in part[3]]
+            if not np.all(ordinals[1:] >= ordinals[:-1]):
+                order = np.argsort(ordinals, kind="stable")
+                times, values, receive = times[order], values[order], np.asarray(receive)[order]
         out[link] = (times, values[:, :3], values[:, 3:])
         if receive_times:
-            out[link] += (receive,)
+            out[link] += (np.array(receive, dtype=np.float64),)
     return out
 
 
 def _entry(samples, link):
     """A link's samples so far: (lists of the one-by-one decoded's ordinals, times, values and receive times,
-    a list of the same four as arrays, one per run of rows)."""
+    a list of the same four, as arrays but the receive times, one per run of rows)."""
     return samples.setdefault(link, (([], [], [], []), []))
 
 
@@ -1142,18 +1146,20 @@ def _decode_uniform(messages, ordinals, samples):
     except (struct.error, UnicodeDecodeError):
         return False
     size = len(first)
+    values_at = size - _TRANSFORM.size
     if count != 1 or 24 + length + child_length + _TRANSFORM.size != size:
         return False
     rows = np.frombuffer(b"".join([messages[o][1] for o in ordinals]), dtype=np.uint8).reshape(-1, size)
-    # Everything but the seq, the stamp and the seven values must be the first message's bytes.
-    fixed = np.r_[0:4, 16:size - _TRANSFORM.size]
-    if not (rows[:, fixed] == rows[0, fixed]).all():
+    # Everything but the seq, the stamp and the seven values must be the first message's bytes (two slices
+    # compared: fancy indexing of the columns cost more than the rest of a live batch's decoding).
+    if not ((rows[:, :4] == rows[0, :4]).all() and (rows[:, 16:values_at] == rows[0, 16:values_at]).all()):
         return False
-    stamps = np.ascontiguousarray(rows[:, 8:16]).view("<u4")
-    values = np.ascontiguousarray(rows[:, size - _TRANSFORM.size:]).view("<f8")
+    record = np.dtype({"names": ["secs", "nsecs", "values"], "formats": ["<u4", "<u4", ("<f8", (7,))],
+                       "offsets": [8, 12, values_at], "itemsize": size})
+    fields = rows.reshape(-1).view(record)
     _entry(samples, (parent.lstrip("/"), child.lstrip("/")))[1].append(
-        (np.asarray(ordinals, dtype=np.int64), stamps[:, 0] + 1e-9 * stamps[:, 1], values,
-         np.array([messages[o][0] for o in ordinals], dtype=np.float64)))
+        (np.asarray(ordinals, dtype=np.int64), fields["secs"] + 1e-9 * fields["nsecs"],
+         np.ascontiguousarray(fields["values"]), [messages[o][0] for o in ordinals]))
     return True
 
 
