@@ -41,3 +41,20 @@ def test_keys_and_numbers_as_yaml_may_read_them_are_named():
         configuration.validate({"servo_lag": "3e-2"})
     with pytest.raises(ConfigError, match=r"servo_lag must be a finite number, not 'nan'$"):
         configuration.validate({"servo_lag": "nan"})
+
+
+def test_keep_bearings_wrap_through_zero_as_the_drivers_crop_windows_do():
+    """keep_bearings and ~crop_windows are one setting's check and one rule: [350, 10] is the 20° around 0°
+    (it was refused as empty for keep_bearings, which the README and filters.in_bearing_windows both read so)."""
+    import numpy as np
+
+    from lidar_sweep.filters import bearing_mask
+    windows = configuration.validate({"keep_bearings": [[350, 10]]})["keep_bearings"]
+    assert windows == [[350.0, 10.0]]
+    assert bearing_mask(np.radians([-5.0, 0.0, 5.0, 15.0, 180.0, 355.0]), windows).tolist() == [
+        True, True, True, False, False, True]
+    assert configuration.bearing_windows("~crop_windows", [[350, 10]]) == windows
+    with pytest.raises(ConfigError, match="keep_bearings"):
+        configuration.validate({"keep_bearings": [[0, 800]]})
+    with pytest.raises(ConfigError, match="keep_bearings entries must be"):
+        configuration.validate({"keep_bearings": [[0, 10, 20]]})

@@ -76,20 +76,18 @@ def frame_name(name, value, empty=False):
     return value.lstrip("/")
 
 
-def bearing_windows(name, windows, wrap=False):
-    """``windows`` as a list of [from_deg, to_deg] pairs, each within ±720° and to > from (or, with ``wrap``,
-    counter-clockwise from ``from`` to ``to`` across 0: [350, 10]): the one check of a bearing-window setting
-    (keep_bearings, the LD19 driver's crop windows); ConfigError names ``name``."""
+def bearing_windows(name, windows):
+    """``windows`` as a list of [from_deg, to_deg] pairs, each bound within ±720°: the one check of a bearing-
+    window setting (keep_bearings, the LD19 driver's crop windows), as filters.in_bearing_windows reads them
+    (counter-clockwise from ``from`` to ``to``, across 0 where from > to: [350, 10] is the 20° around 0°);
+    ConfigError names ``name``."""
     if not isinstance(windows, (list, tuple)):
         raise ConfigError("%s must be a list of [from_deg, to_deg] pairs, not %r" % (name, windows))
     checked = []
     for window in windows:
         if not isinstance(window, (list, tuple)) or len(window) != 2:
             raise ConfigError("%s entries must be [from_deg, to_deg] pairs, not %r" % (name, window))
-        low, high = (finite_number(name, v, -720.0, 720.0) for v in window)
-        if high <= low and not wrap:
-            raise ConfigError("%s window %r is empty: to_deg must exceed from_deg" % (name, window))
-        checked.append([low, high])
+        checked.append([finite_number(name, v, -720.0, 720.0) for v in window])
     return checked
 
 

@@ -47,7 +47,7 @@ def read_params(get=rospy.get_param):
                           "not %r" % (p["direction"],))
     if p["range_max"] <= p["range_min"]:
         raise ConfigError("~range_max (%g) must be greater than ~range_min (%g)" % (p["range_max"], p["range_min"]))
-    p["crop_windows"] = [tuple(w) for w in bearing_windows("~crop_windows", get("~crop_windows", []), wrap=True)]
+    p["crop_windows"] = [tuple(w) for w in bearing_windows("~crop_windows", get("~crop_windows", []))]
     return p
 
 
