@@ -269,3 +269,21 @@ def test_private_parameters_set_but_never_read_are_named():
     assert asked.warn_unread("node") == ["~bogus", "~rolling_windw"]
     assert said == ["node: private parameters ~bogus, ~rolling_windw set but not one of this node's: ignored "
                     "(a typo?)"]
+
+
+def test_the_live_simulator_names_private_parameters_it_does_not_have():
+    """sweep_sim (live) reads every option as a private parameter too; one that is none of its options (a typo,
+    ~sped for ~speed) is named in a warning, where it was silently ignored. A flag still wins over a parameter."""
+    from types import SimpleNamespace
+
+    from lidar_sweep.nodes.params import AskedParams
+    from lidar_sweep.nodes.sweep_sim_node import build_parser, read_params
+    server = {"/sim/speed": 20.0, "/sim/sped": 5.0, "/sim/scene": "corridor", "/sim/wait_for_subscribers": True}
+    said = []
+    fake = SimpleNamespace(resolve_name=lambda name: "/sim/" + name[1:], get_name=lambda: "/sim",
+                           get_param=lambda name, default=None: server.get("/sim/" + name[1:], default),
+                           has_param=lambda name: "/sim/" + name[1:] in server,
+                           get_param_names=lambda: list(server), logwarn=said.append)
+    options, wait = read_params(build_parser().parse_args(["--scene", "room"]), AskedParams(fake))
+    assert options["speed"] == 20.0 and options["scene"] == "room" and wait
+    assert said == ["sweep_sim: private parameter ~sped set but not one of this node's: ignored (a typo?)"]

@@ -148,8 +148,10 @@ def resolve(args, live=False, get_param=None, overrides=None):
     options, given = {}, set()
     for key, defaults in DEFAULTS.items():
         value = (overrides or {}).get(key, getattr(args, key, None))
-        if value is None and get_param is not None:
-            value = get_param("~" + key, None)
+        if get_param is not None and key not in (overrides or {}):
+            # Asked even when a flag wins: the node then knows it as one of its parameters (nodes.params).
+            param = get_param("~" + key, None)
+            value = param if value is None else value
         if value is not None:
             given.add(key)
         options[key] = defaults[which] if value is None else value

@@ -25,6 +25,7 @@ from sensor_msgs.msg import LaserScan
 
 from lidar_sweep import sim_options
 from lidar_sweep.msg import ServoAngle
+from lidar_sweep.nodes.params import AskedParams
 from lidar_sweep.robot_motion import BASE_FRAME, ODOM_FRAME
 from lidar_sweep.rosmsg import planar_transform_to_msg, revolution_to_msg, to_ros_time
 from lidar_sweep.sim import RigSimulator
@@ -54,6 +55,15 @@ def build_parser():
 def settings(args, get_param=None):
     """The simulator's options: flag, else private parameter, else the live default."""
     return sim_options.resolve(args, live=True, get_param=get_param, overrides={"format": "design"})
+
+
+def read_params(args, asked):
+    """(options, wait for subscribers) from the flags and the private parameters, read through ``asked`` (an
+    AskedParams); a private parameter that is none of the simulator's (a typo) is warned of by name."""
+    options = settings(args, asked.get)
+    wait = bool(args.wait_for_subscribers or asked.get("~wait_for_subscribers", False))
+    asked.warn_unread("sweep_sim")
+    return options, wait
 
 
 def build(options):
@@ -139,7 +149,7 @@ def main(argv=None):
     argv = rospy.myargv(["sweep_sim"] + list(sys.argv[1:] if argv is None else argv))[1:]
     args = build_parser().parse_args(argv)
     rospy.init_node("sweep_sim")
-    options = settings(args, rospy.get_param)
+    options, wait_for_subscribers = read_params(args, AskedParams(rospy))
     try:
         setup = build(options)
     except SimOptionError as error:
@@ -150,7 +160,7 @@ def main(argv=None):
     scan_pub = rospy.Publisher("scan", LaserScan, queue_size=20)
     angle_pub = rospy.Publisher("servo/angle", ServoAngle, queue_size=100)
 
-    if args.wait_for_subscribers or rospy.get_param("~wait_for_subscribers", False):
+    if wait_for_subscribers:
         rospy.loginfo("sweep_sim: waiting for subscribers to %s and %s", scan_pub.resolved_name,
                       angle_pub.resolved_name)
         while not rospy.is_shutdown() and min(scan_pub.get_num_connections(), angle_pub.get_num_connections()) < 1:
