@@ -569,3 +569,22 @@ def test_crop_windows_may_wrap_through_zero():
     from lidar_sweep.nodes.ld19_driver import read_params
     params = read_params(lambda name, default=None: {"~crop_windows": [[350, 10]]}.get(name, default))
     assert params["crop_windows"] == [(350.0, 10.0)] and params["frame_id"] == "laser"
+
+
+def test_a_lasting_device_problem_is_logged_once_then_every_period_with_the_count_held_back(monkeypatch):
+    """The driver's complaints go through the nodes' one throttle (nodes.logs.Throttle): once, then every
+    COMPLAINT_PERIOD s with how many were held back; another problem is news at once; a new connection's are too."""
+    from types import SimpleNamespace
+
+    from lidar_sweep.nodes import ld19_driver, logs
+    now = [100.0]
+    monkeypatch.setattr(logs.time, "monotonic", lambda: now[0])
+    node, logged = SimpleNamespace(_complaints={}), []
+    complain = ld19_driver.Ld19Node._complain
+    for _ in range(5):
+        complain(node, "lost", "device lost", logged.append)
+    complain(node, "open:busy", "cannot open", logged.append)
+    assert logged == ["device lost", "cannot open"]
+    now[0] += ld19_driver.COMPLAINT_PERIOD
+    complain(node, "lost", "device lost", logged.append)
+    assert logged[-1] == "device lost (4 more like it not logged)"

@@ -158,10 +158,10 @@ def test_a_command_longer_than_the_firmware_reads_is_not_sent():
 
 
 def test_firmware_text_is_escaped_and_a_flood_is_held_back_and_counted():
-    from lidar_sweep.nodes.servo_bridge import _printable, _Throttle
-    assert _printable("boot\x00\x1b[2J\rok \u2028") == "boot\\x00\\x1b[2J\\x0dok \\u2028"
+    from lidar_sweep.nodes.logs import Throttle, printable
+    assert printable("boot\x00\x1b[2J\rok \u2028") == "boot\\x00\\x1b[2J\\x0dok \\u2028"
     now = [0.0]
-    throttle = _Throttle(burst=3, rate=1.0, clock=lambda: now[0])
+    throttle = Throttle(burst=3, rate=1.0, clock=lambda: now[0])
     said = [throttle.let_through("line %d" % k) for k in range(50)]     # a flood in one instant
     assert said[:3] == ["line 0", "line 1", "line 2"] and said[3:] == [None] * 47
     now[0] = 2.0

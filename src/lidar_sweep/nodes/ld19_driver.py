@@ -18,6 +18,7 @@ from sensor_msgs.msg import LaserScan
 
 from lidar_sweep.config import ConfigError, bearing_windows, finite_number, frame_name
 from lidar_sweep.ld19 import BAUD, Ld19Driver
+from lidar_sweep.nodes.logs import Throttle
 from lidar_sweep.nodes.params import AskedParams
 from lidar_sweep.rosmsg import scan_data_to_msg
 
@@ -25,6 +26,7 @@ READ_PERIOD = 0.02        # s between reads: ~7 packets a read, 50 wake-ups a se
 READ_TIMEOUT = 0.1        # s: how long a read of an empty port waits for its first byte
 STALE_AFTER = 0.5         # s: a revolution whose last beam is older than this on arrival is not published
 REOPEN_AFTER_SILENCE = 3.0  # s without a single byte: close and reopen the port (a wedged adapter)
+COMPLAINT_PERIOD = 30.0   # s: a device problem that lasts is logged again this often
 
 
 def read_params(get=rospy.get_param):
@@ -64,7 +66,7 @@ class Ld19Node:
         self.stale = 0
         self.last_beams = 0
         self._diag_last = None
-        self._last_complaint = {}
+        self._complaints = {}       # key -> Throttle: a device problem logged once, then every 30 s
         self.updater = diagnostic_updater.Updater()
         self.updater.setHardwareID("LD19 on %s" % params["port"])
         self.updater.add("LD19 driver", self._diagnose)
@@ -109,8 +111,8 @@ class Ld19Node:
             return None
         self._set_state(DiagnosticStatus.WARN, "port open, waiting for packets")
         rospy.loginfo("opened LD19 port %s at %d baud", self.params["port"], self.params["baud"])
-        for key in [k for k in self._last_complaint if k != "reopen"]:
-            del self._last_complaint[key]  # a new connection's troubles are news again
+        for key in [k for k in self._complaints if k != "reopen"]:
+            del self._complaints[key]  # a new connection's troubles are news again
         return port
 
     def _read(self, port):
@@ -190,10 +192,10 @@ class Ld19Node:
         self.state_level, self.state = level, text
 
     def _complain(self, key, text, log):
-        """Log a device problem once, then at most every 30 s while it lasts."""
-        now = time.time()
-        if now - self._last_complaint.get(key, -1e9) >= 30.0:
-            self._last_complaint[key] = now
+        """Log a device problem once, then at most every COMPLAINT_PERIOD s while it lasts (with the count of
+        those held back)."""
+        text = self._complaints.setdefault(key, Throttle(burst=1, rate=1.0 / COMPLAINT_PERIOD)).let_through(text)
+        if text:
             log(text)
 
     # -- diagnostics --------------------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ from std_msgs.msg import String
 
 from lidar_sweep.config import ConfigError, finite_number, frame_name
 from lidar_sweep.msg import ServoAngle
+from lidar_sweep.nodes.logs import Throttle, printable
 from lidar_sweep.nodes.params import AskedParams
 from lidar_sweep.servo_link import FrameDecoder, LogLine, SampleStamper, sweep_command
 
@@ -67,32 +68,6 @@ def read_params(get=rospy.get_param):
     return p
 
 
-class _Throttle:
-    """At most ``burst`` messages at once and ``rate`` a second after that; says how many it held back."""
-
-    def __init__(self, burst=20, rate=1.0, clock=time.monotonic):
-        self.burst, self.rate, self.clock = burst, rate, clock
-        self.tokens, self.last, self.held = float(burst), clock(), 0
-
-    def let_through(self, text):
-        """``text`` (with the count held back since the last one let through) or None to hold it back."""
-        now = self.clock()
-        self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
-        self.last = now
-        if self.tokens < 1.0:
-            self.held += 1
-            return None
-        self.tokens -= 1.0
-        held, self.held = self.held, 0
-        return text + (" (%d more like it not logged)" % held if held else "")
-
-
-def _printable(text):
-    """A device's text with control characters shown as escapes, so they reach no terminal raw."""
-    return "".join(c if c.isprintable() else "\\x%02x" % ord(c) if ord(c) < 256 else "\\u%04x" % ord(c)
-                   for c in text)
-
-
 class ServoBridge:
     def __init__(self, params, publish, log=None):
         self.p = params
@@ -103,8 +78,8 @@ class ServoBridge:
         self.pending = []           # command lines waiting for the port
         self.published = 0
         # The firmware's log lines and its clock restarts come at frame rate from a misbehaving device.
-        self.throttles = {"firmware": _Throttle(), "restart": _Throttle(burst=3, rate=0.1),
-                          "stalled": _Throttle(burst=1, rate=0.1)}
+        self.throttles = {"firmware": Throttle(), "restart": Throttle(burst=3, rate=0.1),
+                          "stalled": Throttle(burst=1, rate=0.1)}
 
     def command(self, text):
         """Queue a command line for the device (sent as soon as the port is open); a line longer than the
@@ -182,7 +157,7 @@ class ServoBridge:
                 last_frame = time.monotonic()
                 got_any = True
                 if isinstance(frame, LogLine):
-                    text = self.throttles["firmware"].let_through("servo firmware: %s" % _printable(frame.text))
+                    text = self.throttles["firmware"].let_through("servo firmware: %s" % printable(frame.text))
                     if text:
                         self.log[frame.level](text)
                     continue
