@@ -61,6 +61,27 @@ def test_merged_ply_with_summary(wall_bag, tmp_path):
     assert "passes" in stdout and "time span" in stdout and "points: %d" % cloud.size in stdout
 
 
+def test_scans_in_two_frames_are_warned_of(wall_bag, tmp_path):
+    """Scans that name two frame_ids (two lasers on one topic, or one renamed while recording) are all projected
+    with the one mount, as the live node does: the summary says so with the counts, where it said nothing."""
+    mixed = tmp_path / "mixed.bag"
+    renamed = scans = 0
+    with rosbag.Bag(str(wall_bag)) as source, rosbag.Bag(str(mixed), "w") as out:
+        for topic, msg, t in source.read_messages():
+            if topic == "/scan":
+                scans += 1
+                if scans % 10 == 3:
+                    msg.header.frame_id = "laser_2"
+                    renamed += 1
+            out.write(topic, msg, t)
+    status, stdout, stderr = run(mixed, "-o", tmp_path / "mixed.ply", "--scan-stamp", "end", "--servo-lag", "0.03")
+    assert status == 0, stderr
+    assert renamed and ("the scans on /scan name 2 frames (laser: %d, laser_2: %d): one laser is expected"
+                        % (write_wall_bag.scans - renamed, renamed)) in stdout
+    status, stdout, _ = run(wall_bag, "-o", tmp_path / "one.ply", "--scan-stamp", "end", "--servo-lag", "0.03")
+    assert status == 0 and "warning" not in stdout
+
+
 def test_stamp_convention_matters(wall_bag, tmp_path):
     out = tmp_path / "wrong.pcd"
     status, _, stderr = run(wall_bag, "-o", out, "--scan-stamp", "start", "--servo-lag", "0.03")

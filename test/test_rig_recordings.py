@@ -300,6 +300,7 @@ def test_rosbag2_fast_decoders_match_rosbags(tmp_path, angle):
                 messages[recording.angle_ids[0]], lambda raw: decoder.decode(raw, recording.angle_type), source)
     assert fast_scans.batch.size == slow_scans.batch.size > 15
     assert fast_scans.dropped == slow_scans.dropped == {"no beams": 1, "ranges and intensities of different lengths": 1}
+    assert fast_scans.frames == slow_scans.frames == {"laser": fast_scans.batch.size}
     for field in fast_scans.batch._fields:
         np.testing.assert_array_equal(getattr(fast_scans.batch, field), getattr(slow_scans.batch, field))
     for field in ("times", "values", "receive", "stamped"):

@@ -65,10 +65,17 @@ class Connection(NamedTuple):
 
 
 class ScanChunk(NamedTuple):
-    """The LaserScans of one bag chunk: the decoded batch and the reasons for those that were dropped."""
+    """The LaserScans of one bag chunk: the decoded batch, the reasons for those that were dropped and the
+    header frame_ids the scans named ({frame: scans}: one laser's scans name one)."""
     batch: ScanBatch
     receive_times: np.ndarray
     dropped: dict
+    frames: dict
+
+
+def _frame_text(frame):
+    """A frame_id's bytes as text for a summary (not a frame name that must be valid: shown as sent)."""
+    return str(frame, "utf-8", "replace")
 
 
 def _fields(header):
@@ -669,12 +676,14 @@ class SweepRecording:
         else:
             angles = _Decoded(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool), 0)
         scans = [self._decode_scans(messages[conn]) for conn in self.scan_ids]
-        dropped = {}
+        dropped, frames = {}, {}
         for chunk in scans:
             for reason, count in chunk.dropped.items():
                 dropped[reason] = dropped.get(reason, 0) + count
+            for frame, count in chunk.frames.items():
+                frames[frame] = frames.get(frame, 0) + count
         merged = ScanChunk(ScanBatch.concatenate([c.batch for c in scans]),
-                           np.concatenate([c.receive_times for c in scans]), dropped)
+                           np.concatenate([c.receive_times for c in scans]), dropped, frames)
         return angles, merged
 
     def _stamp_samples(self, chunk_limit=None):
@@ -886,6 +895,8 @@ def decode_scans_cdr(messages, decode_slow):
     for received, data in messages:
         try:
             stamp, offset = _cdr_header(data)
+            (frame_length,) = _U32.unpack_from(data, 12)
+            frame = bytes(data[16:15 + frame_length])          # without its NUL
             fields = _SCAN_FIELDS.unpack_from(data, offset)
             count = fields[7]
             offset += _SCAN_FIELDS.size
@@ -904,7 +915,7 @@ def decode_scans_cdr(messages, decode_slow):
             rows.drop(MALFORMED)
             continue
         rows.add(received, stamp if stamp else received, (fields[0], fields[2], fields[3], fields[4]), ranges,
-                 intensities)
+                 intensities, frame)
     return rows.chunk()
 
 
@@ -945,10 +956,11 @@ def decode_scan_messages(messages, decode, steps):
             intensities = np.asarray(scan.intensities, dtype=np.float32)
             fields = (float(scan.angle_min), float(scan.angle_increment), float(scan.time_increment),
                       float(scan.scan_time))
+            frame = str(getattr(getattr(scan, "header", None), "frame_id", "")).encode("utf-8")
         except Exception:          # rosbags raises several kinds on malformed data; a missing field
             rows.drop(MALFORMED)
             continue
-        rows.add(received, received if stamp is None else stamp, fields, ranges, intensities)
+        rows.add(received, received if stamp is None else stamp, fields, ranges, intensities, frame)
     return rows.chunk()
 
 
@@ -956,19 +968,21 @@ class _ScanRows:
     """Scans collected one by one into a ScanChunk, dropping the unusable ones by reason."""
 
     def __init__(self):
-        self.dropped = {}
+        self.dropped, self.frames = {}, {}
         self.stamps, self.counts, self.rows, self.ranges, self.intensities, self.receive = [], [], [], [], [], []
 
     def drop(self, reason):
         self.dropped[reason] = self.dropped.get(reason, 0) + 1
 
-    def add(self, received, stamp, fields, ranges, intensities):
-        """``fields``: angle_min, angle_increment, time_increment, scan_time."""
+    def add(self, received, stamp, fields, ranges, intensities, frame):
+        """``fields``: angle_min, angle_increment, time_increment, scan_time; ``frame``: header.frame_id (bytes)."""
         count = ranges.size
         if count == 0:
             return self.drop(NO_BEAMS)
         if intensities.size not in (0, count):
             return self.drop(LENGTH_MISMATCH)
+        if frame is not None:           # None: counted by merge
+            self.frames[frame] = self.frames.get(frame, 0) + 1
         self.stamps.append(stamp)
         self.counts.append(count)
         self.rows.append(fields)
@@ -980,16 +994,21 @@ class _ScanRows:
         """Add the scans of a ScanChunk decoded elsewhere."""
         for reason, count in chunk.dropped.items():
             self.dropped[reason] = self.dropped.get(reason, 0) + count
+        for frame, count in chunk.frames.items():
+            frame = frame.encode("utf-8")
+            self.frames[frame] = self.frames.get(frame, 0) + count
         batch = chunk.batch
         ends = np.cumsum(batch.counts)
         for k in range(batch.size):
             beams = slice(ends[k] - batch.counts[k], ends[k])
             self.add(chunk.receive_times[k], batch.stamp[k], (batch.angle_min[k], batch.angle_increment[k],
-                     batch.time_increment[k], batch.scan_time[k]), batch.ranges[beams], batch.intensities[beams])
+                     batch.time_increment[k], batch.scan_time[k]), batch.ranges[beams], batch.intensities[beams],
+                     None)
 
     def chunk(self):
+        frames = {_frame_text(frame): count for frame, count in self.frames.items()}
         if not self.stamps:
-            return ScanChunk(empty_batch(), np.zeros(0), self.dropped)
+            return ScanChunk(empty_batch(), np.zeros(0), self.dropped, frames)
         table = np.array(self.rows, dtype=np.float64)
         batch = ScanBatch(np.array(self.stamps), np.array(self.counts, dtype=np.int64), table[:, 0], table[:, 1],
                           table[:, 2], table[:, 3], np.concatenate(self.ranges).astype(np.float32, copy=False),
@@ -998,13 +1017,13 @@ class _ScanRows:
         ok, implausible = plausibility.check_scans(batch)
         for reason, count in implausible.items():
             self.dropped[reason] = self.dropped.get(reason, 0) + count
-        return ScanChunk(batch if ok.all() else batch.select(ok), np.array(self.receive)[ok], self.dropped)
+        return ScanChunk(batch if ok.all() else batch.select(ok), np.array(self.receive)[ok], self.dropped, frames)
 
 
 def decode_scans(messages):
     """Decode (receive time, LaserScan bytes) pairs into a ScanChunk. Scans with no beams, with ranges and
     intensities of different lengths, or that do not decode are dropped and counted by reason."""
-    dropped = {}
+    dropped, frames = {}, {}
     stamps, counts, rows, ranges, intensities, receive = [], [], [], [], [], []
     for received, data in messages:
         try:
@@ -1026,14 +1045,17 @@ def decode_scans(messages):
         if intensity_count not in (0, count):
             dropped[LENGTH_MISMATCH] = dropped.get(LENGTH_MISMATCH, 0) + 1
             continue
+        frame = bytes(data[16:16 + frame_length])
+        frames[frame] = frames.get(frame, 0) + 1
         stamps.append(secs + 1e-9 * nsecs)
         counts.append(count)
         rows.append((fields[0], fields[2], fields[3], fields[4]))
         ranges.append(scan_ranges)
         intensities.append(scan_intensities if intensity_count else np.zeros(count, dtype="<f4"))
         receive.append(received)
+    frames = {_frame_text(frame): count for frame, count in frames.items()}
     if not stamps:
-        return ScanChunk(empty_batch(), np.zeros(0), dropped)
+        return ScanChunk(empty_batch(), np.zeros(0), dropped, frames)
     table = np.array(rows, dtype=np.float64)
     batch = ScanBatch(np.array(stamps), np.array(counts, dtype=np.int64), table[:, 0], table[:, 1],
                       table[:, 2], table[:, 3], np.concatenate(ranges), np.concatenate(intensities))
@@ -1041,7 +1063,7 @@ def decode_scans(messages):
     ok, implausible = plausibility.check_scans(batch)
     for reason, count in implausible.items():
         dropped[reason] = dropped.get(reason, 0) + count
-    return ScanChunk(batch if ok.all() else batch.select(ok), np.array(receive)[ok], dropped)
+    return ScanChunk(batch if ok.all() else batch.select(ok), np.array(receive)[ok], dropped, frames)
 
 
 _TRANSFORM = struct.Struct("<7d")      # translation x, y, z; rotation x, y, z, w

@@ -295,6 +295,7 @@ def convert(args, config, progress):
         outputs = Outputs(args, config["voxel_size"])
         angle_count = skipped_angles = 0
         angle_times = []
+        scan_frames = {}     # header.frame_id -> scans
         passes = []
         try:
             outputs.open()
@@ -308,6 +309,8 @@ def convert(args, config, progress):
                     skipped_angles += chunk.skipped_angles
                     for reason, count in chunk.scans.dropped.items():
                         assembler.count_dropped(reason, count)
+                    for frame, count in chunk.scans.frames.items():
+                        scan_frames[frame] = scan_frames.get(frame, 0) + count
                     assembler.add_scans(chunk.scans.batch)
                     for sweep_pass in assembler.process():
                         passes.append(pass_record(sweep_pass, outputs.add(sweep_pass)))
@@ -330,7 +333,18 @@ def convert(args, config, progress):
                     angle_count, skipped_angles, elapsed, streaming)
     after = next((i + 1 for i, line in enumerate(lines) if line.startswith("  angle samples")), len(lines))
     lines[after:after] = recording_lines(recording, angle_times, config["max_angle_gap"])
-    return lines + outputs.notes()
+    return lines + scan_frame_lines(scan_frames, args.scan_topic) + outputs.notes()
+
+
+def scan_frame_lines(frames, topic):
+    """A warning where the scans name more than one frame_id ({frame: scans}): two lasers on one topic (or one
+    renamed while recording) are projected with the one mount, as the live node does and warns of."""
+    if len(frames) < 2:
+        return []
+    named = sorted(frames.items(), key=lambda item: (-item[1], item[0]))
+    return ["  warning: the scans on %s name %d frames (%s): one laser is expected on the scan topic, and every "
+            "scan was projected with the one mount" % (topic, len(frames), ", ".join(
+                "%s: %d" % (frame or "''", count) for frame, count in named))]
 
 
 def implausible_angles(assembler):
