@@ -251,20 +251,24 @@ def test_the_scans_frame_becomes_the_laser_frame_only_where_it_can_be_one():
     assert node.laser_frame == "other_laser" and "one laser is expected" in said.pop()[1] and not said
 
 
+def parameter_server(node, server, said):
+    """The rospy calls AskedParams makes, for node ``node`` on a parameter server holding ``server`` (full names);
+    warnings go to ``said``."""
+    from types import SimpleNamespace
+    return SimpleNamespace(resolve_name=lambda name: node + "/" + name[1:], get_name=lambda: node,
+                           get_param=lambda name, default=None: server.get(node + "/" + name[1:], default),
+                           has_param=lambda name: node + "/" + name[1:] in server,
+                           get_param_names=lambda: list(server), logwarn=said.append)
+
+
 def test_private_parameters_set_but_never_read_are_named():
     """A typo (~rolling_windw) is no parameter of the node: read_params never asks for it, and the node warns of
     it by name, where it was silently ignored. A dictionary parameter read by its name counts as read."""
-    from types import SimpleNamespace
-
     from lidar_sweep.nodes.params import AskedParams
     server = {"/ns/node/rolling_window": 2.0, "/ns/node/rolling_windw": 5.0, "/ns/node/crop/a": 1,
               "/ns/node/crop/b": 2, "/ns/node/bogus/x": 3, "/ns/other/rolling_windw": 1, "/rosdistro": "noetic"}
     said = []
-    fake = SimpleNamespace(resolve_name=lambda name: "/ns/node/" + name[1:], get_name=lambda: "/ns/node",
-                           get_param=lambda name, default=None: server.get("/ns/node/" + name[1:], default),
-                           has_param=lambda name: "/ns/node/" + name[1:] in server,
-                           get_param_names=lambda: list(server), logwarn=said.append)
-    asked = AskedParams(fake)
+    asked = AskedParams(parameter_server("/ns/node", server, said))
     assert asked.get("~rolling_window", 0.0) == 2.0 and asked.get("~crop") is None and not asked.has("~mount")
     assert asked.warn_unread("node") == ["~bogus", "~rolling_windw"]
     assert said == ["node: private parameters ~bogus, ~rolling_windw set but not one of this node's: ignored "
@@ -274,16 +278,11 @@ def test_private_parameters_set_but_never_read_are_named():
 def test_the_live_simulator_names_private_parameters_it_does_not_have():
     """sweep_sim (live) reads every option as a private parameter too; one that is none of its options (a typo,
     ~sped for ~speed) is named in a warning, where it was silently ignored. A flag still wins over a parameter."""
-    from types import SimpleNamespace
-
     from lidar_sweep.nodes.params import AskedParams
     from lidar_sweep.nodes.sweep_sim_node import build_parser, read_params
     server = {"/sim/speed": 20.0, "/sim/sped": 5.0, "/sim/scene": "corridor", "/sim/wait_for_subscribers": True}
     said = []
-    fake = SimpleNamespace(resolve_name=lambda name: "/sim/" + name[1:], get_name=lambda: "/sim",
-                           get_param=lambda name, default=None: server.get("/sim/" + name[1:], default),
-                           has_param=lambda name: "/sim/" + name[1:] in server,
-                           get_param_names=lambda: list(server), logwarn=said.append)
-    options, wait = read_params(build_parser().parse_args(["--scene", "room"]), AskedParams(fake))
+    options, wait = read_params(build_parser().parse_args(["--scene", "room"]),
+                                AskedParams(parameter_server("/sim", server, said)))
     assert options["speed"] == 20.0 and options["scene"] == "room" and wait
     assert said == ["sweep_sim: private parameter ~sped set but not one of this node's: ignored (a typo?)"]
