@@ -413,3 +413,18 @@ def test_corrupt_chunk_read_in_the_child_process(tmp_path, capsys):
     assert status == 2
     assert err.startswith("bag_to_cloud: error: %s: corrupt chunk at byte %d" % (path, position)), err
     assert not cloud.exists() and os.listdir(str(tmp_path)) == ["rec.bag", "truth.yaml"]
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+@pytest.mark.parametrize("definition", ["Header header\nfloat64 angle\n", "Header header\nuint32 count\nfloat32 angle\n"])
+def test_a_servo_angle_defined_otherwise_is_read_by_its_definition(tmp_path, capsys, monkeypatch, storage, definition):
+    """A rosbag2 recording whose lidar_sweep/msg/ServoAngle is another version of the message (a float64 angle,
+    another field before it) is read by the definition it carries, not by the straight CDR decoder's layout,
+    which read other bytes as the angle (225 mm RMS, no warning)."""
+    import rigbags
+    monkeypatch.setattr(rigbags, "SERVO_ANGLE", ("lidar_sweep/msg/ServoAngle", definition))
+    path = recording_path(tmp_path, storage)
+    flags = write_rig_recording(path, storage, "servo")
+    status, _, err, out = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert rms_of(out) < FLOOR_RMS

@@ -533,7 +533,8 @@ class SweepRecording:
                 and all((c.type, c.md5sum) == LASER_SCAN for c in scans)):
             self._decode_scans = decode_scans
             return
-        if self.reader.format == "ros2" and scan_field is None and scan_type == LASER_SCAN[0]:
+        if (self.reader.format == "ros2" and scan_field is None and scan_type == LASER_SCAN[0]
+                and self.decoder().fields(scan_type) == CDR_LASER_SCAN_FIELDS):
             decoder = self.decoder()
 
             def decode_cdr(messages):
@@ -580,7 +581,9 @@ class SweepRecording:
             raise BagError("%s: the recording carries no definition of %s (topic %s)%s" % (
                 self.path, angle_type, self.angle_topic, self._no_definitions_hint()))
         if (self.reader.format == "ros2" and angle_field is None and angle_joint is None
-                and angle_type in CDR_ANGLE_FORMATS):
+                and angle_type in CDR_ANGLE_FORMATS and decoder.fields(angle_type) == _cdr_angle_fields(angle_type)):
+            # The recording's own definition must be the one the straight decoder reads (a ServoAngle of
+            # someone else's with a float64 angle, or another field first, is read by its definition).
             stamped = angle_type == msgpath.SERVO_ANGLE
             self.angle_stamped, self.default_units = stamped, "rad" if stamped else "deg"
             self.angle_label = angle_type
@@ -874,6 +877,23 @@ CDR_ANGLE_FORMATS = {"std_msgs/Int8": "<b", "std_msgs/UInt8": "<B", "std_msgs/In
                      "std_msgs/Int32": "<i", "std_msgs/UInt32": "<I", "std_msgs/Int64": "<q",
                      "std_msgs/UInt64": "<Q", "std_msgs/Float32": "<f", "std_msgs/Float64": "<d",
                      msgpath.SERVO_ANGLE: "<f"}
+_CDR_BASE_TYPES = {"<b": "int8", "<B": "uint8", "<h": "int16", "<H": "uint16", "<i": "int32", "<I": "uint32",
+                   "<q": "int64", "<Q": "uint64", "<f": "float32", "<d": "float64"}
+_HEADER_FIELD = ("header", "name", "std_msgs/msg/Header")
+# sensor_msgs/LaserScan as the straight CDR decoder reads it (RosbagsDecoder.fields' form).
+CDR_LASER_SCAN_FIELDS = [_HEADER_FIELD] + [(name, "base", "float32") for name in (
+    "angle_min", "angle_max", "angle_increment", "time_increment", "scan_time", "range_min", "range_max")] + [
+    ("ranges", "sequence", ("base", "float32")), ("intensities", "sequence", ("base", "float32"))]
+
+
+def _cdr_angle_fields(type_name):
+    """The fields (RosbagsDecoder.fields' form) an angle type must have for _decode_cdr_angles to read it."""
+    value = (_CDR_BASE_TYPES[CDR_ANGLE_FORMATS[type_name]])
+    if type_name == msgpath.SERVO_ANGLE:
+        return [_HEADER_FIELD, ("angle", "base", value)]
+    return [("data", "base", value)]
+
+
 _CDR_LITTLE = (b"\x00\x01", b"\x00\x03")        # CDR_LE, PL_CDR_LE
 _CDR_STAMP = struct.Struct("<iII")              # sec, nanosec, len(frame_id) (with its NUL)
 
