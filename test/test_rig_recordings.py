@@ -416,8 +416,10 @@ def test_corrupt_chunk_read_in_the_child_process(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
-@pytest.mark.parametrize("definition", ["Header header\nfloat64 angle\n", "Header header\nuint32 count\nfloat32 angle\n"])
-def test_a_servo_angle_defined_otherwise_is_read_by_its_definition(tmp_path, capsys, monkeypatch, storage, definition):
+@pytest.mark.parametrize("definition", ["Header header\nfloat64 angle\n",
+                                        "Header header\nuint32 count\nfloat32 angle\n"])
+def test_a_servo_angle_defined_otherwise_is_read_by_its_definition(tmp_path, capsys, monkeypatch, storage,
+                                                                   definition):
     """A rosbag2 recording whose lidar_sweep/msg/ServoAngle is another version of the message (a float64 angle,
     another field before it) is read by the definition it carries, not by the straight CDR decoder's layout,
     which read other bytes as the angle (225 mm RMS, no warning)."""
