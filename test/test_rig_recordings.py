@@ -430,3 +430,63 @@ def test_a_servo_angle_defined_otherwise_is_read_by_its_definition(tmp_path, cap
     status, _, err, out = convert(tmp_path, path, flags, capsys)
     assert status == 0, err
     assert rms_of(out) < FLOOR_RMS
+
+
+def _edit_metadata(path, edit):
+    metadata = os.path.join(path, "metadata.yaml")
+    with open(metadata) as stream:
+        document = yaml.safe_load(stream)
+    edit(document["rosbag2_bagfile_information"])
+    with open(metadata, "w") as stream:
+        yaml.safe_dump(document, stream)
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_a_rosbag2_metadata_of_the_wrong_shape_is_named_in_one_line(tmp_path, capsys, storage):
+    """metadata.yaml that is not YAML, a message count that is no number, file names given as one text: one
+    line naming the problem (exit 2), where rosbags' reader raised a TypeError, printed YAML's error over several
+    lines, or listed each letter of the file name as a missing file."""
+    path = recording_path(tmp_path, storage)
+    write_rig_recording(path, storage, "servo", duration=2.0)
+    original = open(os.path.join(path, "metadata.yaml")).read()
+    cases = [
+        (lambda info: info["topics_with_message_count"][0].update(message_count="many"),
+         "message_count must be a whole number, not 'many'"),
+        (lambda info: info.update(relative_file_paths=info["relative_file_paths"][0]),
+         "relative_file_paths must be a list of file names"),
+        (None, "cannot read the rosbag2 recording's metadata.yaml"),
+    ]
+    for edit, expected in cases:
+        if edit is None:
+            with open(os.path.join(path, "metadata.yaml"), "w") as stream:
+                stream.write("rosbag2_bagfile_information: {version: [1\n")
+        else:
+            _edit_metadata(path, edit)
+        status, _, err, _ = convert(tmp_path, path, [], capsys)
+        assert status == 2 and expected in err and len(err.strip().splitlines()) == 1, err
+        with open(os.path.join(path, "metadata.yaml"), "w") as stream:
+            stream.write(original)
+    # The storage file alone (an interrupted `ros2 bag record`) is named as what it is, not as a bad ROS 1 bag.
+    data = [name for name in os.listdir(path) if name.endswith((".db3", ".mcap"))][0]
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    os.rename(os.path.join(path, data), str(alone / data))
+    status, _, err, _ = convert(tmp_path, str(alone / data), [], capsys)
+    assert status == 2 and "a rosbag2 storage file (%s) without the metadata.yaml" % storage in err, err
+
+
+def test_a_message_stored_as_text_in_a_rosbag2_database_is_counted_as_malformed(tmp_path, capsys):
+    """A sqlite3 database whose message data is text (a damaged or hand-made file) crashed the CDR decoder with a
+    TypeError; such a message is undecodable and counted with the others."""
+    import sqlite3
+    path = recording_path(tmp_path, "sqlite3")
+    flags = write_rig_recording(path, "sqlite3", "servo")
+    database = [name for name in os.listdir(path) if name.endswith(".db3")][0]
+    with sqlite3.connect(os.path.join(path, database)) as connection:
+        connection.execute("UPDATE messages SET data='hello' WHERE id % 7 = 0 AND topic_id = "
+                           "(SELECT id FROM topics WHERE name = '/scan')")
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert "malformed message: 9" in out      # of the 79 scans
+    error = surface_error(load_scene("room"), read_cloud(str(cloud)).points)
+    assert error["count"] > 25000 and error["rms"] < FLOOR_RMS, error

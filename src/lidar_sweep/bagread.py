@@ -169,6 +169,11 @@ class BagReader:
         if magic != MAGIC:
             if magic.startswith(b"#ROSBAG V"):
                 raise BagError("unsupported bag version %r (only rosbag v2.0 is read)" % str(magic.strip(), "latin-1"))
+            if magic.startswith((b"\x89MCAP", b"SQLite format")):
+                # What an interrupted `ros2 bag record` leaves: the storage file, no metadata.yaml.
+                raise BagError("a rosbag2 storage file (%s) without the metadata.yaml of its folder beside it: give "
+                               "the recording's folder (`ros2 bag reindex FOLDER` writes a missing metadata.yaml)"
+                               % ("mcap" if magic.startswith(b"\x89MCAP") else "sqlite3"))
             raise BagError("not a rosbag file (it does not start with %r)" % str(MAGIC.strip(), "latin-1"))
         head = self._file.read(4096 + 8)
         header, _ = next(_records(head, 0, len(head)), (None, None))

@@ -53,7 +53,7 @@ class Decoder:
                 else:
                     types.update(typesys.get_types_from_msg(text, full_type(type_name)))
             except Exception as error:     # rosbags raises several kinds for a definition it cannot parse
-                raise RosbagsError("cannot parse the recording's definition of %s: %s" % (type_name, error))
+                raise RosbagsError("cannot parse the recording's definition of %s: %s" % (type_name, _one_line(error)))
         store = typesys.get_typestore(typesys.Stores.EMPTY)
         default = typesys.get_typestore(typesys.Stores.ROS2_HUMBLE if ros2 else typesys.Stores.ROS1_NOETIC)
         merged = dict(_fielddefs(default))
@@ -61,7 +61,7 @@ class Decoder:
         try:
             store.register(merged)
         except Exception as error:      # a definition rosbags' code generator refuses
-            raise RosbagsError("cannot use the recording's message definitions: %s" % error)
+            raise RosbagsError("cannot use the recording's message definitions: %s" % _one_line(error))
         self._fielddefs = _fielddefs(store)
         self._decode = store.deserialize_cdr if ros2 else store.deserialize_ros1
 
@@ -109,6 +109,48 @@ def definition_of(msgdef):
     return text, "idl" if "IDL" in str(getattr(msgdef, "format", "")) else "msg"
 
 
+def _one_line(error):
+    """An error's text on one line (YAML's and sqlite's messages run over several)."""
+    return " ".join(str(error).split())
+
+
+def _rosbags_version():
+    try:
+        from importlib.metadata import version
+        return tuple(int(part) for part in re.findall(r"\d+", version("rosbags"))[:2])
+    except Exception:           # no metadata for it: take it for the oldest
+        return (0, 0)
+
+
+def _check_metadata(path, metadata):
+    """RosbagsError, in one line, where metadata.yaml is not YAML or lacks the shape rosbags' reader takes for
+    granted (it raised TypeErrors, or took a file name given as text for a list of one-letter names)."""
+    import yaml
+    try:
+        with open(metadata, "rb") as stream:
+            document = yaml.safe_load(stream)
+    except (OSError, yaml.YAMLError, UnicodeDecodeError) as error:
+        raise RosbagsError("%s: cannot read the rosbag2 recording's metadata.yaml: %s" % (path, _one_line(error)))
+    info = document.get("rosbag2_bagfile_information") if isinstance(document, dict) else None
+    if not isinstance(info, dict):
+        raise RosbagsError("%s: metadata.yaml has no rosbag2_bagfile_information mapping: not a rosbag2 "
+                           "recording's" % path)
+
+    def refuse(what):
+        raise RosbagsError("%s: metadata.yaml: %s" % (path, what))
+    files = info.get("relative_file_paths")
+    if files is not None and not (isinstance(files, list) and all(isinstance(f, str) for f in files)):
+        refuse("relative_file_paths must be a list of file names, not %r" % (files,))
+    for entry in info.get("topics_with_message_count") or []:
+        topic = entry.get("topic_metadata") if isinstance(entry, dict) else None
+        name = topic.get("name") if isinstance(topic, dict) else None
+        count = entry.get("message_count") if isinstance(entry, dict) else None
+        if not isinstance(name, str):
+            refuse("a topic without a name (topics_with_message_count: %r)" % (entry,))
+        if count is not None and (isinstance(count, bool) or not isinstance(count, int) or count < 0):
+            refuse("topic %s: message_count must be a whole number, not %r" % (name, count))
+
+
 class Connection(NamedTuple):
     id: int
     topic: str
@@ -146,15 +188,16 @@ class Rosbag2Reader:
         if folder is None:
             raise RosbagsError("%s: not a rosbag2 recording (no metadata.yaml beside it)" % path)
         self.path = path
+        _check_metadata(path, os.path.join(folder, "metadata.yaml"))
         try:
             self._reader = Reader(Path(folder))
             self._reader.open()
         except Exception as error:      # rosbags' reader errors, sqlite3/mcap errors, missing files
             hint = ""
-            if "version" in str(error) and "not supported" in str(error):
+            if "version" in str(error) and "not supported" in str(error) and _rosbags_version() < (0, 10):
                 hint = (" (rosbags 0.9, the last release for Python 3.8, reads rosbag2 metadata up to version 8; "
                         "recordings of ROS 2 Jazzy and later need rosbags >= 0.10 on Python >= 3.10)")
-            raise RosbagsError("%s: cannot read the rosbag2 recording: %s%s" % (path, error, hint))
+            raise RosbagsError("%s: cannot read the rosbag2 recording: %s%s" % (path, _one_line(error), hint))
         self.connections = {}
         self._native = {}
         for conn in self._reader.connections:
@@ -196,6 +239,8 @@ class Rosbag2Reader:
         held, done = 0, 0
         try:
             for conn, stamp, raw in self._reader.messages(connections=wanted):
+                if not isinstance(raw, (bytes, bytearray, memoryview)):
+                    raw = b""            # text where the bytes belong (a damaged database): undecodable, counted
                 messages[conn.id].append((stamp * 1e-9, raw))
                 counts[conn.id] += 1
                 held += 1
@@ -205,11 +250,12 @@ class Rosbag2Reader:
                     messages = {c.id: [] for c in wanted}
                     held = 0
         except Exception as error:      # a corrupt database or mcap file
-            raise RosbagsError("%s: cannot read a message: %s" % (self.path, error))
+            raise RosbagsError("%s: cannot read a message: %s" % (self.path, _one_line(error)))
         # A damaged mcap file can end the reading early without an error: the metadata's counts tell.
         short = ["%s: %d of %d" % (conn.topic, counts[conn.id], conn.msgcount) for conn in wanted
                  if getattr(conn, "msgcount", 0) and counts[conn.id] < conn.msgcount]
         if short:
             raise RosbagsError("%s: the recording is damaged: fewer messages could be read than its metadata "
-                               "lists (%s)" % (self.path, ", ".join(short)))
+                               "lists (%s; or metadata.yaml and its storage files disagree on the topics)"
+                               % (self.path, ", ".join(short)))
         yield messages, done + 1
