@@ -509,9 +509,10 @@ def test_an_output_name_that_is_a_pipe_or_a_device_is_not_replaced(wall_bag, tmp
 
 
 def test_a_clock_that_stands_still_is_named_not_used(wall_bag, tmp_path):
-    """Scans whose header stamps are all one (a driver that never sets them) cannot be timed: refused by name.
-    Messages whose receive times are all one (a bag written by a script) keep their header stamps, not
-    mapped onto that clock (which put every scan at one time): the same cloud as the recording as it came."""
+    """Scans whose header stamps are all one (a clock stuck at some time) cannot be timed: refused by name (a stamp
+    of zero, never set, takes its message's receive time instead). Messages whose receive times are all one (a
+    bag written by a script) keep their header stamps, not mapped onto that clock (which put every scan at one
+    time): the same cloud as the recording as it came."""
     import rospy
     still_stamps, still_receive = tmp_path / "stamps.bag", tmp_path / "receive.bag"
     with rosbag.Bag(str(wall_bag)) as bag, rosbag.Bag(str(still_stamps), "w") as stamps, \
@@ -521,7 +522,7 @@ def test_a_clock_that_stands_still_is_named_not_used(wall_bag, tmp_path):
             first = first or t
             receive.write(topic, msg, first)
             if topic == "/scan":
-                msg.header.stamp = rospy.Time(0)
+                msg.header.stamp = rospy.Time(1234, 5)
             stamps.write(topic, msg, t)
     expect_error([still_stamps, "-o", tmp_path / "x.ply"], "the header stamps of /scan do not advance", tmp_path)
     expect_error([still_receive, "-o", tmp_path / "x.ply", "--stamps", "receive"],

@@ -85,3 +85,31 @@ def test_a_clock_that_stands_still_is_told_from_one_that_runs_off():
     assert still_clock(receive - 0.01, np.full(200, 100.0)) == "receive"    # one receive time for all
     assert still_clock(np.zeros(5), np.linspace(0, 0.5, 5)) is None         # too short to tell
     assert still_clock([np.nan, 1.0], [0.0, 2.0]) is None
+
+
+def test_a_few_stray_stamps_do_not_make_a_running_clock_look_still():
+    """The summary said "the receive times do not advance" of a topic whose every fifth stamp was never set, or
+    whose messages two clocks stamp: the clocks' typical steps decide, not their spans."""
+    from lidar_sweep.clocks import still_clock
+    receive = 100.0 + np.arange(200) * 0.1
+    stamps = receive - 0.01
+    stamps[::5] = 0.0
+    assert still_clock(stamps, receive) is None
+    two_clocks = receive - 0.01
+    two_clocks[::2] -= 18000.0
+    assert still_clock(two_clocks, receive) is None
+    stuck = np.zeros(200)
+    stuck[::7] = receive[::7]          # a stamp that stands still with a few set: still
+    assert still_clock(stuck, receive) == "stamps"
+
+
+def test_a_clock_map_that_leaves_messages_seconds_late_is_told():
+    """One offset and drift cannot follow a clock that jumps back 5 s halfway: misfits counts the messages the
+    map leaves more than DIFFERENT_CLOCK late (bag_to_cloud refuses the map), none on a steady clock."""
+    from lidar_sweep.clocks import lower_envelope, misfits
+    receive = 1000.0 + np.arange(400) * 0.02
+    steady = receive - 900.0 - 0.001
+    assert misfits(lower_envelope(steady, receive), steady, receive) == 0
+    jumped = steady.copy()
+    jumped[200:] -= 5.0
+    assert misfits(lower_envelope(jumped, receive), jumped, receive) > 0.01 * receive.size

@@ -490,3 +490,42 @@ def test_a_message_stored_as_text_in_a_rosbag2_database_is_counted_as_malformed(
     assert "malformed message: 9" in out      # of the 79 scans
     error = surface_error(load_scene("room"), read_cloud(str(cloud)).points)
     assert error["count"] > 25000 and error["rms"] < FLOOR_RMS, error
+
+
+def _restamp_scans(path, restamp):
+    """Rewrite a ROS 1 recording with each /scan's header stamp replaced by restamp(index, stamp seconds)."""
+    import rosbag
+    import rospy
+    moved = path + ".moved.bag"
+    with rosbag.Bag(path) as source, rosbag.Bag(moved, "w") as out:
+        index = 0
+        for topic, msg, t in source.read_messages():
+            if topic == "/scan":
+                msg.header.stamp = rospy.Time.from_sec(restamp(index, msg.header.stamp.to_sec()))
+                index += 1
+            out.write(topic, msg, t)
+    os.replace(moved, path)
+
+
+def test_a_device_clock_that_jumps_is_refused_not_mapped_into_a_wrong_cloud(tmp_path, capsys):
+    """Scans stamped by a boot clock that steps back 5 s halfway: one offset and drift cannot map it onto the
+    receive clock (it did, as a drift of percents, and the cloud was 145 mm off the room). Exit 2 naming it."""
+    path = recording_path(tmp_path, "ros1")
+    flags = write_rig_recording(path, "ros1", "servo", device_clock=(100.0, 0.0))
+    _restamp_scans(path, lambda index, stamp: stamp - 5.0 if index >= 40 else stamp)
+    status, _, err, _ = convert(tmp_path, path, flags, capsys)
+    assert status == 2 and "the header stamps of /scan cannot be mapped onto the receive clock" in err, err
+    assert "its clock jumps, or two clocks stamp the topic" in err
+
+
+def test_scans_stamped_zero_take_their_receive_times_in_every_format(tmp_path, capsys):
+    """A scan whose stamp was never set (zero) takes its receive time in ROS 1 recordings as in rosbag2 ones (ROS 1
+    put it in 1970: its beams found no angle), and a few of them do not make the summary claim that the receive
+    times stand still."""
+    path = recording_path(tmp_path, "ros1")
+    flags = write_rig_recording(path, "ros1", "servo")
+    _restamp_scans(path, lambda index, stamp: 0.0 if index % 5 == 0 else stamp)
+    status, out, err, cloud = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert "do not advance" not in out and "one clock" in out
+    assert "0 dropped" in out and rms_of(cloud) < FLOOR_RMS

@@ -744,6 +744,12 @@ class SweepRecording:
             samples.update(tf_samples)
         for role, (stamps, receive) in samples.items():
             self.clock_maps[role] = clocks.lower_envelope(stamps, receive)
+            late = clocks.misfits(self.clock_maps[role], stamps, receive)
+            if late > clocks.MISFIT_SHARE * stamps.size:
+                raise BagError("%s: the header stamps of %s cannot be mapped onto the receive clock: %d of its %d "
+                               "messages would arrive more than %g s after their stamps; its clock jumps, or two "
+                               "clocks stamp the topic (--stamps header keeps the stamps as recorded)" % (
+                                   self.path, self._role_name(role), late, stamps.size, clocks.DIFFERENT_CLOCK))
         drifts = ", ".join(sorted("%s drift %+.1f ppm" % (self._role_name(role), 1e6 * m.drift)
                                   for role, m in self.clock_maps.items()))
         self.clock_note = "%s; %s" % (reason, drifts)
@@ -873,7 +879,12 @@ class SweepRecording:
 
 def _decode_fast_angles(messages, type_name):
     times, values, receive, skipped = _decode_angles(messages, type_name)
-    return _Decoded(times, values, receive, np.full(times.size, ANGLE_TYPES[type_name][1]), skipped)
+    stamped = np.full(times.size, ANGLE_TYPES[type_name][1])
+    unset = stamped & (times == 0.0)
+    if unset.any():
+        # A stamp of zero was never set: the receive time stands in, as the rosbag2 decoders take it.
+        times, stamped = np.where(unset, receive, times), stamped & ~unset
+    return _Decoded(times, values, receive, stamped, skipped)
 
 
 # CDR (ROS 2) payloads of the angle types decoded straight: the value's format, after the 4-byte
@@ -1072,7 +1083,8 @@ def decode_scans(messages):
             continue
         frame = bytes(data[16:16 + frame_length])
         frames[frame] = frames.get(frame, 0) + 1
-        stamps.append(secs + 1e-9 * nsecs)
+        # A stamp of zero was never set: the receive time stands in (as the rosbag2 decoders take it).
+        stamps.append(secs + 1e-9 * nsecs if secs or nsecs else received)
         counts.append(count)
         rows.append((fields[0], fields[2], fields[3], fields[4]))
         ranges.append(scan_ranges)

@@ -80,6 +80,20 @@ def lower_envelope(stamps, receive_times, window=ENVELOPE_WINDOW):
     return ClockMap(knots, offsets)
 
 
+# Share of a topic's messages that may arrive later than DIFFERENT_CLOCK after their mapped stamps before the
+# map is refused: one offset and drift (the envelope) cannot follow a clock that jumps or a topic stamped by two
+# clocks, and a map that leaves many messages seconds late would place their beams seconds off.
+MISFIT_SHARE = 0.01
+
+
+def misfits(clock_map, stamps, receive_times):
+    """How many messages the map leaves received more than DIFFERENT_CLOCK after their mapped stamps."""
+    stamps = np.asarray(stamps, dtype=np.float64)
+    receive_times = np.asarray(receive_times, dtype=np.float64)
+    keep = np.isfinite(stamps) & np.isfinite(receive_times)
+    return int(np.count_nonzero(receive_times[keep] - clock_map(stamps[keep]) > DIFFERENT_CLOCK))
+
+
 class ReceiveClock:
     """lower_envelope for a stream (the live node): messages are added as they arrive and ``map`` uses the
     envelope of the last ``history`` seconds. The newest window's point is provisional (its smallest delay so far)
@@ -136,10 +150,13 @@ class ReceiveClock:
         return self.clock_map()(stamps)
 
 
-# A clock that spans less than this share of the other's over the same messages (the other spanning at least
-# STILL_SPAN) stands still: stamps all alike (a driver that never sets them), or receive times all alike (a
-# recording written by a script with one time for every message). It cannot time anything.
+# A clock whose typical step from message to message (the median) is less than this share of the other's, and
+# under STILL_STEP, over messages that span at least STILL_SPAN on the other, stands still: stamps all alike (a
+# driver that never sets them), or receive times all alike (a recording written by a script with one time for
+# every message). It cannot time anything. The median step, not the span: a few stray stamps (some zero, some
+# from another clock) must not make a running clock look still, nor the other one.
 STILL_SHARE = 1e-3
+STILL_STEP = 1e-3         # s
 STILL_SPAN = 1.0          # s
 
 
@@ -148,12 +165,14 @@ def still_clock(stamps, receive_times):
     stamps = np.asarray(stamps, dtype=np.float64)
     receive_times = np.asarray(receive_times, dtype=np.float64)
     keep = np.isfinite(stamps) & np.isfinite(receive_times)
-    if np.count_nonzero(keep) < 2:
+    if np.count_nonzero(keep) < 3:
         return None
-    stamp_span, receive_span = float(np.ptp(stamps[keep])), float(np.ptp(receive_times[keep]))
-    if receive_span >= STILL_SPAN and stamp_span < STILL_SHARE * receive_span:
+    stamp_step = float(np.median(np.abs(np.diff(stamps[keep]))))
+    receive_step = float(np.median(np.abs(np.diff(receive_times[keep]))))
+    runs = keep.sum() - 1
+    if receive_step * runs >= STILL_SPAN and stamp_step < min(STILL_SHARE * receive_step, STILL_STEP):
         return "stamps"
-    if stamp_span >= STILL_SPAN and receive_span < STILL_SHARE * stamp_span:
+    if stamp_step * runs >= STILL_SPAN and receive_step < min(STILL_SHARE * stamp_step, STILL_STEP):
         return "receive"
     return None
 
