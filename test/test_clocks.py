@@ -89,7 +89,7 @@ def test_a_clock_that_stands_still_is_told_from_one_that_runs_off():
 
 def test_a_few_stray_stamps_do_not_make_a_running_clock_look_still():
     """The summary said "the receive times do not advance" of a topic whose every fifth stamp was never set, or
-    whose messages two clocks stamp: the clocks' typical steps decide, not their spans."""
+    whose messages two clocks stamp: the middle half of each clock's values decides, not their whole spans."""
     from lidar_sweep.clocks import still_clock
     receive = 100.0 + np.arange(200) * 0.1
     stamps = receive - 0.01

@@ -150,14 +150,19 @@ class ReceiveClock:
         return self.clock_map()(stamps)
 
 
-# A clock whose typical step from message to message (the median) is less than this share of the other's, and
-# under STILL_STEP, over messages that span at least STILL_SPAN on the other, stands still: stamps all alike (a
-# driver that never sets them), or receive times all alike (a recording written by a script with one time for
-# every message). It cannot time anything. The median step, not the span: a few stray stamps (some zero, some
-# from another clock) must not make a running clock look still, nor the other one.
-STILL_SHARE = 1e-3
-STILL_STEP = 1e-3         # s
+# A clock whose central span (the middle half of its values: a few stray stamps, some zero, some from another
+# clock, count for nothing) is under this share of the other's, and under STILL_SPAN, over messages whose other
+# clock spans at least half of STILL_SPAN so, stands still: stamps all alike (a clock stuck at one time), or
+# receive times all alike (a recording written by a script with one time for every message). It cannot time
+# anything. (A real clock runs within a thousandth of another; a scan's stamp spread by its beam count's jitter
+# stays well inside the share.)
+STILL_SHARE = 1e-2
 STILL_SPAN = 1.0          # s
+
+
+def _central_span(values):
+    low, high = np.percentile(values, [25.0, 75.0])
+    return float(high - low)
 
 
 def still_clock(stamps, receive_times):
@@ -167,12 +172,10 @@ def still_clock(stamps, receive_times):
     keep = np.isfinite(stamps) & np.isfinite(receive_times)
     if np.count_nonzero(keep) < 3:
         return None
-    stamp_step = float(np.median(np.abs(np.diff(stamps[keep]))))
-    receive_step = float(np.median(np.abs(np.diff(receive_times[keep]))))
-    runs = keep.sum() - 1
-    if receive_step * runs >= STILL_SPAN and stamp_step < min(STILL_SHARE * receive_step, STILL_STEP):
+    stamp_span, receive_span = _central_span(stamps[keep]), _central_span(receive_times[keep])
+    if receive_span >= 0.5 * STILL_SPAN and stamp_span < min(STILL_SHARE * receive_span, STILL_SPAN):
         return "stamps"
-    if stamp_step * runs >= STILL_SPAN and receive_step < min(STILL_SHARE * stamp_step, STILL_STEP):
+    if stamp_span >= 0.5 * STILL_SPAN and receive_span < min(STILL_SHARE * stamp_span, STILL_SPAN):
         return "receive"
     return None
 
