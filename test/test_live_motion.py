@@ -269,3 +269,32 @@ def test_tf_none_misspelt_late_stopping_and_reset_live(roscore, sim_time, procs,
     # Every scan is dropped for want of a transform but those still held when the recording ended.
     held = int(last["scans waiting for angles"])
     assert int(last["scans used"]) == 0 and held < 30 and int(last[NO_POSE_SCANS]) + held == scans, last
+
+
+def test_a_time_jump_keeps_the_static_links_and_the_clouds_come_again(roscore, sim_time, procs, tmp_path):
+    """A moving recording played twice (time jumps back, as with rosbag play -l or a restarted simulator): the
+    node lets go of the old timeline's odometry but keeps /tf_static, which is latched and sent once (rosbag
+    play sends it just before the first angle shows the jump). It cleared the static link too, and published
+    no cloud after the jump; now the second loop gives the first one's clouds again."""
+    bag = tmp_path / "moving.bag"
+    duration = 12.0
+    scans = bagtools.write_wall_bag(str(bag), duration=duration, lag=LAG, scan_stamp="end",
+                                    extra=motion.motion_writer(duration, late=0.05))
+    nodes = {"fixed": {"fixed_frame": "odom"}}
+    recorder, recording = start_nodes(procs, tmp_path, nodes)
+    # Looping (-l), /tf_static is sent at the start of each loop, just before the angle that shows the jump: a
+    # second `rosbag play` would jump the clock (and clear the node) before it.
+    player = procs.start("player", ["rosbag", "play", "--clock", "-q", "-l", "--wait-for-subscribers", "-d", "2",
+                                    "-r", "2", str(bag), "__name:=player"])
+    wait_for_scans(procs, "/fixed/assembler", 2 * scans - 10, timeout=120)
+    procs.stop(player)
+    finish(procs, recorder, nodes, 2 * scans - 10)
+    clouds = clouds_of(recording, "fixed")
+    stamps = [c.stamp for c in clouds]
+    jumps = [i for i in range(1, len(stamps)) if stamps[i] < stamps[i - 1]]
+    assert jumps, (stamps, procs.describe())
+    first, second = clouds[:jumps[0]], clouds[jumps[0]:(jumps + [len(clouds)])[1]]
+    assert len(first) >= 2 and len(second) >= len(first) - 1, (stamps, procs.describe())
+    for a, b in zip(first, second):
+        assert a.stamp == pytest.approx(b.stamp, abs=1e-6) and a.size == b.size
+    assert int(diagnostics_values(recording, "/fixed/assembler")["time jumps"]) >= 1

@@ -360,3 +360,22 @@ def test_tf_samples_left_out_are_counted_and_named_where_a_frame_is_missing():
     assert "map -> odom 4 samples, odom -> base_footprint 1 sample, odom -> odom 10 samples" in described
     with pytest.raises(PoseError, match="map not in the recording's TF .* left out: map -> odom 4 samples"):
         store.chain("map", "base_footprint")
+
+
+def test_clearing_the_moving_links_keeps_the_static_ones():
+    """Time jumped back (a looping bag): the old timeline's odometry goes, the static links, sent once, stay, and
+    the new timeline's odometry alone gives poses again."""
+    store = TransformStore(keep=60.0)
+    for (parent, child), (p, r) in STATIC.items():
+        store.add(parent, child, [0.0], [p], [r], static=True)
+    times = T0 + np.arange(100) / RATE
+    xyz, q = odometry(times)
+    store.add("odom", "base_footprint", times, xyz, q)
+    assert store.lookup("odom", "sweep_base", times[10:20]).ok.all()
+    store.clear_moving()
+    assert sorted(store._samples) == sorted(STATIC)
+    with pytest.raises(PoseError, match="odom not in the TF received"):
+        store.lookup("odom", "sweep_base", times[10:20])
+    earlier = times - 50.0
+    store.add("odom", "base_footprint", earlier, xyz, q)
+    assert store.lookup("odom", "sweep_base", earlier[10:20]).ok.all()

@@ -69,6 +69,12 @@ def test_never_extrapolates_and_covers_up_to_the_newest_sample(moving):
     poses = hook.poses("sweep_base", times)
     assert poses.ok.tolist() == [False, True, True, True, False, False]
     assert np.all(poses.translations[~poses.ok] == 0.0)
+    # The last TF error is what this lookup lacked, in a live node's words, and gone once a lookup has all.
+    assert hook.last_error.startswith("no pose of sweep_base in odom at 3 of 6 beams' times: the TF received")
+    assert hook.poses("sweep_base", times[1:4]).ok.all() and hook.last_error is None
+    empty = LivePoses(TransformStore(keep=1.0), "odom")
+    assert not empty.poses("sweep_base", times).ok.any()
+    assert empty.last_error == "no transform from odom to sweep_base: no TF received (/tf, /tf_static)"
     # A chain of static links covers all time.
     assert LivePoses(hook.store, "base_footprint").covered_until("sweep_base") == math.inf
 

@@ -411,7 +411,8 @@ def _translate(track, lower, fraction, out):
 class TransformStore:
     """Every link of a TF tree, each a PoseTrack (moving, /tf) or one fixed pose (/tf_static). Samples are added
     in any order (a recording read once, or a live /tf subscription); the tracks are built on first use after
-    a change. ``keep`` (s, live): samples older than this behind each link's newest are let go.
+    a change. ``keep`` (s, live): samples older than this behind each link's newest are let go (and messages
+    speak of "the TF received", not of "the recording").
 
     ``track(target, source)`` composes a chain once over all its samples: at every sample time of any moving
     link on it (the knots), each link is interpolated and the chain composed exactly, as tf2 does; between
@@ -433,6 +434,16 @@ class TransformStore:
         self._chains = {}
         self._links = {}        # (target, source) -> chain(): the tree's shape changes far less than its samples
         self.left_out = {}      # link -> samples not kept: not finite, no rotation, or a frame to itself
+
+    def clear_moving(self):
+        """Let go of every moving link's samples; the static links (and what was left out) stay."""
+        for link in [link for link in self._samples if link not in self._static]:
+            del self._samples[link]
+            self._newest.pop(link, None)
+            self._tracks.pop(link, None)
+            self._changed.discard(link)
+        self._parent = {child: parent for parent, child in self._samples}
+        self._chains, self._links = {}, {}
 
     def add(self, parent, child, times, translations, rotations, static=False):
         """Samples of the transform parent → child (p_parent = R·p_child + t), quaternions x, y, z, w."""
@@ -509,12 +520,13 @@ class TransformStore:
     def _find_chain(self, target, source):
         frames = self.frames()
         if self.empty:
-            raise PoseError("no transform from %s to %s: the recording has no TF (/tf, /tf_static)"
-                            % (target, source))
+            raise PoseError("no transform from %s to %s: %s (/tf, /tf_static)"
+                            % (target, source, "the recording has no TF" if self.keep is None else "no TF received"))
         missing = [f for f in (target, source) if f not in frames]
         if missing:
-            raise PoseError("no transform from %s to %s: %s not in the recording's TF (frames: %s; links: %s)"
-                            % (target, source, " and ".join(missing), ", ".join(sorted(frames)), self.describe()))
+            raise PoseError("no transform from %s to %s: %s not in %s (frames: %s; links: %s)"
+                            % (target, source, " and ".join(missing), "the recording's TF" if self.keep is None else
+                               "the TF received", ", ".join(sorted(frames)), self.describe()))
         up, down = self._path_to_root(source), self._path_to_root(target)
         common = next((f for f in up if f in down), None)
         if common is None:

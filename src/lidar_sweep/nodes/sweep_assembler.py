@@ -453,8 +453,8 @@ class SweepAssemblerNode:
         return pose.inverse().apply(points), stamp
 
     def _clear_motion(self):
-        """Time jumped back: TF of the old timeline must not place scans of the new one."""
-        self.poses.clear()
+        """Time jumped back: TF of the old timeline must not place scans of the new one (its static links stay)."""
+        self.poses.clear_moving()
         self.posed_at_process = -math.inf
 
     def _motion_status(self, level, message, now):

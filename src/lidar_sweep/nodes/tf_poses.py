@@ -82,10 +82,16 @@ class LivePoses(FixedFramePoses):
         times = np.asarray(times, dtype=np.float64).reshape(-1)
         self.lookups += 1
         try:
-            return self.store.lookup(self.fixed_frame, frame, times)
+            poses = self.store.lookup(self.fixed_frame, frame, times)
         except PoseError as error:
             self._last_error = str(error)
             return _no_poses(times.size)
+        # What the last lookup lacked, not what one at start-up lacked before TF came.
+        missing = int(poses.ok.size - np.count_nonzero(poses.ok))
+        self._last_error = None if not missing else (
+            "no pose of %s in %s at %d of %d beams' times: the TF received does not cover them (late, stopped, "
+            "a hole in it or an odometry reset)" % (frame, self.fixed_frame, missing, poses.ok.size))
+        return poses
 
     def add_message(self, data, static):
         """One serialised tf2_msgs/TFMessage for the store."""
@@ -116,9 +122,13 @@ class LivePoses(FixedFramePoses):
                     self._store.add(parent, child, times, translations, rotations, static=static)
                     self._transforms += times.size
 
-    def clear(self):
-        self._pending = []
-        self._store.clear()
+    def clear_moving(self):
+        """Time jumped back: the moving links' samples (waiting ones too) belong to the old timeline and go; the
+        static links stay, as tf2's static cache keeps them: /tf_static is latched and sent once, so clearing
+        it left the node without its static links, and without clouds, for good."""
+        self._pending = [(data, static) for data, static in self._pending if static]
+        self._store.clear_moving()
+        self._last_error = None
 
 
 def _refuse_own_publisher(topic):
