@@ -219,6 +219,11 @@ def test_reorder_window_max_pass_time_and_hold_time(roscore, sim_time, procs, tm
     ("_max_pass_time:=0.5", "~max_pass_time must be at least 1"),
     ("_mount:=sideways", "mount must be one of"),
     ("_servo_lag:=fast", "servo_lag"),
+    # 20 million bins took 1.25 GB and stalled the node; a fraction was cut off; "maybe" was taken for true.
+    ("_obstacle_bins:=2000000000", "~obstacle_bins must be in [1, 36000]"),
+    ("_obstacle_bins:=2.5", "~obstacle_bins must be a whole number"),
+    ("_publish_tf:=maybe", "~publish_tf must be true or false, not 'maybe'"),
+    ("_laser_frame:=sweep_base", "~laser_frame must differ from frame_id (sweep_base)"),
 ])
 def test_bad_parameters_are_refused_by_name(roscore, tmp_path, param, message):
     # A node name of its own per case: private parameters stay on the master after a node ends.

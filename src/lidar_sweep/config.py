@@ -76,6 +76,14 @@ def frame_name(name, value, empty=False):
     return value.lstrip("/")
 
 
+def flag(name, value):
+    """``value`` as a bool, checked: true or false (a node parameter ``_publish_tf:=maybe`` arrives as text,
+    which bool() took for true); ConfigError names ``name``."""
+    if not isinstance(value, bool):
+        raise ConfigError("%s must be true or false, not %r" % (name, value))
+    return value
+
+
 def bearing_windows(name, windows):
     """``windows`` as a list of [from_deg, to_deg] pairs, each bound within ±720°: the one check of a bearing-
     window setting (keep_bearings, the LD19 driver's crop windows), as filters.in_bearing_windows reads them

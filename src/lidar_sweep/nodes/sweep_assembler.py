@@ -13,7 +13,7 @@ into the node's namespace) and, for the node only:
 
   ~rolling_window (s, 0 = off)   publish the points of the last this many seconds on sweep/cloud_live
   ~live_rate (Hz, 5)             how often the rolling cloud (and the obstacle scan from it) is published
-  ~obstacle_bins (720)           beams of sweep/obstacle_scan over the full circle (0.5°: a coarser bin puts
+  ~obstacle_bins (720)           beams of sweep/obstacle_scan over the full circle, 1 to 36000 (0.5°: a coarser bin puts
                                  a far obstacle off by its width, 26 mm at 3 m for 1°)
   ~obstacle_empty ("nan")        range of a bearing without a point in the band: nan (unknown) or inf (free)
   ~publish_tf (true)             broadcast sweep base -> laser frame from the servo angle
@@ -79,6 +79,7 @@ from lidar_sweep.rosmsg import batch_from_scan, cloud_to_msg, obstacle_scan_to_m
 TIMING_WINDOW = 200
 TRIM_PERIOD = 10.0    # s between returns of freed memory to the system
 NO_TF_WARN_SECONDS = 5.0    # s (wall) the diagnostics stay WARN after beams were last dropped for want of TF
+OBSTACLE_BINS_MAX = 36000
 
 
 def read_config(get, has):
@@ -92,15 +93,16 @@ def read_config(get, has):
 
 class NodeParams:
     def __init__(self, get):
-        def number(name, default, low=-math.inf):
-            return configuration.finite_number("~" + name, get("~" + name, default), low)
+        def number(name, default, low=-math.inf, high=math.inf, integer=False):
+            return configuration.finite_number("~" + name, get("~" + name, default), low, high, integer=integer)
         self.rolling_window = number("rolling_window", 0.0, 0.0)
         self.live_rate = number("live_rate", 5.0, 0.01)
-        self.obstacle_bins = int(number("obstacle_bins", 720, 1))
+        # Up to 0.01° bins: finer than any 2D LiDAR's beams (20 million bins took 1.25 GB and stalled the node).
+        self.obstacle_bins = number("obstacle_bins", 720, 1, OBSTACLE_BINS_MAX, integer=True)
         self.obstacle_empty = str(get("~obstacle_empty", "nan"))
         if self.obstacle_empty not in ("nan", "inf"):
             raise configuration.ConfigError("~obstacle_empty must be nan or inf, not %r" % (self.obstacle_empty,))
-        self.publish_tf = bool(get("~publish_tf", True))
+        self.publish_tf = configuration.flag("~publish_tf", get("~publish_tf", True))
         self.laser_frame = configuration.frame_name("~laser_frame", get("~laser_frame", "laser"))
         self.tf_period = number("tf_period", 0.1, 0.0)
         self.reorder_window = number("reorder_window", 0.0, 0.0)
@@ -588,6 +590,9 @@ def main(argv=None):
     try:
         config = read_config(asked.get, asked.has)
         params = NodeParams(asked.get)
+        if params.laser_frame == config["frame_id"]:
+            raise configuration.ConfigError("~laser_frame must differ from frame_id (%s): the node broadcasts the "
+                                            "transform between them" % config["frame_id"])
     except configuration.ConfigError as error:
         rospy.logfatal("sweep_assembler: %s" % error)
         sys.stderr.write("sweep_assembler: error: %s\n" % error)

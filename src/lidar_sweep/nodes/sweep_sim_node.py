@@ -23,6 +23,7 @@ import rospy
 import tf2_ros
 from sensor_msgs.msg import LaserScan
 
+from lidar_sweep import config as configuration
 from lidar_sweep import sim_options
 from lidar_sweep.msg import ServoAngle
 from lidar_sweep.nodes.params import AskedParams
@@ -61,7 +62,8 @@ def read_params(args, asked):
     """(options, wait for subscribers) from the flags and the private parameters, read through ``asked`` (an
     AskedParams); a private parameter that is none of the simulator's (a typo) is warned of by name."""
     options = settings(args, asked.get)
-    wait = bool(args.wait_for_subscribers or asked.get("~wait_for_subscribers", False))
+    wait = args.wait_for_subscribers or configuration.flag("~wait_for_subscribers",
+                                                           asked.get("~wait_for_subscribers", False))
     asked.warn_unread("sweep_sim")
     return options, wait
 
