@@ -109,6 +109,20 @@ def test_offline_summary_counts_implausible_angles(tmp_path):
     assert result.returncode == 0, result.stdout
     line = next(line for line in result.stdout.splitlines() if "angle samples" in line)
     assert "3 dropped as implausible" in line, line
+    # Every sample refused (a recording in degrees read as radians): the error says so, where it named only the
+    # scans without an angle around them.
+    result = subprocess.run([PY, str(REPO / "scripts" / "bag_to_cloud"), str(path), "-o", str(tmp_path / "x.ply"),
+                             "--config", str(_config(tmp_path, angle_limit=1e-9))],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
+    assert result.returncode == 2 and "no point could be made" in result.stderr, result.stderr
+    assert "angle samples dropped as implausible (angle outside the plausible range (angle_limit)" in result.stderr
+
+
+def _config(folder, **keys):
+    import yaml
+    path = folder / "config.yaml"
+    path.write_text(yaml.safe_dump(keys))
+    return path
 
 
 def test_angle_filter_drops_out_of_range_and_too_fast_samples_and_follows_a_real_jump():

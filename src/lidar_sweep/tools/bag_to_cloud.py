@@ -347,15 +347,16 @@ def scan_frame_lines(frames, topic):
                 "%s: %d" % (frame or "''", count) for frame, count in named))]
 
 
-def implausible_angles(assembler):
+def implausible_angles(assembler, of=None):
     """'; N dropped as implausible (reason: n, ...)' for the angle samples the plausibility filter refused (a
-    recording in degrees read as radians shows here), else ''."""
+    recording in degrees read as radians shows here), else ''; ``of``: the samples there were, named too (for the
+    error where no scan found an angle: all of them refused is the reason)."""
     dropped = assembler.angle_filter.dropped
     total = sum(dropped.values())
     if not total:
         return ""
-    return "; %d dropped as implausible (%s; see angle_limit, max_servo_speed, --angle-units)" % (
-        total, format_reasons(dropped, exclude=()))
+    return "; %s dropped as implausible (%s; see angle_limit, max_servo_speed, --angle-units)" % (
+        "%d of the %d angle samples" % (total, of) if of else "%d" % total, format_reasons(dropped, exclude=()))
 
 
 def recording_lines(recording, angle_times, max_gap):
@@ -408,8 +409,9 @@ def no_points_reason(args, assembler, angle_count, recording=None):
                 args.bag, args.angle_topic, recording.unjointed, "joint %s" % args.angle_joint if args.angle_joint
                 else "value")
         return "%s: no servo angle message on %s, so no scan can be placed" % (args.bag, args.angle_topic)
-    return "%s: no point could be made: all %d scans were dropped (%s)" % (
-        args.bag, scans["read"], format_reasons(scans, exclude=("read", "used")))
+    return "%s: no point could be made: all %d scans were dropped (%s)%s" % (
+        args.bag, scans["read"], format_reasons(scans, exclude=("read", "used")),
+        implausible_angles(assembler, of=angle_count))
 
 
 def format_reasons(counts, exclude):
