@@ -529,3 +529,14 @@ def test_scans_stamped_zero_take_their_receive_times_in_every_format(tmp_path, c
     assert status == 0, err
     assert "do not advance" not in out and "one clock" in out
     assert "0 dropped" in out and rms_of(cloud) < FLOOR_RMS
+
+
+def test_a_tf_angle_about_another_axis_than_the_servo_axis_is_refused(tmp_path, capsys):
+    """The servo's TF turns about z; read about x (a servo_axis that is not the joint's), its turn about x never
+    moves: the angle stood still and the cloud was 225 mm off the room, without a word. Now refused by name."""
+    path = recording_path(tmp_path, "ros1")
+    flags = write_rig_recording(path, "ros1", "tf")
+    status, _, err, _ = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    status, _, err, _ = convert(tmp_path, path, flags, capsys, servo_axis=[1.0, 0.0, 0.0])
+    assert status == 2 and "about other axes than the servo axis [1.0, 0.0, 0.0]" in err, err

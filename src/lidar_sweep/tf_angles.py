@@ -130,4 +130,26 @@ def servo_angles_from_tf(store, frames, axis):
     if track.size == 0:
         raise TfError("--angle-from-tf: the moving transforms between %s and %s never overlap in time"
                       % (parent, child))
+    off_axis = off_axis_turn(track.rotations, axis)
+    if off_axis > OFF_AXIS_LIMIT:
+        raise TfError("--angle-from-tf: %s -> %s turns by up to %.0f° about other axes than the servo axis %s "
+                      "(the angle is its turn about that axis alone): set servo_axis to the joint's axis"
+                      % (parent, child, np.degrees(off_axis), np.round(axis, 3).tolist()))
     return track.times.copy(), np.unwrap(msgpath.quaternion_angles(track.rotations, axis))
+
+
+# A TF angle's turns about other axes than the servo axis beyond this are not a slightly tilted joint but the wrong
+# axis (a joint about x read about z gave an angle that never moved, and a cloud 225 mm off, without a word).
+OFF_AXIS_LIMIT = np.radians(10.0)
+
+
+def off_axis_turn(rotations, axis):
+    """The largest turn (rad) of the rotations (N×4, x y z w) from the first one, in the parent frame, about axes
+    other than ``axis``: the swing of q_i·q_0⁻¹ in a swing-twist split about the axis (0 for a servo)."""
+    from lidar_sweep.poses import quaternion_conjugate, quaternion_multiply
+    u = np.asarray(axis, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    relative = quaternion_multiply(rotations, quaternion_conjugate(rotations[0]))
+    # The twist's share of the rotation: its scalar part's size, sqrt(w² + (v·u)²), is the swing's cos(θ/2).
+    twist = np.sqrt(relative[:, 3] ** 2 + (relative[:, :3] @ u) ** 2)
+    return float(2.0 * np.arccos(np.minimum(twist, 1.0)).max())
