@@ -540,3 +540,26 @@ def test_a_tf_angle_about_another_axis_than_the_servo_axis_is_refused(tmp_path, 
     assert status == 0, err
     status, _, err, _ = convert(tmp_path, path, flags, capsys, servo_axis=[1.0, 0.0, 0.0])
     assert status == 2 and "about other axes than the servo axis [1.0, 0.0, 0.0]" in err, err
+
+
+def test_tf_angle_samples_left_out_are_counted_in_the_summary(tmp_path, capsys):
+    """TF samples of the angle's chain that are not finite are left out and the summary says how many (the angle
+    samples were fewer without a word)."""
+    import math
+
+    import rosbag
+    path = recording_path(tmp_path, "ros1")
+    flags = write_rig_recording(path, "ros1", "tf")
+    moved, seen, spoilt = path + ".spoilt.bag", 0, 0
+    with rosbag.Bag(path) as source, rosbag.Bag(moved, "w") as out:
+        for topic, msg, t in source.read_messages():
+            if topic == "/tf" and msg.transforms:
+                seen += 1
+                if seen % 10 == 3:
+                    msg.transforms[0].transform.rotation.x = math.nan
+                    spoilt += 1
+            out.write(topic, msg, t)
+    os.replace(moved, path)
+    status, out, err, _ = convert(tmp_path, path, flags, capsys)
+    assert status == 0, err
+    assert "  %d TF samples of the angle's transforms left out (not finite, or no rotation)" % spoilt in out, out

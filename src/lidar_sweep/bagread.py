@@ -498,6 +498,7 @@ class SweepRecording:
         self.increments_filled = 0     # scans whose time_increment was 0
         self.increments_from = set()   # "scan_time" / "the measured scan period"
         self.unjointed = 0             # JointState messages without the servo's joint
+        self.tf_angle_left_out = 0     # TF samples of the TF angle's chain left out (not finite, no rotation)
         self._recent_stamps = np.zeros(0)
         self._tf_samples = None        # --angle-from-tf: tf_angles.read_samples, read once
 
@@ -670,6 +671,7 @@ class SweepRecording:
         from lidar_sweep import tf_angles
         time_maps = {role[1]: clock_map for role, clock_map in self.clock_maps.items() if role[0] == "tf"}
         store = tf_angles.store_of(self._tf_link_samples(), time_maps)
+        self.tf_angle_left_out = sum(store.left_out.values())
         try:
             return tf_angles.servo_angles_from_tf(store, self.angle_from_tf, self.servo_axis)
         except tf_angles.TfError as error:
@@ -792,11 +794,11 @@ class SweepRecording:
             return
         from lidar_sweep import reader_process
         counts = yield from reader_process.iterate(self._chunks, self._reading_counts)
-        self.unjointed, self.increments_filled, self.increments_from = counts
+        self.unjointed, self.increments_filled, self.increments_from, self.tf_angle_left_out = counts
 
     def _reading_counts(self):
         """What a reading of the chunks counts, for the summary (handed back from the child process)."""
-        return self.unjointed, self.increments_filled, self.increments_from
+        return self.unjointed, self.increments_filled, self.increments_from, self.tf_angle_left_out
 
     def _chunks(self):
         self.unjointed = 0          # counted by this reading, not by the clock pass before it

@@ -375,7 +375,11 @@ def recording_lines(recording, angle_times, max_gap):
             ", ".join("%.3f s at %.1f s" % (gaps[i], times[i] - times[0]) for i in widest),
             "; %d wider than max_angle_gap %.3g s (beams there are dropped)" % (over, max_gap) if over else ""))
     if recording.unjointed:
-        lines.append("  %d angle messages without the servo's joint (skipped)" % recording.unjointed)
+        lines.append("  %d angle messages without a usable position of the servo's joint (skipped: the joint "
+                     "missing, too few positions, or one not finite)" % recording.unjointed)
+    if recording.tf_angle_left_out:
+        lines.append("  %d TF samples of the angle's transforms left out (not finite, or no rotation)"
+                     % recording.tf_angle_left_out)
     if recording.increments_filled:
         lines.append("  time_increment 0 in %d scans: beams timed from %s" % (
             recording.increments_filled, " and ".join(sorted(recording.increments_from))))
