@@ -276,3 +276,14 @@ def test_fuzzed_messages_raise_nothing_publish_nothing_non_finite_and_good_data_
     assert len(chain.clouds) >= before + 2
     x = np.concatenate([c.points[:, 0] for c in chain.clouds[before:]])
     assert np.abs(x - bagtools.WALL_X).max() < 0.05
+
+
+def test_a_time_increment_that_contradicts_scan_time_is_dropped():
+    """Beams timed over more than 1.5 scan_time (a time_increment ten times too large put them a second apart):
+    dropped and counted; less than scan_time (a 270° scanner, cropped beams) and scan_time 0 are fine."""
+    problem = plausibility.scan_problem
+    assert problem(455, 0.0, 0.0138, 0.1 / 454 * 10, 0.1) == plausibility.BEAMS_OUTLAST_SCAN
+    assert problem(455, 0.0, 0.0138, -0.1 / 454 * 10, 0.1) == plausibility.BEAMS_OUTLAST_SCAN
+    assert problem(455, 0.0, 0.0138, 0.1 / 454, 0.1) is None
+    assert problem(1081, -2.35, 0.0044, 0.025 / 1440, 0.025) is None       # urg_node: 270° of a turn
+    assert problem(455, 0.0, 0.0138, 0.1 / 454, 0.0) is None

@@ -21,6 +21,10 @@ BAD_ANGLE_MIN = "angle_min not finite or absurd"
 BAD_ANGLE_INCREMENT = "angle_increment not finite or absurd"
 BAD_TIME_INCREMENT = "time_increment not finite or absurd"
 BAD_SCAN_TIME = "scan_time not finite or absurd"
+BEAMS_OUTLAST_SCAN = "beams timed over longer than scan_time (time_increment contradicts it)"
+# A scan's beams, timed by time_increment, may span less than its scan_time (a scanner of 270°, cropped beams)
+# but not this much more: a time_increment ten times too large put the beams a second apart, 10 cm off.
+OUTLAST_FACTOR = 1.5
 
 # Reasons a servo angle sample is dropped.
 ANGLE_NOT_FINITE = "angle or stamp not finite"
@@ -43,6 +47,8 @@ def scan_problem(count, angle_min, angle_increment, time_increment, scan_time):
         return BAD_TIME_INCREMENT
     if not 0.0 <= scan_time <= MAX_SCAN_SECONDS:
         return BAD_SCAN_TIME
+    if scan_time > 0.0 and abs(time_increment) * span > OUTLAST_FACTOR * scan_time:
+        return BEAMS_OUTLAST_SCAN
     return None
 
 
@@ -66,6 +72,8 @@ def scan_problems(batch):
                                     & ((batch.angle_increment != 0.0) | (span == 0)))),
             (BAD_TIME_INCREMENT, ~(np.abs(batch.time_increment) * span <= MAX_SCAN_SECONDS)),
             (BAD_SCAN_TIME, ~((batch.scan_time >= 0.0) & (batch.scan_time <= MAX_SCAN_SECONDS))),
+            (BEAMS_OUTLAST_SCAN, (batch.scan_time > 0.0)
+             & (np.abs(batch.time_increment) * span > OUTLAST_FACTOR * batch.scan_time)),
         )
     problems = np.full(batch.size, None, dtype=object)
     for reason, bad in reversed(checks):
