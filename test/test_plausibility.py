@@ -287,3 +287,17 @@ def test_a_time_increment_that_contradicts_scan_time_is_dropped():
     assert problem(455, 0.0, 0.0138, 0.1 / 454, 0.1) is None
     assert problem(1081, -2.35, 0.0044, 0.025 / 1440, 0.025) is None       # urg_node: 270° of a turn
     assert problem(455, 0.0, 0.0138, 0.1 / 454, 0.0) is None
+
+
+def test_a_bad_first_angle_is_not_the_one_the_others_are_judged_by():
+    """The first sample of a recording has nothing before it: a spike there (+170°) made the good samples after
+    it wait to be believed (4 dropped as too fast, a false reversal). Where the two after it agree with each
+    other and not with it, it is the one dropped."""
+    times = 100.0 + np.arange(10) * 0.02
+    angles = np.radians(np.r_[170.0, np.linspace(0.0, 5.4, 9)])
+    angle_filter = plausibility.AngleFilter(limit=math.pi, max_speed=20.0)
+    assert angle_filter.keep(times, angles).tolist() == [False] + [True] * 9
+    assert angle_filter.dropped == {plausibility.ANGLE_TOO_FAST: 1}
+    # A good first sample is kept, and a spike after it dropped as before.
+    angles = np.radians(np.r_[0.0, 170.0, np.linspace(1.2, 5.4, 8)])
+    assert plausibility.AngleFilter().keep(times, angles).tolist() == [True, False] + [True] * 8

@@ -137,6 +137,13 @@ class AngleFilter:
         if not candidates.size:
             return in_range
         t, a = times[candidates], angles[candidates]
+        if (self._last is None and t.size >= 3 and not self._agree(t[0], a[0], t[1], a[1])
+                and self._agree(t[1], a[1], t[2], a[2])):
+            # The very first sample has nothing before it to be checked by: where it disagrees with the two after
+            # it, which agree, it is the odd one (taken, it made the good samples after it wait to be believed).
+            self.count(ANGLE_TOO_FAST)
+            in_range[candidates[0]] = False
+            candidates, t, a = candidates[1:], t[1:], a[1:]
         # Fast path: every sample agrees with the one before it (the first with the last accepted one).
         prev_t = np.concatenate([[self._last[0] if self._last else t[0]], t[:-1]])
         prev_a = np.concatenate([[self._last[1] if self._last else a[0]], a[:-1]])
