@@ -58,3 +58,19 @@ def test_keep_bearings_wrap_through_zero_as_the_drivers_crop_windows_do():
         configuration.validate({"keep_bearings": [[0, 800]]})
     with pytest.raises(ConfigError, match="keep_bearings entries must be"):
         configuration.validate({"keep_bearings": [[0, 10, 20]]})
+
+
+def test_a_simulated_recordings_truth_file_gives_its_rig(tmp_path):
+    """rec.truth.yaml, which sweep_sim writes beside a recording, was refused as a --config file (unknown keys:
+    bag, ...) although the README has bag_to_cloud read its config: section: it is that section."""
+    import yaml
+    truth = tmp_path / "rec.truth.yaml"
+    truth.write_text(yaml.safe_dump({"generator": "sweep_sim", "bag": "rec.bag", "seed": 3,
+                                     "config": {"mount": "parallel", "servo_lag": 0.05}}))
+    loaded = configuration.load_yaml(str(truth))
+    assert loaded == {"mount": "parallel", "servo_lag": 0.05}
+    assert configuration.validate(loaded)["mount"] == "parallel"
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump({"bag": "rec.bag", "config": {"mount": "parallel"}}))
+    with pytest.raises(ConfigError, match="unknown configuration keys: bag, config"):
+        configuration.validate(configuration.load_yaml(str(other)))

@@ -188,4 +188,6 @@ def load_yaml(path):
         return {}
     if not isinstance(data, dict):
         raise ConfigError("config %s must hold a mapping of keys, not %s" % (path, type(data).__name__))
+    if data.get("generator") == "sweep_sim" and isinstance(data.get("config"), dict):
+        return data["config"]     # a simulated recording's truth file: its rig is its config: section
     return data
