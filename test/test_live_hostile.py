@@ -182,6 +182,25 @@ def test_unstamped_publisher_wild_stamps_and_absurd_fields_stop_no_cloud(roscore
                for m in summaries), summaries
     log = procs.log([p for p in procs.procs if p.name == "assembler"][0])
     assert "Traceback" not in log and "bad callback" not in log and "servo stopped" not in log, log[-3000:]
+    # ... and the log warns of it, throttled (it was in the diagnostics alone).
+    warned = [line for line in log.splitlines() if "dropped since the last warning" in line]
+    assert warned and "stamp: stamp zero or not finite" in log and len(warned) <= 4, warned
+
+
+def test_an_angle_topic_of_another_type_is_named(roscore, procs, tmp_path):
+    """Scans come and no angle ever does because servo/angle is a JointState (remapped): rospy drops the
+    connection and the node said nothing; it now names the type it found."""
+    ns = "/othertype"
+    node, recorder, recording = start_assembler(procs, tmp_path, ns, "othertype")
+    procs.start("joints", ["rostopic", "pub", "-r", "10", "%s/servo/angle" % ns, "sensor_msgs/JointState",
+                           "{name: [tilt], position: [0.1]}"])
+    # The simulator's scans, its angles sent elsewhere.
+    sim = procs.start("sim", sim_argv("sweep_sim", ns, "--speed", str(SPEED), "--duration", "14",
+                                      "servo/angle:=/elsewhere"))
+    assert sim.wait(80) == 0, procs.describe()
+    procs.stop(recorder)
+    log = procs.log([p for p in procs.procs if p.name == "assembler"][0])
+    assert "%s/servo/angle is published as sensor_msgs/JointState, not lidar_sweep/ServoAngle" % ns in log, log[-3000:]
 
 
 FUZZ = st.lists(st.one_of(SCAN, ANGLE), min_size=5, max_size=60)

@@ -70,6 +70,7 @@ from lidar_sweep.live import (
     RollingWindow,
 )
 from lidar_sweep.msg import ServoAngle
+from lidar_sweep.nodes.logs import Throttle
 from lidar_sweep.nodes.params import AskedParams
 from lidar_sweep.nodes.tf_poses import make_tf_poses
 from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
@@ -80,6 +81,8 @@ TIMING_WINDOW = 200
 TRIM_PERIOD = 10.0    # s between returns of freed memory to the system
 NO_TF_WARN_SECONDS = 5.0    # s (wall) the diagnostics stay WARN after beams were last dropped for want of TF
 OBSTACLE_BINS_MAX = 36000
+ANGLE_TOPIC_CHECK = 10.0    # s (wall) between looks at the angle topic's type while scans come and no angle does
+DROP_LOG_PERIOD = 10.0      # s (wall) between warnings of dropped input
 
 
 def read_config(get, has):
@@ -147,6 +150,9 @@ class SweepAssemblerNode:
         self.time_jumps = 0
         self.node_drops = {}         # scans dropped before the assembler, by reason
         self._implausible_seen = {}  # drop counts at the last diagnostics report
+        self._drops_logged = {}      # what was dropped, by reason, at the last warning of it
+        self.drop_log = Throttle(burst=1, rate=1.0 / DROP_LOG_PERIOD)
+        self.next_angle_check = time.monotonic() + ANGLE_TOPIC_CHECK
         self.last_pass = None        # (index, start, end, points) of the newest published pass
         self.last_pass_cloud = None
         self.last_live_publish = -math.inf
@@ -512,6 +518,7 @@ class SweepAssemblerNode:
             if recent and level == DiagnosticStatus.OK:
                 level = DiagnosticStatus.WARN
                 message = "%s; dropping implausible input (%s)" % (message, max(recent, key=recent.get))
+            self._log_drops(implausible, dropped)
             if self.poses is not None:
                 level, message = self._motion_status(level, message, now)
             stat.summary(level, message)
@@ -550,6 +557,35 @@ class SweepAssemblerNode:
                     stat.add(name + " max", "%.3f" % (1000.0 * float(np.max(values))))
         return stat
 
+    def _log_drops(self, implausible, dropped):
+        """A throttled warning of what was dropped since the last one (the diagnostics count it all), from the
+        totals: implausible input by reason, and scans dropped by reason."""
+        totals = dict(implausible)
+        totals.update(("scans: " + reason, count) for reason, count in dropped.items())
+        grown = {reason: count - self._drops_logged.get(reason, 0) for reason, count in totals.items()
+                 if count > self._drops_logged.get(reason, 0)}
+        if grown and self.drop_log.let_through("") is not None:
+            self._drops_logged = totals
+            self.rospy.logwarn("sweep_assembler: dropped since the last warning: %s (the diagnostics count them)"
+                               % "; ".join("%d %s" % (count, reason) for reason, count in sorted(grown.items())))
+
+    def _check_angle_topic(self):
+        """Scans come and no angle ever did: name the angle topic's type where it is published as another one
+        (a JointState remapped onto servo/angle: rospy drops the connection and says nothing here)."""
+        topic = self.angle_sub.resolved_name
+        try:
+            types = dict(self.rospy.get_published_topics())
+        except Exception:       # the master gone (shutdown): nothing to tell
+            return
+        published = types.get(topic)
+        if published and published != ServoAngle._type:
+            self.rospy.logwarn("sweep_assembler: %s is published as %s, not %s: the node takes its servo angles "
+                               "as lidar_sweep/ServoAngle only (bag_to_cloud reads the other angle sources from "
+                               "recordings)" % (topic, published, ServoAngle._type))
+        elif not published:
+            self.rospy.logwarn("sweep_assembler: scans come but nobody publishes %s (lidar_sweep/ServoAngle)"
+                               % topic)
+
     def spin(self):
         """Publish diagnostics on a wall-clock period until shutdown (sim time may stop or jump)."""
         period = self.params.diagnostic_period
@@ -562,6 +598,9 @@ class SweepAssemblerNode:
             if self.tf_pending:
                 with self.lock:         # the servo stopped sending: what is pending goes out anyway
                     self._send_tf(now)
+            if self.angle_rate.count == 0 and self.scan_rate.count and now >= self.next_angle_check:
+                self.next_angle_check = now + ANGLE_TOPIC_CHECK
+                self._check_angle_topic()
             if now >= next_time:
                 try:
                     self.updater.force_update()
