@@ -291,3 +291,27 @@ def test_the_live_simulator_names_private_parameters_it_does_not_have():
                                 AskedParams(parameter_server("/sim", server, said)))
     assert options["speed"] == 20.0 and options["scene"] == "room" and wait
     assert said == ["sweep_sim: private parameter ~sped set but not one of this node's: ignored (a typo?)"]
+
+
+def test_a_change_to_the_static_tf_is_warned_of_once():
+    """A /tf_static pose re-sent otherwise (or a frame re-parented) holds from when it came, so the clouds before
+    and after it differ: the node warns of each change once (its diagnostics' TF line names it too)."""
+    from types import SimpleNamespace
+
+    from lidar_sweep.nodes.sweep_assembler import SweepAssemblerNode
+    from lidar_sweep.poses import TransformStore
+    store = TransformStore(keep=60.0)
+    said = []
+    node = SimpleNamespace(poses=SimpleNamespace(store=store), static_changes_warned=0,
+                           rospy=SimpleNamespace(logwarn=said.append))
+    identity = [(0.0, 0.0, 0.0, 1.0)]
+    store.add("base_link", "sweep_base", [0.0], [(0.1, 0.0, 0.3)], identity, static=True)
+    SweepAssemblerNode._warn_static_changes(node)
+    store.add("base_link", "sweep_base", [1.0], [(0.1, 0.0, 0.3)], identity, static=True)    # latched, re-sent
+    SweepAssemblerNode._warn_static_changes(node)
+    assert said == []
+    store.add("base_link", "sweep_base", [2.0], [(0.15, 0.0, 0.3)], identity, static=True)
+    SweepAssemblerNode._warn_static_changes(node)
+    SweepAssemblerNode._warn_static_changes(node)
+    assert len(said) == 1 and "the static TF changed while running" in said[0] and \
+        "base_link -> sweep_base 1 time (the last pose holds from when it came)" in said[0], said

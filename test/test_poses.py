@@ -379,3 +379,18 @@ def test_clearing_the_moving_links_keeps_the_static_ones():
     earlier = times - 50.0
     store.add("odom", "base_footprint", earlier, xyz, q)
     assert store.lookup("odom", "sweep_base", earlier[10:20]).ok.all()
+
+
+def test_a_static_link_that_changes_or_a_frame_given_another_parent_is_said():
+    """tf2 lets the last /tf_static pose hold (offline at every time, live from when it came): a change, or a
+    frame re-parented, is named in the store's description (bag_to_cloud's summary, the node's warning)."""
+    store = TransformStore()
+    store.add("base_link", "sweep_base", [0.0, 1.0], [(0.1, 0.0, 0.3)] * 2, [(0.0, 0.0, 0.0, 1.0)] * 2, static=True)
+    assert not store.static_changes and "changed" not in store.describe()       # re-sent as it was
+    store.add("base_link", "sweep_base", [5.0], [(0.15, 0.0, 0.3)], [(0.0, 0.0, 0.0, 1.0)], static=True)
+    store.add("base_footprint", "sweep_base", [6.0], [(0.0, 0.0, 0.3)], [(0.0, 0.0, 0.0, 1.0)], static=True)
+    assert store.static_changes == {("base_link", "sweep_base"): 1}
+    text = store.describe()
+    assert "static links changed after they were first sent: base_link -> sweep_base 1 time (the last pose holds " \
+           "at every time)" in text, text
+    assert "frames given another parent: sweep_base (base_link -> base_footprint)" in text, text

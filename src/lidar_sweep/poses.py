@@ -434,6 +434,12 @@ class TransformStore:
         self._chains = {}
         self._links = {}        # (target, source) -> chain(): the tree's shape changes far less than its samples
         self.left_out = {}      # link -> samples not kept: not finite, no rotation, or a frame to itself
+        # What changed in the static part of the tree after it was first sent: {link: times its pose changed},
+        # {child: [(old parent, new parent)]}. tf2 lets the last one hold at every time (a recording's whole TF
+        # read first: for every beam; live: from when it comes), so these are said, not hidden.
+        self.static_changes = {}
+        self.reparented = {}
+        self._static_pose = {}
 
     def clear_moving(self):
         """Let go of every moving link's samples; the static links (and what was left out) stay."""
@@ -458,8 +464,19 @@ class TransformStore:
         if not times.size:
             return
         if self._parent.get(child) != parent or link not in self._samples or (static and link not in self._static):
+            old = self._parent.get(child)
+            if old is not None and old != parent and (static or (old, child) in self._static):
+                self.reparented.setdefault(child, []).append((old, parent))
             self._parent[child] = parent
             self._links = {}
+        if static:
+            before = self._static_pose.get(link)
+            changes = sum(not _same_pose((translations[k - 1], rotations[k - 1]), (translations[k], rotations[k]))
+                          for k in range(1, min(times.size, MAX_STATIC_COMPARED)))
+            changes += before is not None and not _same_pose(before, (translations[0], rotations[0]))
+            if changes:
+                self.static_changes[link] = self.static_changes.get(link, 0) + int(changes)
+            self._static_pose[link] = (translations[-1], rotations[-1])
         self._samples.setdefault(link, _LinkSamples()).add(times, translations, rotations)
         if static:
             self._static.add(link)
@@ -500,6 +517,15 @@ class TransformStore:
             text += "; left out: %s" % ", ".join("%s -> %s %d sample%s" % (p, c, n, "s" if n > 1 else "")
                                                  for (p, c), n in sorted(self.left_out.items()))
             text += " (not finite, no rotation, or a frame to itself)"
+        if self.static_changes:
+            text += "; static links changed after they were first sent: %s (the last pose holds%s)" % (
+                ", ".join("%s -> %s %d time%s" % (p, c, n, "s" if n > 1 else "")
+                          for (p, c), n in sorted(self.static_changes.items())),
+                " at every time" if self.keep is None else " from when it came")
+        if self.reparented:
+            text += "; frames given another parent: %s" % ", ".join(
+                "%s (%s)" % (child, ", then ".join("%s -> %s" % pair for pair in pairs))
+                for child, pairs in sorted(self.reparented.items()))
         return text
 
     def _path_to_root(self, frame):
@@ -621,6 +647,15 @@ class TransformStore:
         up_links, down_links = self.chain(target, source)
         moving = [self._newest[link] for link in up_links + down_links if link not in self._static]
         return min(moving) if moving else math.inf
+
+
+# Samples of one static link compared one by one in one add (a recording's re-sent /tf_static: a few).
+MAX_STATIC_COMPARED = 1000
+
+
+def _same_pose(a, b):
+    """Two (translation, quaternion) poses within 0.1 mm and about 0.01° of each other (a re-sent static link)."""
+    return bool(np.abs(a[0] - b[0]).max() <= 1e-4 and abs(float(np.dot(a[1], b[1]))) >= 1.0 - 1e-8)
 
 
 class _LinkSamples:

@@ -405,6 +405,7 @@ class SweepAssemblerNode:
         self.last_transform_drop = -math.inf  # monotonic time they last grew
         self.posed_at_process = -math.inf    # TF coverage at the last process()
         self.obstacle_scans_without_tf = 0
+        self.static_changes_warned = 0       # changes to the static TF warned of
         if not self.fixed_frame:
             return {}
         # The cache outlasts a pass: a pass held open up to max_pass_time may still need its first poses.
@@ -465,6 +466,15 @@ class SweepAssemblerNode:
         self.poses.clear_moving()
         self.posed_at_process = -math.inf
 
+    def _warn_static_changes(self):
+        """Warn once of each change to the static part of the TF tree (a /tf_static pose re-sent otherwise, a
+        frame given another parent): the new one holds from when it came, so the clouds before and after differ."""
+        store = self.poses.store
+        changes = sum(store.static_changes.values()) + sum(len(pairs) for pairs in store.reparented.values())
+        if changes > self.static_changes_warned:
+            self.static_changes_warned = changes
+            self.rospy.logwarn("sweep_assembler: the static TF changed while running: %s" % store.describe())
+
     def _motion_status(self, level, message, now):
         if level == DiagnosticStatus.OK and now - self.last_transform_drop < NO_TF_WARN_SECONDS:
             return DiagnosticStatus.WARN, "no transform from %s to %s: %d beams dropped" % (
@@ -521,6 +531,7 @@ class SweepAssemblerNode:
             self._log_drops(implausible, dropped)
             if self.poses is not None:
                 level, message = self._motion_status(level, message, now)
+                self._warn_static_changes()
             stat.summary(level, message)
             stat.add("scan rate (Hz)", "%.2f" % scan_hz)
             stat.add("angle rate (Hz)", "%.2f" % angle_hz)
