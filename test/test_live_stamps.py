@@ -74,6 +74,8 @@ def test_auto_maps_a_device_clock_onto_the_receive_clock_live(device_clock_run):
     assert 1000 * error["rms"] < 12.0, error
     diagnostics = diagnostics_values(recording, "/auto/assembler")
     assert "mapped onto the receive clock (~stamps auto; different clocks" in diagnostics["stamps"], diagnostics
+    # The decision to map is no time jump (the stamp check took the mapped stamps for one, and cleared the state).
+    assert int(diagnostics["time jumps"]) == 0, diagnostics
 
 
 def test_header_stamps_from_another_clock_meet_no_angle(device_clock_run):
@@ -105,3 +107,38 @@ def test_as_close_to_the_scene_as_offline(device_clock_run, tmp_path):
     offline_rms = surface_error(scene, np.concatenate([c.points for c in offline[1:-1]]))["rms"]
     live_rms = surface_error(scene, np.concatenate([c.points for c in live[1:]]))["rms"]
     assert abs(live_rms - offline_rms) < 0.0015, (live_rms, offline_rms)
+
+
+def test_angles_on_another_clock_are_no_time_jump(roscore, tmp_path):
+    """ServoAngles stamped two hours behind, scans on the receive clock: the node maps the angles once ~stamps
+    auto has seen both clocks. The stamp check took the mapped angles for a new timeline, believed a time jump
+    and cleared the state (the first pass lost, 39 scans without an angle); now it starts its timeline afresh."""
+    import rigbags
+    bag = tmp_path / "angles.bag"
+    write_rig_recording(bag, "ros1", "servo", duration=10.0, angle_clock=(rigbags.DEFAULT_T0 - 7200.0, 0.0))
+    procs = Processes(tmp_path)
+    master = rosgraph.Master("/lidar_sweep_live_test")
+    try:
+        recording = tmp_path / "recorded.bag"
+        recorder = procs.start("record", record_argv(recording, ["/diagnostics", "/sweep/cloud"], "recorder_angles"))
+        wait_for(subscribed("/sweep/cloud", "/recorder_angles"), 30, "the recorder", procs=procs)
+        master.setParam("/use_sim_time", True)
+        procs.start("assembler", assembler_argv("assembler", "/", scan_stamp="end",
+                                                servo_lag=TRUTH_CONFIG["servo_lag"]))
+        wait_for(subscribed("/servo/angle", "/assembler"), 30, "the assembler", procs=procs)
+        player = procs.start("player", ["rosbag", "play", "--clock", "--hz", "1000", "-q", "--wait-for-subscribers",
+                                        "-d", "2", str(bag), "__name:=player"])
+        assert player.wait(120) == 0, procs.describe()
+        import rosbag
+        with rosbag.Bag(str(bag)) as played:
+            scans = played.get_message_count("/scan")
+        wait_for_scans(procs, "/assembler", scans)
+        procs.stop(recorder)
+        diagnostics = diagnostics_values(recording, "/assembler")
+        assert "mapped onto the receive clock" in diagnostics["stamps"], diagnostics
+        assert int(diagnostics["time jumps"]) == 0, diagnostics
+        assert int(diagnostics["scans dropped"]) <= 5 and read_recording(recording, "/sweep/cloud"), diagnostics
+    finally:
+        procs.close()
+        if master.hasParam("/use_sim_time"):
+            master.deleteParam("/use_sim_time")

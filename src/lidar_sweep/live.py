@@ -165,6 +165,7 @@ class Admission(NamedTuple):
 STAMP_ZERO = "stamp zero or not finite"
 STAMP_FAR_FROM_CLOCK = "stamp far from the clock"
 STAMP_FAR_FROM_OTHERS = "stamp far from the others"
+STAMP_BEFORE_MAPPING = "stamped before the clocks were known (~stamps auto)"
 
 
 class JumpDetector:
@@ -207,6 +208,14 @@ class JumpDetector:
         self._held = []              # (topic, stamp, item, wall) not (yet) on the timeline
         self._last_accept = wall
         self._followed_clock = False
+
+    def rebase(self, wall):
+        """The stamps change meaning (``~stamps auto`` decided to map them onto the receive clock): start the
+        timeline afresh from the next messages, without counting a jump; the messages held so far carry the
+        old stamps and are dropped (counted)."""
+        if self._held:
+            self._drop(STAMP_BEFORE_MAPPING, len(self._held))
+        self._restart(wall)
 
     @property
     def held(self):

@@ -183,7 +183,7 @@ class SweepAssemblerNode:
             now = time.monotonic()
             self.angle_rate.tick(now)
             if self.stamps.active:
-                stamp = self.stamps.map("servo/angle", stamp, self.rospy.get_time())
+                stamp = self._mapped("servo/angle", stamp, now)
             self._admit("servo/angle", stamp, (stamp, angle), now)
 
     def on_scan(self, msg):
@@ -193,12 +193,22 @@ class SweepAssemblerNode:
             self.scan_rate.tick(now)
             stamp = msg.header.stamp.to_sec()
             if self.stamps.active:
-                mapped = self.stamps.map("scan", stamp, self.rospy.get_time(), self._latest_after_stamp(msg))
+                mapped = self._mapped("scan", stamp, now, self._latest_after_stamp(msg))
                 if mapped != stamp:
                     msg.header.stamp, stamp = to_ros_time(mapped), mapped
             published = self._admit("scan", stamp, msg, now)
             elapsed = time.perf_counter() - started - published
             _keep(self.scan_seconds, elapsed)
+
+    def _mapped(self, topic, stamp, now, latest=0.0):
+        """``stamp`` as ~stamps has it; where auto has just decided to map onto the receive clock, the stamp check
+        starts its timeline afresh: the mapped stamps are not a time jump (it cleared the state, costing the
+        first pass)."""
+        undecided = self.stamps.mapping is None
+        mapped = self.stamps.map(topic, stamp, self.rospy.get_time(), latest)
+        if undecided and self.stamps.mapping:
+            self.jumps.rebase(now)
+        return mapped
 
     def _latest_after_stamp(self, msg):
         """How long after its stamp a scan's latest beam was measured (the envelope of ~stamps receive must see
