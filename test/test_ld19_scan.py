@@ -167,18 +167,20 @@ def test_fixed_bins_resample_to_exactly_n():
             theta, rng = truth.theta[rev_beams], truth.ranges[rev_beams]
             # Packet angles are 0.01 deg: a beam within 0.02 deg of a bin edge may land in either bin.
             sensor_bin = bins - 1 - np.arange(bins)
-            for j, b in enumerate(sensor_bin):
-                lo, hi = b * step, (b + 1) * step
-                core = rng[(theta >= lo + 0.02) & (theta < hi - 0.02)]
-                near = rng[(theta >= lo - 0.02) & (theta < hi + 0.02)]
-                got = scan.ranges[j]
-                if np.isnan(got):
-                    assert not np.any(core >= 0)
-                elif got == 0:
-                    assert not np.any(core > 0) and np.any(near == 0)
-                else:
-                    assert np.nanmin(np.abs(near - got)) <= RANGE_TOL         # one of its beams' ranges
-                    assert not np.any(core[core > 0] < got - RANGE_TOL)     # and the nearest of them
+            # The truth's ranges hold NaN (no return), compared on purpose: NumPy 1.17 warns of it.
+            with np.errstate(invalid="ignore"):
+                for j, b in enumerate(sensor_bin):
+                    lo, hi = b * step, (b + 1) * step
+                    core = rng[(theta >= lo + 0.02) & (theta < hi - 0.02)]
+                    near = rng[(theta >= lo - 0.02) & (theta < hi + 0.02)]
+                    got = scan.ranges[j]
+                    if np.isnan(got):
+                        assert not np.any(core >= 0)
+                    elif got == 0:
+                        assert not np.any(core > 0) and np.any(near == 0)
+                    else:
+                        assert np.nanmin(np.abs(near - got)) <= RANGE_TOL         # one of its beams' ranges
+                        assert not np.any(core[core > 0] < got - RANGE_TOL)     # and the nearest of them
             # A bin's time is when the sensor pointed at its centre.
             sweep_time = np.interp(bin_theta, theta, truth.times[rev_beams])
             inside = (bin_theta > theta.min()) & (bin_theta < theta.max())
