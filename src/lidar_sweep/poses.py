@@ -199,6 +199,7 @@ class PoseTrack:
         self.static = bool(static)
         self.times, self.translations, self.rotations = times, translations, rotations
         self._rotation_rows = self._rotation_rows32 = None
+        self.height = None
         if times.size > 1:
             dt = np.diff(times)
             first, last = rotations[:-1], rotations[1:]
@@ -217,7 +218,11 @@ class PoseTrack:
             if self.planar:
                 yaw = 2.0 * np.arctan2(rotations[:, 2], rotations[:, 3])
                 turn = np.remainder(np.diff(yaw) + math.pi, 2.0 * math.pi) - math.pi
-                self._planar_rows = np.vstack([self._translation_rows, yaw[:-1], turn])
+                # At one height throughout (a ground robot: every z step exactly 0) the height is one number,
+                # and a beam's gather takes six rows (x, y, their steps, yaw, turn), not eight.
+                self.height = float(translations[0, 2]) if not steps[:, 2].any() else None
+                xy = [0, 1, 3, 4] if self.height is not None else slice(None)
+                self._planar_rows = np.vstack([self._translation_rows[xy], yaw[:-1], turn])
             distance = np.sqrt(np.einsum("ij,ij->i", steps, steps))
             # The segments no robot can cover (a jump) or a hole: no pose inside them.
             self.jumps = (distance > MAX_LINEAR_SPEED * dt) | (2.0 * theta > MAX_ANGULAR_SPEED * dt) | (dt > MAX_TF_GAP)
@@ -382,13 +387,14 @@ def _move_yawed(track, lower, fraction, rows):
     """Move the points ``rows`` (3 rows, in place) by the planar track's interpolated yaw and position (float64):
     its rows gathered in one take (position, step, yaw, turn), x and y turned with one temporary."""
     pose = track._planar_rows.take(lower, axis=1)
-    yaw = pose[7]
+    axes = 3 if track.height is None else 2       # the position's rows: x, y (and z where the height changes)
+    yaw = pose[2 * axes + 1]
     yaw *= fraction
-    yaw += pose[6]
+    yaw += pose[2 * axes]
     cos_yaw, sin_yaw = np.cos(yaw), np.sin(yaw)
-    position = pose[3:6]
+    position = pose[axes:2 * axes]
     position *= fraction
-    position += pose[0:3]
+    position += pose[0:axes]
     x, y = rows[0], rows[1]
     turned_y = np.multiply(sin_yaw, y)
     y *= cos_yaw
@@ -396,7 +402,9 @@ def _move_yawed(track, lower, fraction, rows):
     y += sin_yaw
     x *= cos_yaw
     x -= turned_y
-    rows += position
+    rows[0:axes] += position
+    if track.height is not None:
+        rows[2] += track.height
 
 
 def _translate(track, lower, fraction, out):
