@@ -271,11 +271,13 @@ def test_a_track_turning_about_z_alone_is_moved_by_its_yaw_and_any_tilt_by_quate
     xyz = np.stack([np.cos(times), np.sin(times), 0.1 * times], axis=1)
     points = np.random.default_rng(8).uniform(-8, 8, (5000, 3))
     queries = np.sort(np.random.default_rng(9).uniform(T0 - 0.1, T0 + 4.0, 5000))
-    for tilt, planar in ((0.0, True), (1e-12, True), (1e-6, False)):
+    level = xyz.copy()
+    level[:, 2] = 0.07                       # a ground robot's one height: the gather takes six rows, not eight
+    for tilt, planar, positions in ((0.0, True, xyz), (1e-12, True, xyz), (1e-6, False, xyz), (0.0, True, level)):
         q = yaw_quaternion(yaw)
         q[:, 0] = tilt
-        track = PoseTrack(times, xyz, q / np.linalg.norm(q, axis=1)[:, None])
-        assert track.planar == planar
+        track = PoseTrack(times, positions, q / np.linalg.norm(q, axis=1)[:, None])
+        assert track.planar == planar and (track.height == 0.07) == (positions is level)
         poses = track.at(queries)
         assert 0 < poses.ok.sum() < queries.size
         np.testing.assert_allclose(poses.apply(points), float64_apply(poses, points), rtol=0,
