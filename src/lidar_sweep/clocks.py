@@ -151,11 +151,10 @@ class ReceiveClock:
 
 
 # A clock whose central span (the middle half of its values: a few stray stamps, some zero, some from another
-# clock, count for nothing) is under this share of the other's, and under STILL_SPAN, over messages whose other
-# clock spans at least half of STILL_SPAN so, stands still: stamps all alike (a clock stuck at one time), or
-# receive times all alike (a recording written by a script with one time for every message). It cannot time
-# anything. (A real clock runs within a thousandth of another; a scan's stamp spread by its beam count's jitter
-# stays well inside the share.)
+# clock, count for nothing) is under this share of the other clock's and under STILL_SPAN, where the other's is at
+# least half of STILL_SPAN, stands still: stamps all alike (a clock stuck at one time), or receive times all alike
+# (a recording written by a script with one time for every message). It cannot time anything. (A real clock runs
+# within a thousandth of another; the jitter a beam count gives a stuck scan stamp stays well inside the share.)
 STILL_SHARE = 1e-2
 STILL_SPAN = 1.0          # s
 

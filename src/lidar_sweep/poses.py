@@ -662,7 +662,7 @@ MAX_STATIC_COMPARED = 1000
 
 
 def _same_pose(a, b):
-    """Two (translation, quaternion) poses within 0.1 mm and about 0.01° of each other (a re-sent static link)."""
+    """Two (translation, quaternion) poses within 0.1 mm and 0.02° of each other (a re-sent static link)."""
     return bool(np.abs(a[0] - b[0]).max() <= 1e-4 and abs(float(np.dot(a[1], b[1]))) >= 1.0 - 1e-8)
 
 
