@@ -153,5 +153,6 @@ def strictly_inside(times, starts, ends):
         return np.zeros(np.shape(times), dtype=bool)
     last_before = np.searchsorted(starts, times, side="left") - 1     # the last interval starting before
     inside = last_before >= 0
-    inside &= times < ends[np.maximum(last_before, 0)]
+    with np.errstate(invalid="ignore"):      # a NaN time is inside none (NumPy 1.17 warned of the comparison)
+        inside &= times < ends[np.maximum(last_before, 0)]
     return inside
