@@ -194,9 +194,7 @@ class Ld19Node:
     def _complain(self, key, text, log):
         """Log a device problem once, then at most every COMPLAINT_PERIOD s while it lasts (with the count of
         those held back)."""
-        text = self._complaints.setdefault(key, Throttle(burst=1, rate=1.0 / COMPLAINT_PERIOD)).let_through(text)
-        if text:
-            log(text)
+        self._complaints.setdefault(key, Throttle(burst=1, rate=1.0 / COMPLAINT_PERIOD)).log(log, text)
 
     # -- diagnostics --------------------------------------------------------------------------------------------
     def _diagnose(self, stat):

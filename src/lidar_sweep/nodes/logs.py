@@ -12,17 +12,30 @@ class Throttle:
         self.clock = time.monotonic if clock is None else clock
         self.tokens, self.last, self.held = float(burst), self.clock(), 0
 
-    def let_through(self, text):
-        """``text`` (with the count held back since the last one let through) or None to hold it back."""
+    def allow(self):
+        """Whether a message may go now (one not allowed is counted as held back)."""
         now = self.clock()
         self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
         self.last = now
         if self.tokens < 1.0:
             self.held += 1
-            return None
+            return False
         self.tokens -= 1.0
+        return True
+
+    def let_through(self, text):
+        """``text`` (with the count held back since the last one let through) or None to hold it back."""
+        if not self.allow():
+            return None
         held, self.held = self.held, 0
         return text + (" (%d more like it not logged)" % held if held else "")
+
+    def log(self, logger, text):
+        """``logger(text)`` where let_through lets it go; whether it did."""
+        text = self.let_through(text)
+        if text is not None:
+            logger(text)
+        return text is not None
 
 
 def printable(text):

@@ -157,25 +157,18 @@ class ServoBridge:
                 last_frame = time.monotonic()
                 got_any = True
                 if isinstance(frame, LogLine):
-                    text = self.throttles["firmware"].let_through("servo firmware: %s" % printable(frame.text))
-                    if text:
-                        self.log[frame.level](text)
+                    self.throttles["firmware"].log(self.log[frame.level], "servo firmware: %s" % printable(frame.text))
                     continue
                 restarts = stamper.restarts
                 stamped = stamper.stamp(frame)
                 if stamped is None:
-                    text = self.throttles["stalled"].let_through(
-                        "servo_bridge: the device clock does not advance: %d frames not published"
-                        % stamper.stalled)
-                    if text:
-                        self.log["warn"](text)
+                    self.throttles["stalled"].log(self.log["warn"], "servo_bridge: the device clock does not "
+                                                  "advance: %d frames not published" % stamper.stalled)
                     continue
                 stamp, angle = stamped
                 if stamper.restarts != restarts:
-                    text = self.throttles["restart"].let_through("servo_bridge: device clock restarted; clock "
-                                                                 "estimate reset")
-                    if text:
-                        self.log["warn"](text)
+                    self.throttles["restart"].log(self.log["warn"], "servo_bridge: device clock restarted; "
+                                                  "clock estimate reset")
                     if self.p["sweep_command"]:
                         self.command(self.p["sweep_command"])
                 self.publish(stamp, angle)

@@ -585,7 +585,7 @@ class SweepAssemblerNode:
         totals.update(("scans: " + reason, count) for reason, count in dropped.items())
         grown = {reason: count - self._drops_logged.get(reason, 0) for reason, count in totals.items()
                  if count > self._drops_logged.get(reason, 0)}
-        if grown and self.drop_log.let_through("") is not None:
+        if grown and self.drop_log.allow():
             self._drops_logged = totals
             self.rospy.logwarn("sweep_assembler: dropped since the last warning: %s (the diagnostics count them)"
                                % "; ".join("%d %s" % (count, reason) for reason, count in sorted(grown.items())))

@@ -132,6 +132,10 @@ def read_recording(args, config):
 BEAM_ORDER_MARGIN = 1.1
 
 
+# Where no pass runs opposite another over the same surfaces, there is nothing to measure the lag's effect by.
+CONSISTENCY_NOT_MEASURED = "not measured (no points of opposite passes to compare)"
+
+
 def _seed(text):
     """--seed: a whole number that both NumPy's and Open3D's generators take (Open3D's is a C int)."""
     try:
@@ -208,7 +212,7 @@ def yaml_text(result, config, overrides, args, recording):
         lines.append("# warning: %s" % warning)
     lines.append("# forward/backward consistency %s; %s" % (
         "%.2f -> %.2f mm RMS" % (1e3 * result.before.consistency_rms, 1e3 * result.after.consistency_rms)
-        if result.after.consistency_count else "not measured (no points of opposite passes to compare)",
+        if result.after.consistency_count else CONSISTENCY_NOT_MEASURED,
         "large-plane RMS %.2f -> %.2f mm" % (1e3 * result.before.planarity_rms, 1e3 * result.after.planarity_rms)
         if result.after.plane_count else "no large plane found"))
     calibrated = result.config
@@ -246,7 +250,7 @@ def report_lines(result, recording, elapsed):
                                                          1e3 * a.consistency_rms, 1e3 * b.consistency_median,
                                                          1e3 * a.consistency_median))
     else:
-        lines.append("  forward/backward consistency: not measured (no points of opposite passes to compare)")
+        lines.append("  forward/backward consistency: %s" % CONSISTENCY_NOT_MEASURED)
     if a.plane_count:
         lines.append("  planarity (RMS to the %d large planes, %d points): %.2f mm before, %.2f mm after" % (
             a.plane_count, a.planarity_count, 1e3 * b.planarity_rms, 1e3 * a.planarity_rms))
