@@ -104,8 +104,9 @@ def test_a_few_stray_stamps_do_not_make_a_running_clock_look_still():
 
 
 def test_a_clock_map_that_leaves_messages_seconds_late_is_told():
-    """One offset and drift cannot follow a clock that jumps back 5 s halfway: misfits counts the messages the
-    map leaves more than DIFFERENT_CLOCK late (bag_to_cloud refuses the map), none on a steady clock."""
+    """One offset and drift cannot follow a clock that jumps back 5 s halfway, nor two clocks on one topic: misfits
+    counts the messages the map leaves more than DIFFERENT_CLOCK late (bag_to_cloud refuses the map), none on a
+    steady clock."""
     from lidar_sweep.clocks import lower_envelope, misfits
     receive = 1000.0 + np.arange(400) * 0.02
     steady = receive - 900.0 - 0.001
@@ -113,3 +114,6 @@ def test_a_clock_map_that_leaves_messages_seconds_late_is_told():
     jumped = steady.copy()
     jumped[200:] -= 5.0
     assert misfits(lower_envelope(jumped, receive), jumped, receive) > 0.01 * receive.size
+    two_clocks = steady.copy()
+    two_clocks[::2] -= 9000.0           # two publishers on one topic, their clocks 2.5 h apart
+    assert misfits(lower_envelope(two_clocks, receive), two_clocks, receive) > 0.01 * receive.size
