@@ -9,6 +9,7 @@ import pytest
 import rosbag
 import rosgraph
 
+from lidar_sweep.live import ARRIVAL_GRACE
 from lidar_sweep.rosmsg import msg_to_cloud
 
 import bagtools
@@ -175,7 +176,8 @@ def test_reorder_window_max_pass_time_and_hold_time(roscore, sim_time, procs, tm
         "patient": {"scan_stamp": "end", "reorder_window": 0.4, "max_pass_time": 4.5, "hold_time": 0.5},
         "strict": {"scan_stamp": "end", "hold_time": 3.0},        # reorder 0, max_pass_time 120
     }
-    recording = run_nodes(procs, tmp_path, bag, "/lq", nodes, scans, rate=4.0)
+    rate = 4.0
+    recording = run_nodes(procs, tmp_path, bag, "/lq", nodes, scans, rate=rate)
     patient, strict = clouds(recording, "/lq/patient/cloud"), clouds(recording, "/lq/strict/cloud")
 
     # The passes [0, 2] and [2, 6] s: with the reorder window they hold every beam of their scans, late ones
@@ -205,11 +207,13 @@ def test_reorder_window_max_pass_time_and_hold_time(roscore, sim_time, procs, tm
 
     # hold_time: scans that cannot be projected yet (no angles after 22 s; and while the servo stands the
     # reversal detector cannot settle where the dwell ends) wait at most hold_time s of newer scans: about
-    # 5 scans for 0.5 s, 30 for 3 s (plus those since the last processing, up to process_period).
+    # 5 scans for 0.5 s, 30 for 3 s, plus those since the last processing (up to process_period, 2 s) and
+    # those that came in the last ARRIVAL_GRACE s of wall time (rate times as many s of data).
     waiting = {name: int(statuses(recording, "/lq/" + name)[-1][1]["scans waiting for angles"])
                for name in nodes}
-    assert 3 <= waiting["patient"] <= 12, waiting
-    assert 27 <= waiting["strict"] <= 55, waiting
+    grace = int(round(10 * ARRIVAL_GRACE * rate))
+    assert 3 <= waiting["patient"] <= 12 + grace, waiting
+    assert 27 <= waiting["strict"] <= 55 + grace, waiting
 
 
 @pytest.mark.parametrize("param, message", [

@@ -1,7 +1,11 @@
 """The sweep_assembler node fed by the real `rosbag play --clock`: the same points as bag_to_cloud; angles out of
 order, angles missing for a while and time jumping backwards (the bag played again)."""
 import math
+import os
+import signal
 import subprocess
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -95,27 +99,27 @@ def sorted_points(cloud):
     return cloud.times[order], cloud.points[order]
 
 
-def test_replayed_bag_gives_the_same_points_as_bag_to_cloud(roscore, sim_time, procs, tmp_path):
-    bag = tmp_path / "box.bag"
-    scans = bagtools.write_wall_bag(str(bag), duration=18.0, lag=LAG, scan_stamp="end", scene="box")
+def bag_to_cloud_passes(bag, tmp_path):
+    """The passes bag_to_cloud makes of ``bag`` (with the node's settings), as clouds."""
     offline = tmp_path / "offline.bag"
     result = subprocess.run([PY, str(REPO / "scripts" / "bag_to_cloud"), str(bag), "-o", str(tmp_path / "all.ply"),
                              "--bag-out", str(offline), "--scan-stamp", "end", "--servo-lag", str(LAG), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    expected = [msg_to_cloud(msg) for _, msg in read_recording(offline, "/sweep/cloud")]
+    return [msg_to_cloud(msg) for _, msg in read_recording(offline, "/sweep/cloud")]
 
-    node, recorder, recording = start_pipeline(procs, tmp_path, "/replay", "replay")
-    assert play(procs, bag, "/replay", "player") == 0, procs.describe()
-    finish(procs, recorder, node, scans)
+
+def assert_same_as_offline(procs, recording, node, expected):
+    """The node's passes are bag_to_cloud's, point for point, and on the off-centre box's walls; its
+    diagnostics count nothing dropped."""
     live = clouds_of(recording, "/replay")
-
+    diagnostics = diagnostics_values(recording, node)
     # Every pass but the last, which only the end of the input closes (offline that is the end of the bag).
     assert len(expected) >= 4
     assert [c.stamp for c in live] == pytest.approx([c.stamp for c in expected[:-1]], abs=1e-6), (
         "live passes differ from bag_to_cloud's\n" + procs.describe())
     for got, want in zip(live, expected):
-        assert got.size == want.size
+        assert got.size == want.size, (diagnostics, procs.describe())
         got_t, got_p = sorted_points(got)
         want_t, want_p = sorted_points(want)
         np.testing.assert_allclose(got_t, want_t, atol=2e-6)     # float32 t after the stamp
@@ -126,10 +130,51 @@ def test_replayed_bag_gives_the_same_points_as_bag_to_cloud(roscore, sim_time, p
     assert bagtools.BOX.distance(points).max() < 2e-3
     np.testing.assert_allclose(points.min(axis=0), bagtools.BOX.low, atol=0.01)
     np.testing.assert_allclose(points.max(axis=0), bagtools.BOX.high, atol=0.01)
-    diagnostics = diagnostics_values(recording, node)
     assert int(diagnostics["passes published"]) == len(live)
-    assert int(diagnostics["scans dropped"]) == 0
+    assert int(diagnostics["scans dropped"]) == 0, diagnostics
+    assert int(diagnostics["beams without servo angle"]) == 0, diagnostics
     assert int(diagnostics["time jumps"]) == 0
+    return diagnostics
+
+
+def test_replayed_bag_gives_the_same_points_as_bag_to_cloud(roscore, sim_time, procs, tmp_path):
+    bag = tmp_path / "box.bag"
+    scans = bagtools.write_wall_bag(str(bag), duration=18.0, lag=LAG, scan_stamp="end", scene="box")
+    expected = bag_to_cloud_passes(bag, tmp_path)
+    node, recorder, recording = start_pipeline(procs, tmp_path, "/replay", "replay")
+    assert play(procs, bag, "/replay", "player") == 0, procs.describe()
+    finish(procs, recorder, node, scans)
+    assert_same_as_offline(procs, recording, node, expected)
+
+
+def test_a_node_that_stalls_loses_nothing(roscore, sim_time, procs, tmp_path):
+    # A busy machine stops the node for a while (SIGSTOP here, twice for 1.5 s, 3 s of the replayed data):
+    # its scans and angles wait on their own connections, and the scans' thread often works off its burst
+    # first. The scans that came in it must not give up those whose angles come a moment later (1 s of
+    # newer scans, ~hold_time, is how long a scan waits): the CI saw 1651 points of a pass lost so.
+    bag = tmp_path / "box.bag"
+    scans = bagtools.write_wall_bag(str(bag), duration=18.0, lag=LAG, scan_stamp="end", scene="box")
+    expected = bag_to_cloud_passes(bag, tmp_path)
+    node, recorder, recording = start_pipeline(procs, tmp_path, "/replay", "replay")
+    assembler = [p for p in procs.procs if p.name == "assembler"][0]
+
+    def stall():
+        for start in (3.5, 6.5):
+            time.sleep(start - (time.monotonic() - began))
+            os.kill(assembler.pid, signal.SIGSTOP)
+            time.sleep(1.5)
+            os.kill(assembler.pid, signal.SIGCONT)
+
+    began = time.monotonic()
+    staller = threading.Thread(target=stall, daemon=True)
+    staller.start()
+    try:
+        assert play(procs, bag, "/replay", "player") == 0, procs.describe()
+    finally:
+        staller.join()
+        os.kill(assembler.pid, signal.SIGCONT)
+    finish(procs, recorder, node, scans)
+    assert_same_as_offline(procs, recording, node, expected)
 
 
 def write_perturbed_bag(path, duration=16.0, gap=(6.0, 7.6), seed=4):

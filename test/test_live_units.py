@@ -9,7 +9,14 @@ from lidar_sweep import config as configuration
 from lidar_sweep.assembler import SweepAssembler
 from lidar_sweep.cloud import Cloud
 from lidar_sweep.geometry import LaserTransforms, Mount, quaternion_from_matrix, rotation_about_axis
-from lidar_sweep.live import STAMP_FAR_FROM_CLOCK, STAMP_ZERO, JumpDetector, LiveAssembler, RollingWindow
+from lidar_sweep.live import (
+    ARRIVAL_GRACE,
+    STAMP_FAR_FROM_CLOCK,
+    STAMP_ZERO,
+    JumpDetector,
+    LiveAssembler,
+    RollingWindow,
+)
 from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
 
 from test_assembler import wall  # noqa: F401  (fixture)
@@ -175,6 +182,41 @@ def test_live_assembler_reports_each_projected_piece(wall):  # noqa: F811
     assembler = LiveAssembler(configuration.validate({"scan_stamp": "end"}), on_piece=pieces.append)
     passes, _ = feed(assembler, batch, times, values, period=1.0)
     assert sum(p.size for p in pieces) >= sum(p.cloud.size for p in passes) > 0
+
+
+def test_live_assembler_gives_scans_up_only_by_scans_here_a_while(wall):  # noqa: F811
+    # After a stall of the node its scans may come in a burst before the angles queued beside them: newer
+    # scans that came less than ARRIVAL_GRACE s ago give no scan up; once they have been here that long
+    # (the angles did not come), a scan hold_time behind them is given up, its beams counted.
+    batch, times, values = wall
+    config = configuration.validate({"scan_stamp": "end"})
+    early = times <= batch.stamp.min() + 8.0
+
+    def stalled(wait):
+        now = [100.0]
+        assembler = LiveAssembler(config, clock=lambda: now[0])
+        assembler.add_angles(times[early], values[early])
+        assembler.add_scans(batch)           # 20 s of scans at once, 12 s of them newer than every angle
+        now[0] += wait
+        passes = assembler.process()
+        return assembler, passes
+
+    waiting, passes = stalled(ARRIVAL_GRACE * 0.5)
+    assert waiting.beams.get("no servo angle", 0) == 0 and waiting.pending_scans > 100
+    waiting.add_angles(times[~early], values[~early])    # the angles' burst
+    passes += waiting.process()
+    reference = LiveAssembler(config)
+    reference.add_angles(times, values)
+    reference.add_scans(batch)
+    expected = reference.process()
+    assert len(passes) == len(expected) >= 3
+    assert [p.cloud.size for p in passes] == [p.cloud.size for p in expected]
+    assert waiting.beams.get("no servo angle", 0) == reference.beams.get("no servo angle", 0) == 0
+
+    given_up, _ = stalled(ARRIVAL_GRACE * 1.01)
+    # Every scan more than hold_time (1 s) behind the newest is given up; the last second's wait.
+    assert given_up.scans.get("no servo angle around it", 0) > 100
+    assert 5 <= given_up.pending_scans <= 11
 
 
 @pytest.mark.parametrize("mount", ["perpendicular", "parallel"])

@@ -195,12 +195,18 @@ class SweepAssembler:
             self._angle_times = self._angle_times[start:]
             self._angle_values = self._angle_values[start:]
 
+    def _waited_until(self):
+        """The scan time waiting is measured against: a scan still without its angles (poses) is given up once
+        scans hold_time (pose_wait) s newer than it have come."""
+        return self._newest_scan_end
+
     def _project_ready(self, final):
         if not self._pending:
             return
         covered = self._angle_times[-1] if self._angle_times.size else -math.inf
         settled = self.detector.settled_until
         posed = self.poses.covered_until(self.config["frame_id"]) if self.poses is not None else math.inf
+        newest = self._waited_until()
         ready, waiting = [], []
         for batch, first, last in self._pending:
             lagged_end = last - self.lag
@@ -208,8 +214,8 @@ class SweepAssembler:
                 is_ready = np.ones(batch.size, dtype=bool)
             else:
                 angles_ready = ((lagged_end <= covered) & (lagged_end < settled)) | (
-                    last < self._newest_scan_end - self.hold_time)
-                poses_ready = (last <= posed) | (last < self._newest_scan_end - self.pose_wait)
+                    last < newest - self.hold_time)
+                poses_ready = (last <= posed) | (last < newest - self.pose_wait)
                 is_ready = angles_ready & poses_ready
             if is_ready.all():
                 ready.append(batch)

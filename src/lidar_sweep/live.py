@@ -4,6 +4,7 @@ tested and benchmarked without a master.
 """
 import collections
 import math
+import time
 from typing import NamedTuple
 
 import numpy as np
@@ -20,19 +21,27 @@ DEFAULT_JUMP_BACK = 1.0        # s a stamp must go back by to count as a time ju
 # s of scans projected together when no pass can complete (a pass end is always processed at once): one
 # call for many scans costs a fraction per scan of one call per scan, and holding 2 s of scans costs nothing.
 DEFAULT_PROCESS_PERIOD = 2.0
+# s of wall time the newer scans that give a scan up must have been here: after a stall of the node (a busy
+# machine), its scans and its angles, queued on connections of their own, come in turn, the scans' thread
+# often first; taken alone, the scans' burst would give up beams whose angles are only a moment behind.
+ARRIVAL_GRACE = 0.5
 
 
 class LiveAssembler(SweepAssembler):
     """SweepAssembler as the live node runs it (streaming, the one implementation of timing and geometry).
 
-    One live-only behaviour on top of the core's own code: ``add_scans`` only collects; the core gets the
+    Two live-only behaviours on top of the core's own code: ``add_scans`` only collects; the core gets the
     scans together at ``process()``, which the node calls when ``should_process`` says so (a pass may
-    complete, or ``period`` s of scans came). ``on_piece(cloud)`` (the core's hook) feeds the rolling window.
+    complete, or ``period`` s of scans came). And a scan is given up (hold_time, pose_wait) only by newer
+    scans that came at least ARRIVAL_GRACE s ago by ``clock`` (a monotonic clock, s), so that a burst of
+    scans after a stall does not give up what the angles' burst brings a moment later. ``on_piece(cloud)``
+    (the core's hook) feeds the rolling window.
     """
 
     def __init__(self, config, on_piece=None, reorder_window=DEFAULT_REORDER_WINDOW,
-                 hold_time=DEFAULT_HOLD_TIME, angle_history=30.0, **kwargs):
+                 hold_time=DEFAULT_HOLD_TIME, angle_history=30.0, clock=time.monotonic, **kwargs):
         # kwargs: the core's other options (poses, pose_wait for a fixed frame).
+        self._clock = clock
         super().__init__(config, hold_time=hold_time, angle_history=angle_history, reorder_window=reorder_window,
                          on_piece=on_piece, **kwargs)
 
@@ -41,6 +50,8 @@ class LiveAssembler(SweepAssembler):
         self._incoming = []          # scans added since the last process(), handed to the core together
         self._incoming_newest = -math.inf
         self._last_processed = -math.inf
+        self._arrivals = collections.deque()    # (clock when scans came, newest stamp then)
+        self._settled_stamp = -math.inf         # newest stamp of the scans here ARRIVAL_GRACE s
 
     def should_process(self, period):
         """Whether a process() call now is worth it: the pass being collected can complete, or scans ``period``
@@ -56,9 +67,20 @@ class LiveAssembler(SweepAssembler):
         if batch.size:
             self._incoming.append(batch)
             self._incoming_newest = max(self._incoming_newest, float(batch.stamp.max()))
+            self._arrivals.append((self._clock(), self._incoming_newest))
             while len(self._incoming) > 1 and self.pending_scans > self.max_pending:
                 self.scans.add("read", self._incoming[0].size)
                 self.scans.add(PENDING_CAP, self._incoming.pop(0).size)
+
+    def _waited_until(self):
+        settled_at = self._clock() - ARRIVAL_GRACE
+        while self._arrivals and self._arrivals[0][0] <= settled_at:
+            self._settled_stamp = self._arrivals.popleft()[1]
+        if self._settled_stamp == -math.inf:
+            return -math.inf
+        # The core's newest scan end, less how much newer the newest stamp is than the settled one (a scan's
+        # stamp and its latest beam lie the same way apart in every scan of a driver).
+        return self._newest_scan_end - (self._incoming_newest - self._settled_stamp)
 
     def _flush(self):
         if self._incoming:

@@ -2,9 +2,9 @@
 `sweep/obstacle_scan`, optionally `sweep/cloud_live`, TF of the moving laser frame and diagnostics out.
 
 It runs the same core as bag_to_cloud (lidar_sweep.assembler, through lidar_sweep.live.LiveAssembler): each scan
-is held until the angle samples cover its last beam (or given up after ``~hold_time`` s of newer scans and
-counted), projected beam by beam at the interpolated servo angle, and a pass's cloud is published as soon as
-the reversal that ends it is known and a scan past it has come.
+is held until the angle samples cover its last beam (or given up after ``~hold_time`` s of newer scans, here for
+half a second, and counted), projected beam by beam at the interpolated servo angle, and a pass's cloud is
+published as soon as the reversal that ends it is known and a scan past it has come.
 
 Private parameters: every configuration key of DESIGN.md (mount, servo_axis, frame_id, servo_lag, servo_zero,
 servo_direction, mount_xyz, mount_rpy, scan_stamp, max_angle_gap, range_min, range_max, keep_bearings,
@@ -25,7 +25,9 @@ into the node's namespace) and, for the node only:
   ~process_period (s, 2)         project held scans at least this often (and whenever a pass can complete,
                                  and at ~live_rate for the rolling cloud): projecting many scans at once is
                                  several times cheaper per scan than one by one
-  ~hold_time (s, 1)              newer scans after which a scan still lacking angles is given up
+  ~hold_time (s, 1)              newer scans after which a scan still lacking angles is given up (once
+                                 they have been here 0.5 s: after a stall, the angles' burst may come
+                                 just after the scans')
   ~jump_threshold (s, 1)         how far stamps must go back (the ROS clock, or both topics together) to
                                  count as time jumping backwards; a lone implausible stamp is dropped and
                                  counted instead (lidar_sweep.live.JumpDetector)
