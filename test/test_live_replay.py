@@ -160,7 +160,7 @@ def test_a_node_that_stalls_loses_nothing(roscore, sim_time, procs, tmp_path):
 
     def stall():
         for start in (3.5, 6.5):
-            time.sleep(start - (time.monotonic() - began))
+            time.sleep(max(0.0, start - (time.monotonic() - began)))
             os.kill(assembler.pid, signal.SIGSTOP)
             time.sleep(1.5)
             os.kill(assembler.pid, signal.SIGCONT)

@@ -214,7 +214,7 @@ def test_live_assembler_gives_scans_up_only_by_scans_here_a_while(wall):  # noqa
     assert waiting.beams.get("no servo angle", 0) == reference.beams.get("no servo angle", 0) == 0
 
     given_up, _ = stalled(ARRIVAL_GRACE * 1.01)
-    # Every scan more than hold_time (1 s) behind the newest is given up; the last second's wait.
+    # Every scan more than hold_time (1 s) behind the newest is given up; the last second's scans wait.
     assert given_up.scans.get("no servo angle around it", 0) > 100
     assert 5 <= given_up.pending_scans <= 11
 
