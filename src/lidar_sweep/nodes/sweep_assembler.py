@@ -34,7 +34,8 @@ into the node's namespace) and, for the node only:
   ~max_pass_time (s, 120)        a pass still open after this long (servo stopped) is published and restarted
   ~diagnostic_period (s, 1)
   ~tf_timeout (s, 0.5)           with ~fixed_frame: how long (in scans newer) a scan waits for TF to cover its
-                                 last beam before its beams without a pose are dropped ("no transform")
+                                 last beam before its beams without a pose are dropped ("no transform"; the
+                                 newer scans here 0.5 s, as for ~hold_time)
 
 With ~fixed_frame (a configuration key, e.g. odom) every point is moved by the pose of frame_id in the fixed
 frame at its own beam time, from TF (lidar_sweep.nodes.tf_poses: /tf and /tf_static kept in the
