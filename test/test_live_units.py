@@ -18,6 +18,7 @@ from lidar_sweep.live import (
     RollingWindow,
 )
 from lidar_sweep.obstacle import ObstacleScanGeometry, nearest_per_bearing
+from lidar_sweep.poses import FixedFramePoses, TransformStore
 
 from test_assembler import wall  # noqa: F401  (fixture)
 
@@ -217,6 +218,40 @@ def test_live_assembler_gives_scans_up_only_by_scans_here_a_while(wall):  # noqa
     # Every scan more than hold_time (1 s) behind the newest is given up; the last second's scans wait.
     assert given_up.scans.get("no servo angle around it", 0) > 100
     assert 5 <= given_up.pending_scans <= 11
+
+
+def test_live_assembler_waits_for_poses_by_scans_here_a_while(wall):  # noqa: F811
+    # The same for a fixed frame's poses (pose_wait), which come on /tf beside the scans: TF covering the
+    # first 8 s only, a burst of 20 s of scans gives up no beam for want of a pose; TF's burst then places
+    # them all. Once the scans have been here ARRIVAL_GRACE s, the scans TF does not cover are given up.
+    batch, times, values = wall
+    config = configuration.validate({"scan_stamp": "end", "fixed_frame": "odom"})
+    start, end = float(batch.stamp.min()) - 1.0, float(batch.stamp.max()) + 1.0
+    tf_times = np.arange(start, end, 0.02)
+    early = tf_times <= start + 9.0
+
+    def stalled(wait):
+        now = [100.0]
+        store = TransformStore(keep=60.0)
+        identity = np.tile([0.0, 0.0, 0.0, 1.0], (early.sum(), 1))
+        store.add("odom", "sweep_base", tf_times[early], np.zeros((early.sum(), 3)), identity)
+        assembler = LiveAssembler(config, clock=lambda: now[0], poses=FixedFramePoses(store, "odom"),
+                                  pose_wait=0.5)
+        assembler.add_angles(times, values)
+        assembler.add_scans(batch)
+        now[0] += wait
+        return assembler, store, assembler.process()
+
+    waiting, store, passes = stalled(ARRIVAL_GRACE * 0.5)
+    assert waiting.beams.get("no transform", 0) == 0 and waiting.pending_scans > 100
+    late = ~early
+    store.add("odom", "sweep_base", tf_times[late], np.zeros((late.sum(), 3)),
+              np.tile([0.0, 0.0, 0.0, 1.0], (late.sum(), 1)))
+    passes += waiting.process()
+    assert waiting.beams.get("no transform", 0) == 0 and len(passes) >= 3
+
+    given_up, _, _ = stalled(ARRIVAL_GRACE * 1.01)
+    assert given_up.beams.get("no transform", 0) > 100 * 400
 
 
 @pytest.mark.parametrize("mount", ["perpendicular", "parallel"])
