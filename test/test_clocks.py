@@ -117,3 +117,36 @@ def test_a_clock_map_that_leaves_messages_seconds_late_is_told():
     two_clocks = steady.copy()
     two_clocks[::2] -= 9000.0           # two publishers on one topic, their clocks 2.5 h apart
     assert misfits(lower_envelope(two_clocks, receive), two_clocks, receive) > 0.01 * receive.size
+
+
+def stalled_stream(stall=(19.95, 21.0)):
+    """device_messages as a stalled node meets them: nothing is handled from stall[0] to stall[1] s; then the
+    messages sent meanwhile come at once (0.1 ms apart, just before the next one sent) with the receive time the
+    clock stood at (a sim clock's thread not caught up yet), and the rest as sent. Returns (true, stamps,
+    receive, wall times)."""
+    true, stamps, receive = device_messages(seconds=60.0)
+    since = true - true[0]
+    wall = since + 0.0003
+    held = (since >= stall[0]) & (since < stall[1])
+    wall[held] = stall[1] + 1e-4 * np.arange(held.sum()) - 0.002
+    receive[held] = true[0] + stall[0]
+    return true, stamps, receive, wall
+
+
+def test_what_a_stalled_node_catches_up_on_does_not_move_the_map(monkeypatch):
+    true, stamps, receive, wall = stalled_stream()
+
+    def errors():
+        live = clocks.LiveStamps("receive", topics=("scan",))
+        mapped = np.array([live.map("scan", s, r, wall=w) for s, r, w in zip(stamps, receive, wall)])
+        return mapped - (true + 0.0003)
+
+    after = (true - true[0]) > 21.0
+    assert np.max(np.abs(errors()[after])) < 1e-3
+    # Learnt from, the first message after the stall (the clock stood 50 ms before it was sent) maps the next
+    # ones 50 ms early and more (the envelope's newest window follows the line through the two before it), and
+    # the burst's up to a second.
+    monkeypatch.setattr(clocks, "STOOD_SHARE", 0.0)
+    assert np.min(errors()[after]) < -0.04
+    monkeypatch.setattr(clocks, "BURST_RATE", np.inf)
+    assert np.min(errors()[after]) < -0.5

@@ -1,8 +1,6 @@
 """The sweep_assembler node fed by the real `rosbag play --clock`: the same points as bag_to_cloud; angles out of
 order, angles missing for a while and time jumping backwards (the bag played again)."""
 import math
-import os
-import signal
 import subprocess
 import threading
 import time
@@ -26,6 +24,7 @@ from test_live_support import (
     diagnostics_values,
     read_recording,
     record_argv,
+    stall,
     subscribed,
     wait_for,
     wait_for_scans,
@@ -158,21 +157,16 @@ def test_a_node_that_stalls_loses_nothing(roscore, sim_time, procs, tmp_path):
     node, recorder, recording = start_pipeline(procs, tmp_path, "/replay", "replay")
     assembler = [p for p in procs.procs if p.name == "assembler"][0]
 
-    def stall():
+    def stalls():
         for start in (3.5, 6.5):
             time.sleep(max(0.0, start - (time.monotonic() - began)))
-            os.kill(assembler.pid, signal.SIGSTOP)
-            time.sleep(1.5)
-            os.kill(assembler.pid, signal.SIGCONT)
+            stall(assembler.pid, 1.5)
 
     began = time.monotonic()
-    staller = threading.Thread(target=stall, daemon=True)
+    staller = threading.Thread(target=stalls, daemon=True)
     staller.start()
-    try:
-        assert play(procs, bag, "/replay", "player") == 0, procs.describe()
-    finally:
-        staller.join()
-        os.kill(assembler.pid, signal.SIGCONT)
+    assert play(procs, bag, "/replay", "player") == 0, procs.describe()
+    staller.join()
     finish(procs, recorder, node, scans)
     assert_same_as_offline(procs, recording, node, expected)
 

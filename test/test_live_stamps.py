@@ -1,6 +1,9 @@
 """~stamps live (real roscore, rosbag play --clock): scans stamped by a device's own clock (time since boot,
 drifting), angles on the receive clock. With the default ~stamps auto the node maps the scans onto its receive
-clock and places them as bag_to_cloud does offline; with ~stamps header nothing meets and no cloud comes."""
+clock and places them as bag_to_cloud does offline, also when the machine stops it for a second; with ~stamps
+header nothing meets and no cloud comes."""
+import threading
+
 import numpy as np
 import pytest
 import rosgraph
@@ -17,6 +20,7 @@ from test_live_support import (
     diagnostics_values,
     read_recording,
     record_argv,
+    stall,
     subscribed,
     wait_for,
     wait_for_scans,
@@ -53,7 +57,15 @@ def device_clock_run(roscore, tmp_path_factory):
         # steps, an error the envelope takes for the device clock's (a robot's wall clock has none).
         player = procs.start("player", ["rosbag", "play", "--clock", "--hz", "1000", "-q", "--wait-for-subscribers",
                                         "-d", "2", str(bag), "__name:=player"])
+        # A busy machine stops the auto node for 1 s in mid-recording (SIGSTOP): what it then catches up on has
+        # receive times that tell nothing (the sim clock's thread lags the data's: too early), and the envelope
+        # took them for the truth (17-34 mm RMS where 8 is the floor; the CI saw 14 mm without a stall of ours).
+        auto = [p for p in procs.procs if p.name == "auto"][0]
+        staller = threading.Timer(9.0, stall, (auto.pid, 1.0))
+        staller.daemon = True
+        staller.start()
         assert player.wait(120) == 0, procs.describe()
+        staller.join()
         for name in nodes:
             wait_for_scans(procs, "/%s/assembler" % name, scans)
         procs.stop(recorder)

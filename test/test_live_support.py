@@ -172,6 +172,15 @@ def diagnostics_values(recording_path, node_name):
     return last
 
 
+def stall(pid, seconds):
+    """Stop a process for ``seconds`` (SIGSTOP, SIGCONT), as a busy machine may."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
 def wait_for_scans(procs, node, count, timeout=90):
     """Wait until the node's diagnostics say it has received ``count`` scans (its callbacks are done with
     them by then), read by the real rostopic echo with a filter."""

@@ -9,6 +9,7 @@ timing (its stamps are steadier than the receive times, which carry the transpor
 
 ROS-free and vectorised; the offline reader and the live node use the same functions.
 """
+import collections
 from typing import NamedTuple
 
 import numpy as np
@@ -222,6 +223,20 @@ def format_offset(seconds):
     return "%+.1f ms" % (1e3 * seconds)
 
 
+# After a stall of the node (a busy machine) the receive time of what it catches up on tells nothing of when that
+# was sent, and under sim time it is even too early (the clock's own thread lags the data's: the clock stood while
+# the messages came), which the lower envelope takes for the truth: a 1 s stall put a live cloud 17-34 mm RMS off
+# the scene where 8 mm is the sensor's floor. Such a message is mapped but neither shapes the envelope nor votes
+# in auto. It came in a burst where its stamp is ahead of the one before it on its topic by more than BURST_RATE
+# times the wall time between their arrivals; the receive clock stood where, over more than STOOD_GAP s of wall
+# time since the node's last message, it advanced less than STOOD_SHARE of what it does in that time (its rate
+# against the wall clock: the median over the last RATE_PAIRS messages; a replay's -r).
+BURST_RATE = 20.0
+STOOD_GAP = 0.05          # s
+STOOD_SHARE = 0.5
+RATE_PAIRS = 32
+
+
 class LiveStamps:
     """The live node's ``stamps`` mode: every topic's header stamps as they are, or mapped onto the node's receive
     clock (ROS time at arrival), each by its own ReceiveClock.
@@ -231,7 +246,8 @@ class LiveStamps:
     clock, not a stranger's scattered stamps), it compares the topics' delays: apart by more than
     DIFFERENT_CLOCK s, every topic is mapped from then on; otherwise the stamps stay as they are. A timeline that
     is merely shifted for all topics alike (a simulator started in the past, a replay) is one clock. Until the
-    decision the stamps pass as they are, and a stamp of zero always does, for the node's stamp check."""
+    decision the stamps pass as they are, and a stamp of zero always does, for the node's stamp check. Messages
+    caught up on after a stall (BURST_RATE, by the ``wall`` times given) are mapped but not learnt from."""
 
     def __init__(self, mode, topics=("scan", "servo/angle"), decide_after=20, spread=0.5):
         if mode not in STAMPS_MODES:
@@ -242,6 +258,9 @@ class LiveStamps:
         self.spread = float(spread)
         self._clocks = {}
         self._delays = {topic: [] for topic in self.topics}
+        self._previous = {}      # topic -> (measured stamp, wall time) of its last message
+        self._last_arrival = None    # (receive time, wall time) of the last message of any topic
+        self._clock_rates = collections.deque(maxlen=RATE_PAIRS)   # receive clock / wall clock, message to message
         self.mapping = True if mode == "receive" else (False if mode == "header" else None)
         self.reason = ""
 
@@ -250,20 +269,40 @@ class LiveStamps:
         """Whether stamps may still be mapped (False: header stamps, asked for or decided; nothing to do)."""
         return self.mapping is not False
 
-    def map(self, topic, stamp, received, latest=0.0):
+    def map(self, topic, stamp, received, latest=0.0, wall=None):
         """The stamp to use for a message stamped ``stamp`` received at ``received``; ``latest``: how far after
         its stamp the message's latest measurement lies (a scan's last beam), so that the envelope sees the
-        transport delay alone."""
+        transport delay alone; ``wall``: a monotonic clock's time of its arrival (s), to tell a burst."""
         if self.mapping is False or stamp == 0.0:
             return stamp         # header stamps (asked for, or decided): no work per message
         measured = stamp + latest
         clock = self._clocks.setdefault(topic, ReceiveClock())
-        clock.add([measured], [received])
-        if self.mapping is None:
-            self._decide(topic, received - measured)
+        if not self._caught_up(topic, measured, received, wall):
+            clock.add([measured], [received])
+            if self.mapping is None:
+                self._decide(topic, received - measured)
         if not self.mapping:
             return stamp
         return float(clock.map(np.array([measured]))[0]) - latest
+
+    def _caught_up(self, topic, measured, received, wall):
+        """Whether the message came in a burst or while the receive clock stood (BURST_RATE): its receive time
+        is not to be learnt from."""
+        if wall is None:
+            return False
+        previous, last = self._previous.get(topic), self._last_arrival
+        self._previous[topic], self._last_arrival = (measured, wall), (received, wall)
+        burst = previous is not None and measured - previous[0] > BURST_RATE * max(0.0, wall - previous[1])
+        if last is None:
+            return burst
+        waited, advanced = wall - last[1], received - last[0]
+        stood = False
+        if waited > STOOD_GAP:
+            if self._clock_rates:
+                stood = advanced < STOOD_SHARE * float(np.median(self._clock_rates)) * waited
+        if waited > 1e-3 and not stood:
+            self._clock_rates.append(advanced / waited)
+        return burst or stood
 
     def _decide(self, topic, delay):
         delays = self._delays.setdefault(topic, [])

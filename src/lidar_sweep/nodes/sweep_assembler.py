@@ -208,7 +208,7 @@ class SweepAssemblerNode:
         starts its timeline afresh: the mapped stamps are not a time jump (it cleared the state, costing the
         first pass)."""
         undecided = self.stamps.mapping is None
-        mapped = self.stamps.map(topic, stamp, self.rospy.get_time(), latest)
+        mapped = self.stamps.map(topic, stamp, self.rospy.get_time(), latest, wall=now)
         if undecided and self.stamps.mapping:
             self.jumps.rebase(now)
         return mapped
