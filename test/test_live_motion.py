@@ -186,9 +186,12 @@ def test_moving_robot_live_gives_the_offline_points_and_a_standing_robot_the_sam
     obstacle = [msg for _, msg in obstacle_scans_of(recording, "fixed")]
     assert len(obstacle) == len(fixed) and {m.header.frame_id for m in obstacle} == {"sweep_base"}
     same_bins, differences = [], []
-    for cloud, scan in zip(fixed, sorted(obstacle, key=lambda m: m.header.stamp.to_sec())):
+    # Its stamp is the newest TF at publishing: the pass's last beam or later, by as much as TF runs ahead (more
+    # where a busy machine held the node up and it took in TF's burst first), never past the next pass's end.
+    ends = [c.times.max() for c in fixed] + [bagtools.T0 + duration + 1.0]
+    for k, (cloud, scan) in enumerate(zip(fixed, sorted(obstacle, key=lambda m: m.header.stamp.to_sec()))):
         stamp = scan.header.stamp.to_sec()
-        assert cloud.times.max() - 1e-6 <= stamp <= cloud.times.max() + 0.5   # the newest TF at publishing
+        assert ends[k] - 1e-6 <= stamp <= ends[k + 1], (k, stamp, ends)
         here = motion.sweep_in_odom([stamp]).inverse()
         in_base = Poses(np.tile(here.rotations, (cloud.size, 1)), np.tile(here.translations, (cloud.size, 1)),
                         np.ones(cloud.size, bool)).apply(cloud.points)
