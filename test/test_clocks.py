@@ -150,3 +150,12 @@ def test_what_a_stalled_node_catches_up_on_does_not_move_the_map(monkeypatch):
     assert np.min(errors()[after]) < -0.04
     monkeypatch.setattr(clocks, "BURST_RATE", np.inf)
     assert np.min(errors()[after]) < -0.5
+
+
+def test_a_topics_first_message_is_learnt_from_even_when_the_clock_stood():
+    live = clocks.LiveStamps("receive")
+    for k in range(100):           # scans every 10 ms on a clock 900 s ahead of their stamps: its rate learnt
+        live.map("scan", 100.0 + 0.01 * k, 1000.0 + 0.01 * k, wall=0.01 * k)
+    # The first angle, 0.2 s later, with the clock standing since the last scan: there is nothing else to map by.
+    assert live.map("servo/angle", 101.2, 1000.99, wall=1.19) == pytest.approx(1000.99)
+    assert live.map("servo/angle", 101.21, 1001.0, wall=1.2) == pytest.approx(1001.0)

@@ -277,7 +277,8 @@ class LiveStamps:
             return stamp         # header stamps (asked for, or decided): no work per message
         measured = stamp + latest
         clock = self._clocks.setdefault(topic, ReceiveClock())
-        if not self._caught_up(topic, measured, received, wall):
+        # A topic's first message is learnt from whatever came with it: a map needs a point.
+        if not self._caught_up(topic, measured, received, wall) or not clock.ready:
             clock.add([measured], [received])
             if self.mapping is None:
                 self._decide(topic, received - measured)
