@@ -159,3 +159,19 @@ def test_a_topics_first_message_is_learnt_from_even_when_the_clock_stood():
     # The first angle, 0.2 s later, with the clock standing since the last scan: there is nothing else to map by.
     assert live.map("servo/angle", 101.2, 1000.99, wall=1.19) == pytest.approx(1000.99)
     assert live.map("servo/angle", 101.21, 1001.0, wall=1.2) == pytest.approx(1001.0)
+
+
+def test_no_receive_time_before_the_first_clock_is_learnt_from():
+    # Under sim time ROS time is 0 until the first /clock: messages the node handles before it came have no
+    # receive time. Learnt from, a delay of -1.7e9 s was the envelope's minimum (and auto's vote) for a window.
+    true, stamps, receive = device_messages(seconds=30.0)
+    wall = true - true[0]
+    receive[:5] = 0.0
+    live = clocks.LiveStamps("receive", topics=("scan",))
+    mapped = np.array([live.map("scan", s, r, wall=w) for s, r, w in zip(stamps, receive, wall)])
+    assert np.max(np.abs(mapped[10:] - (true[10:] + 0.0003))) < 3e-3
+    both = clocks.LiveStamps("auto")
+    for s, r, w in zip(stamps, receive, wall):
+        both.map("scan", s, r, wall=w)
+        both.map("servo/angle", r - 0.001 if r else 0.0, r, wall=w + 1e-3)    # angles on the receive clock
+    assert both.mapping is True, both.describe()

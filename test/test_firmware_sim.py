@@ -27,6 +27,8 @@ from pathlib import Path
 
 import pytest
 
+from lidar_sweep.nodes.servo_bridge import STATUS_FIRST
+
 from servo_simcheck import (
     SimRun,
     compare,
@@ -99,7 +101,11 @@ def test_default_limits_and_speed_until_a_valid_command(run):
 def test_bridge_reports_the_device_clock_error(run):
     m = re.search(r"device clock ([+-]\d+) ppm against the host", run[0].bridge_output())
     assert m, "servo_bridge logged no clock estimate"
-    assert abs(int(m.group(1)) - PPM) <= 20
+    # 20 ppm, plus what the simulation's own pacing adds: it falls behind the wall clock on a busy machine (by
+    # max_lag_s at worst), which a fit over the estimate's frames (from about 2 s after the bridge started
+    # until STATUS_FIRST) reads as a clock running slow (the CI saw 23 ppm off on a loaded run).
+    pacing = 1e6 * run[1].max_lag_s / (STATUS_FIRST - 2.0)
+    assert abs(int(m.group(1)) - PPM) <= 20 + pacing, (m.group(0), run[1].max_lag_s)
 
 
 def test_nonsense_command_rejected_with_a_message(run):

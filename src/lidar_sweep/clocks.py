@@ -247,7 +247,8 @@ class LiveStamps:
     DIFFERENT_CLOCK s, every topic is mapped from then on; otherwise the stamps stay as they are. A timeline that
     is merely shifted for all topics alike (a simulator started in the past, a replay) is one clock. Until the
     decision the stamps pass as they are, and a stamp of zero always does, for the node's stamp check. Messages
-    caught up on after a stall (BURST_RATE, by the ``wall`` times given) are mapped but not learnt from."""
+    caught up on after a stall (BURST_RATE, by the ``wall`` times given) and messages without a receive time (0)
+    are mapped but not learnt from."""
 
     def __init__(self, mode, topics=("scan", "servo/angle"), decide_after=20, spread=0.5):
         if mode not in STAMPS_MODES:
@@ -277,8 +278,9 @@ class LiveStamps:
             return stamp         # header stamps (asked for, or decided): no work per message
         measured = stamp + latest
         clock = self._clocks.setdefault(topic, ReceiveClock())
-        # A topic's first message is learnt from whatever came with it: a map needs a point.
-        if not self._caught_up(topic, measured, received, wall) or not clock.ready:
+        # No receive time (ROS time 0: sim time before the first /clock) is learnt from; a topic's first message
+        # with one is, whatever came with it: a map needs a point.
+        if received > 0 and (not self._caught_up(topic, measured, received, wall) or not clock.ready):
             clock.add([measured], [received])
             if self.mapping is None:
                 self._decide(topic, received - measured)
