@@ -103,7 +103,7 @@ def test_bridge_reports_the_device_clock_error(run):
     assert m, "servo_bridge logged no clock estimate"
     # 20 ppm, plus what the simulation's own pacing adds: it falls behind the wall clock on a busy machine (by
     # max_lag_s at worst), which a fit over the estimate's frames (from about 2 s after the bridge started
-    # until STATUS_FIRST) reads as a clock running slow (the CI saw 23 ppm off on a loaded run).
+    # until STATUS_FIRST) reads as a clock running slow (a loaded fresh-clone run here saw 23 ppm off).
     pacing = 1e6 * run[1].max_lag_s / (STATUS_FIRST - 2.0)
     assert abs(int(m.group(1)) - PPM) <= 20 + pacing, (m.group(0), run[1].max_lag_s)
 
