@@ -47,6 +47,14 @@ class ClockMap(NamedTuple):
         return float(-(self.offsets[-1] - self.offsets[0]) / (self.knots[-1] - self.knots[0]))
 
 
+def _finite_pairs(stamps, receive_times):
+    """The (stamp, receive time) pairs where both are finite, as float64 arrays."""
+    stamps = np.asarray(stamps, dtype=np.float64)
+    receive_times = np.asarray(receive_times, dtype=np.float64)
+    keep = np.isfinite(stamps) & np.isfinite(receive_times)
+    return stamps[keep], receive_times[keep]
+
+
 def lower_envelope(stamps, receive_times, window=ENVELOPE_WINDOW):
     """ClockMap of the lower envelope of (receive − stamp) against the stamp.
 
@@ -55,10 +63,8 @@ def lower_envelope(stamps, receive_times, window=ENVELOPE_WINDOW):
     exactly; the line is lowered where it would put a message after its own receive time (a delay is never
     negative). Stamps need not be sorted; non-finite pairs are ignored.
     """
-    stamps = np.asarray(stamps, dtype=np.float64)
-    receive_times = np.asarray(receive_times, dtype=np.float64)
-    keep = np.isfinite(stamps) & np.isfinite(receive_times)
-    stamps, delays = stamps[keep], (receive_times - stamps)[keep]
+    stamps, receive_times = _finite_pairs(stamps, receive_times)
+    delays = receive_times - stamps
     if stamps.size == 0:
         return ClockMap(np.zeros(0), np.zeros(0))
     order = np.argsort(stamps, kind="stable")
@@ -89,10 +95,8 @@ MISFIT_SHARE = 0.01
 
 def misfits(clock_map, stamps, receive_times):
     """How many messages the map leaves received more than DIFFERENT_CLOCK after their mapped stamps."""
-    stamps = np.asarray(stamps, dtype=np.float64)
-    receive_times = np.asarray(receive_times, dtype=np.float64)
-    keep = np.isfinite(stamps) & np.isfinite(receive_times)
-    return int(np.count_nonzero(receive_times[keep] - clock_map(stamps[keep]) > DIFFERENT_CLOCK))
+    stamps, receive_times = _finite_pairs(stamps, receive_times)
+    return int(np.count_nonzero(receive_times - clock_map(stamps) > DIFFERENT_CLOCK))
 
 
 class ReceiveClock:
@@ -167,12 +171,10 @@ def _central_span(values):
 
 def still_clock(stamps, receive_times):
     """"stamps" or "receive" when that clock stands still while the other runs (see STILL_SHARE), else None."""
-    stamps = np.asarray(stamps, dtype=np.float64)
-    receive_times = np.asarray(receive_times, dtype=np.float64)
-    keep = np.isfinite(stamps) & np.isfinite(receive_times)
-    if np.count_nonzero(keep) < 3:
+    stamps, receive_times = _finite_pairs(stamps, receive_times)
+    if stamps.size < 3:
         return None
-    stamp_span, receive_span = _central_span(stamps[keep]), _central_span(receive_times[keep])
+    stamp_span, receive_span = _central_span(stamps), _central_span(receive_times)
     if receive_span >= 0.5 * STILL_SPAN and stamp_span < min(STILL_SHARE * receive_span, STILL_SPAN):
         return "stamps"
     if stamp_span >= 0.5 * STILL_SPAN and receive_span < min(STILL_SHARE * stamp_span, STILL_SPAN):
@@ -182,9 +184,8 @@ def still_clock(stamps, receive_times):
 
 def clock_offset(stamps, receive_times):
     """Median (receive − stamp) in seconds: the clock offset plus a typical transport delay (NaN if none)."""
-    stamps = np.asarray(stamps, dtype=np.float64)
-    receive_times = np.asarray(receive_times, dtype=np.float64)
-    delays = (receive_times - stamps)[np.isfinite(stamps) & np.isfinite(receive_times)]
+    stamps, receive_times = _finite_pairs(stamps, receive_times)
+    delays = receive_times - stamps
     return float(np.median(delays)) if delays.size else float("nan")
 
 
